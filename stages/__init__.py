@@ -1,0 +1,3 @@
+"""One module per pipeline stage; importing this package registers every implemented stage."""
+
+from stages import demos, play  # noqa: F401

@@ -155,3 +155,19 @@ class ScriptedExpert:
             return np.clip(np.array([*move, wp.grip]), -1.0, 1.0).astype(np.float32)
         self.done = True
         return np.zeros(4, np.float32)
+
+
+class RandomExplorer(ScriptedExpert):
+    """Exploratory play: visits random points (some above objects) with random gripper commands."""
+
+    def _waypoints(self) -> Iterator[Waypoint]:
+        names = [o.name for o in self.env.scene_objects]
+        for _ in range(int(self.rng.integers(3, 6))):
+            if self.rng.random() < 0.5:
+                xy = self.env.body_pos(names[int(self.rng.integers(len(names)))])[:2] + self.rng.normal(0, 0.02, 2)
+                z = self.rng.uniform(0.1, 0.2)
+            else:
+                xy = self.rng.uniform([-0.2, -0.22], [0.2, 0.22])
+                z = self.rng.uniform(0.1, 0.26)
+            grip = float(self.rng.choice([OPEN, CLOSED, PUSH_GRIP]))
+            yield Waypoint(self._at(xy, z), grip, tol=0.012, hold=int(self.rng.integers(0, 3)))

@@ -95,6 +95,9 @@ TARGET_TASKS: dict[str, Task] = {t.name: t for t in [
 ]}
 
 
+EXPLORE_TASK = "play_explore"
+
+
 def _play_tasks() -> dict[str, Task]:
     """Primitive skills over every object, never a target instruction or goal (pretraining suite)."""
     tasks: list[Task] = []
@@ -111,6 +114,8 @@ def _play_tasks() -> dict[str, Task]:
                         [SubGoal("place_at", obj, "back")], [obj], layout={obj: "front"}))
     tasks.append(_t("play_reach_plate", "play", "reach over the plate", [SubGoal("reach", "plate")], ["plate"]))
     tasks.append(_t("play_reach_basket", "play", "reach over the basket", [SubGoal("reach", "basket")], ["basket"]))
+    # exploratory motion: no goal, so it is recorded by the random explorer (see experts.RandomExplorer)
+    tasks.append(_t(EXPLORE_TASK, "play", "move the gripper around the table", [], []))
     return {t.name: t for t in tasks}
 
 

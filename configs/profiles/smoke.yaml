@@ -1,0 +1,8 @@
+# Tiny sizes: the whole DAG in minutes on 2 cores; used by the tests.
+demos:
+  episodes_per_task: 3
+play:
+  episodes_per_task: 1
+  explore_episodes: 2
+eval:
+  n_seeds: 5

@@ -1,0 +1,132 @@
+"""Datasets as LeRobot v3 (`lerobot.datasets.LeRobotDataset`): the feature schema, writing, opening.
+
+A dataset is built in `<root>.partial` and renamed to `<root>` only after `finalize()`, so a reader
+never sees a half-written dataset and a rerun after a crash starts the build cleanly.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+
+from dreamfoca.data.recording import Episode
+from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+IMAGE_KEY = "observation.images.{}"
+ROI_KEY = "observation.roi.{}"
+STATE_NAMES = ["hand_x", "hand_y", "hand_z", "finger_gap"]
+ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
+
+
+class DatasetError(ValueError):
+    """A dataset on disk that cannot be used; the message names the problem and the fix."""
+
+
+def features(image_size: int, with_action: bool = True, with_roi: bool = True) -> dict:
+    feats: dict = {}
+    for cam in CAMERAS:
+        feats[IMAGE_KEY.format(cam)] = {"dtype": "video", "shape": (image_size, image_size, 3),
+                                        "names": ["height", "width", "channels"]}
+    feats["observation.state"] = {"dtype": "float32", "shape": (4,), "names": STATE_NAMES}
+    if with_action:
+        feats["action"] = {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES}
+    if with_roi:
+        for cam in CAMERAS:
+            feats[ROI_KEY.format(cam)] = {"dtype": "float32", "shape": (4,), "names": ["x0", "y0", "x1", "y1"]}
+    return feats
+
+
+def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo_id: str = "dreamfoca/demos",
+                  fps: int = CONTROL_HZ) -> int:
+    """Write episodes (in order) as a LeRobot dataset at `root`, atomically. Returns the episode count."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    partial = root.with_name(root.name + ".partial")
+    if partial.exists():
+        shutil.rmtree(partial)
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features(image_size), root=partial,
+                               robot_type="dreamfoca_tabletop", use_videos=True)
+    count = 0
+    for ep in episodes:
+        for t in range(len(ep)):
+            frame = {IMAGE_KEY.format(c): ep.images[c][t] for c in CAMERAS}
+            frame.update({ROI_KEY.format(c): ep.roi[c][t] for c in CAMERAS})
+            frame.update({"observation.state": ep.state[t], "action": ep.action[t], "task": ep.instruction})
+            ds.add_frame(frame)
+        ds.save_episode()
+        count += 1
+    ds.finalize()
+    images_dir = partial / "images"
+    if images_dir.exists():
+        shutil.rmtree(images_dir)  # temporary PNGs LeRobot leaves behind after encoding
+    if root.exists():
+        shutil.rmtree(root)
+    os.replace(partial, root)
+    return count
+
+
+def open_dataset(root: Path | str, required: Iterable[str] = (), delta_timestamps: dict | None = None,
+                 video_backend: str | None = None, check_videos: bool = True):
+    """Open a LeRobot dataset from a local root with clear errors for the usual ways it can be broken."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = Path(root)
+    if not root.exists():
+        raise DatasetError(f"dataset path {root} does not exist; run `python runner.py stage=demos` "
+                           f"or pass the root of a LeRobot dataset")
+    info_path = root / "meta" / "info.json"
+    if not info_path.exists():
+        raise DatasetError(f"{root} is not a LeRobot v3 dataset (no meta/info.json); point at the dataset root")
+    info = json.loads(info_path.read_text())
+    missing = [k for k in required if k not in info["features"]]
+    if missing:
+        raise DatasetError(f"dataset {root} lacks features {missing}; it has {sorted(info['features'])}. "
+                           f"Map your keys to the dreamfoca names (see DESIGN.md, data contract)")
+    if check_videos:
+        check_video_files(root, info)
+    logging.getLogger("lerobot").setLevel(logging.WARNING)
+    return LeRobotDataset(repo_id=f"local/{root.name}", root=root, delta_timestamps=delta_timestamps,
+                          video_backend=video_backend)
+
+
+def check_video_files(root: Path, info: dict) -> None:
+    """Decode every video file: a truncated or corrupt mp4 fails here, by name, not mid-training."""
+    import av
+
+    for key, feat in info["features"].items():
+        if feat["dtype"] != "video":
+            continue
+        files = sorted((root / "videos" / key).rglob("*.mp4"))
+        if not files:
+            raise DatasetError(f"dataset {root} declares video {key!r} but has no mp4 files for it; "
+                               f"rebuild it (python runner.py stage=demos force=true)")
+        decoded = 0
+        for f in files:
+            try:
+                with av.open(str(f)) as container:
+                    decoded += sum(1 for _ in container.decode(video=0))
+            except Exception as e:  # noqa: BLE001 - any decoder failure means the same thing to the user
+                raise DatasetError(f"video file {f} is corrupt or unreadable ({type(e).__name__}: {e}); "
+                                   f"delete the dataset and rebuild it (python runner.py stage=demos force=true)") from e
+        if decoded < info["total_frames"]:
+            raise DatasetError(f"videos for {key!r} in {root} hold {decoded} frames but the dataset has "
+                               f"{info['total_frames']}: a file is truncated; rebuild the dataset")
+
+
+def episode_frames(ds, episode_index: int, key: str) -> np.ndarray:
+    """All frames of one episode for `key` as a numpy array (images as HWC uint8)."""
+    ep = ds.meta.episodes[episode_index]
+    start, end = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
+    frames = [ds[i][key] for i in range(start, end)]
+    arr = np.stack([f.numpy() for f in frames])
+    if arr.ndim == 4 and arr.shape[1] == 3:  # CHW float in [0, 1] -> HWC uint8
+        arr = (arr.transpose(0, 2, 3, 1) * 255).round().clip(0, 255).astype(np.uint8)
+    return arr

@@ -1,0 +1,42 @@
+"""Contact sheets people look at: first and last frames of one episode per task, both cameras."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from dreamfoca.data.recording import Episode
+from dreamfoca.sim.env import CAMERAS
+
+
+def first_last_montage(episodes: list[Episode], path: Path, title: str = "", scale: int = 3) -> None:
+    """One row per episode: agentview and wrist at the first and last frame, captioned with the task."""
+    from PIL import Image, ImageDraw
+
+    h, w = episodes[0].images[CAMERAS[0]].shape[1:3]
+    pw, ph, cap = w * scale, h * scale, 14
+    sheet = Image.new("RGB", (4 * pw + 5 * 4, len(episodes) * (ph + cap + 4) + 20), "white")
+    draw = ImageDraw.Draw(sheet)
+    draw.text((4, 4), title + "   [agentview first | wrist first | agentview last | wrist last]", fill="black")
+    for r, ep in enumerate(episodes):
+        y = 20 + r * (ph + cap + 4)
+        draw.text((4, y), f"{ep.task_name} (seed {ep.seed}): {ep.instruction}", fill="black")
+        panels = [ep.images[c][t] for t in (0, len(ep) - 1) for c in CAMERAS]
+        for col, img in enumerate(panels):
+            tile = Image.fromarray(img).resize((pw, ph), Image.NEAREST)
+            sheet.paste(tile, (4 + col * (pw + 4), y + cap))
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.png")
+    sheet.save(tmp)
+    os.replace(tmp, path)
+
+
+def frame_grid(frames: list[np.ndarray], cols: int) -> np.ndarray:
+    """Tile equally sized HWC frames into one image (rows filled left to right)."""
+    h, w, c = frames[0].shape
+    rows = -(-len(frames) // cols)
+    grid = np.zeros((rows * h, cols * w, c), dtype=frames[0].dtype)
+    for i, f in enumerate(frames):
+        grid[(i // cols) * h:(i // cols + 1) * h, (i % cols) * w:(i % cols + 1) * w] = f
+    return grid

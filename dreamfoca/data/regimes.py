@@ -1,0 +1,24 @@
+"""Nested demo-budget regimes: per task, a fixed permutation of its episodes; regime p% takes a prefix.
+
+Prefixes of one permutation make the subsets nested (10% is inside 40% is inside 100%), so a method's
+gain from more data is never confounded with a different draw of demos.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+
+import numpy as np
+
+
+def regime_subsets(episodes_by_task: dict[str, list[int]], regimes: list[int], seed: int) -> dict[str, list[int]]:
+    """regime (as str) -> sorted dataset episode indices; at least one episode per task."""
+    out: dict[str, list[int]] = {str(r): [] for r in regimes}
+    for task, indices in episodes_by_task.items():
+        task_seed = int(hashlib.sha256(f"{seed}:{task}".encode()).hexdigest()[:8], 16)
+        order = np.random.default_rng(task_seed).permutation(len(indices))
+        for r in regimes:
+            k = max(1, math.ceil(r / 100 * len(indices) - 1e-9))
+            out[str(r)] += [indices[i] for i in order[:k]]
+    return {r: sorted(v) for r, v in out.items()}

@@ -1,0 +1,49 @@
+"""`python runner.py stage=NAME key=value ...`: plan the DAG for NAME, run what is missing, skip what is done."""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+from pathlib import Path
+
+from dreamfoca.pipeline.config import ConfigError, load_config, parse_cli
+from dreamfoca.pipeline.dag import RULES, describe_rules, execute, plan
+
+
+def _setup_environment(outputs: Path) -> None:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("HF_HOME", str(outputs / ".hf"))
+    os.environ.setdefault("HF_LEROBOT_HOME", str(outputs / ".hf" / "lerobot"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
+    logging.getLogger("dreamfoca").setLevel(logging.INFO)
+    import stages  # noqa: F401  (registers the rules)
+
+    try:
+        cfg, control = load_config(parse_cli(list(sys.argv[1:] if argv is None else argv)))
+        if control["list"]:
+            print(describe_rules())
+            return 0
+        if not control["stage"]:
+            raise ConfigError(f"no stage given: python runner.py stage=NAME; valid stages: {', '.join(sorted(RULES))}")
+        if control["stage"] not in RULES:
+            raise ConfigError(f"unknown stage {control['stage']!r}; valid stages: {', '.join(sorted(RULES))}")
+        outputs = Path(control["outputs"]).resolve()
+        _setup_environment(outputs)
+        planned = plan(control["stage"], cfg, outputs, force=control["force"])
+    except (ConfigError, KeyError, ValueError) as e:
+        print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
+        return 2
+    for p in planned:
+        print(f"{p.status:8s} {p.rule.name:16s} {p.out_dir}")
+    if control["dry_run"]:
+        return 0
+    import torch
+
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    execute(planned, cfg, workers=control["workers"])
+    return 0

@@ -1,0 +1,131 @@
+"""Configuration: `configs/default.yaml` + `configs/profiles/<profile>.yaml` + `key=value` overrides.
+
+Every override is checked against the default: an unknown key or a value of the wrong type is an error
+that names the key and lists what is valid, so a typo never silently runs the wrong experiment.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from omegaconf import DictConfig, OmegaConf
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+CHOICES: dict[str, tuple] = {"regime": (10, 40, 100)}
+# Keys that steer the runner itself; they are not part of any stage's hash.
+CONTROL_KEYS: dict[str, Any] = {
+    "stage": None, "profile": "smoke", "force": False, "dry_run": False, "list": False,
+    "outputs": "outputs", "workers": 2,
+}
+
+
+class ConfigError(ValueError):
+    """A configuration problem the user can fix; the message says how."""
+
+
+def flatten(cfg: DictConfig | dict, prefix: str = "") -> dict[str, Any]:
+    """Dot-path -> leaf value (lists are leaves)."""
+    container = OmegaConf.to_container(cfg, resolve=True) if isinstance(cfg, DictConfig) else cfg
+    out: dict[str, Any] = {}
+    for k, v in container.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _type_name(v: Any) -> str:
+    return {bool: "bool", int: "int", float: "float", str: "str", list: "list"}.get(type(v), type(v).__name__)
+
+
+def coerce(key: str, raw: Any, default: Any) -> Any:
+    """Parse `raw` (a CLI string or YAML value) to the type of `default`, or raise ConfigError."""
+    value = yaml.safe_load(raw) if isinstance(raw, str) and not isinstance(default, str) else raw
+    if isinstance(default, bool):
+        ok = isinstance(value, bool)
+    elif isinstance(default, int):
+        ok = isinstance(value, int) and not isinstance(value, bool)
+    elif isinstance(default, float):
+        ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+        value = float(value) if ok else value
+    elif isinstance(default, str):
+        # a str default (e.g. tasks: all) may also take a list of names
+        ok = isinstance(value, (str, list))
+        if isinstance(raw, str) and raw.startswith("["):
+            value = yaml.safe_load(raw)
+    elif isinstance(default, list):
+        ok = isinstance(value, list)
+    else:
+        ok = True
+    if not ok:
+        raise ConfigError(f"config key {key!r} expects {_type_name(default)} (default {default!r}), got {raw!r}; "
+                          f"example: {key}={default if not isinstance(default, list) else default}")
+    if key in CHOICES and value not in CHOICES[key]:
+        raise ConfigError(f"config key {key!r} must be one of {list(CHOICES[key])}, got {value!r}")
+    return value
+
+
+def parse_cli(argv: list[str]) -> dict[str, str]:
+    pairs: dict[str, str] = {}
+    for arg in argv:
+        if "=" not in arg:
+            raise ConfigError(f"argument {arg!r} is not key=value; usage: python runner.py stage=NAME key=value ...")
+        k, v = arg.split("=", 1)
+        pairs[k.strip()] = v
+    return pairs
+
+
+def _apply(cfg: DictConfig, defaults: dict[str, Any], pairs: dict[str, Any], source: str) -> None:
+    for key, raw in pairs.items():
+        if key not in defaults:
+            valid = ", ".join(sorted(defaults))
+            raise ConfigError(f"unknown config key {key!r} (from {source}); valid keys: {valid}")
+        OmegaConf.update(cfg, key, coerce(key, raw, defaults[key]), merge=False)
+
+
+def load_config(pairs: dict[str, str], config_dir: Path = CONFIG_DIR) -> tuple[DictConfig, dict[str, Any]]:
+    """Resolved (config, control) from CLI pairs. Control keys steer the runner and are not hashed."""
+    control = dict(CONTROL_KEYS)
+    for key in list(pairs):
+        if key in CONTROL_KEYS:
+            raw = pairs.pop(key)
+            control[key] = raw if CONTROL_KEYS[key] is None else coerce(key, raw, CONTROL_KEYS[key])
+    cfg = OmegaConf.load(config_dir / "default.yaml")
+    defaults = flatten(cfg)
+    profile_path = config_dir / "profiles" / f"{control['profile']}.yaml"
+    if not profile_path.exists():
+        names = sorted(p.stem for p in (config_dir / "profiles").glob("*.yaml"))
+        raise ConfigError(f"unknown profile {control['profile']!r}; valid profiles: {', '.join(names)}")
+    _apply(cfg, defaults, flatten(OmegaConf.load(profile_path)), f"profile {profile_path.name}")
+    _apply(cfg, defaults, pairs, "the command line")
+    validate(cfg)
+    return cfg, control
+
+
+def validate(cfg: DictConfig) -> None:
+    """Cross-key rules: evaluation seeds must never meet a demo or play seed."""
+    demo_hi = cfg.demos.seed_start + cfg.demos.max_attempts_factor * cfg.demos.episodes_per_task
+    play_hi = cfg.play.seed_start + 2 * (cfg.play.episodes_per_task + cfg.play.explore_episodes)
+    ranges = {"demos": (cfg.demos.seed_start, demo_hi), "play": (cfg.play.seed_start, play_hi),
+              "eval": (cfg.eval.seed_start, cfg.eval.seed_start + cfg.eval.n_seeds)}
+    names = list(ranges)
+    for i, a in enumerate(names):
+        for b in names[i + 1:]:
+            (a0, a1), (b0, b1) = ranges[a], ranges[b]
+            if a0 < b1 and b0 < a1:
+                raise ConfigError(f"seed ranges overlap: {a} uses [{a0}, {a1}) and {b} uses [{b0}, {b1}); "
+                                  f"move {b}.seed_start so held-out states stay disjoint")
+
+
+def select(cfg: DictConfig, keys: list[str]) -> DictConfig:
+    """A read-only config holding only `keys`, so a stage cannot read what its hash does not cover."""
+    sub = OmegaConf.create({})
+    for key in keys:
+        OmegaConf.update(sub, key, OmegaConf.select(cfg, key, throw_on_missing=True), merge=False)
+    OmegaConf.set_struct(sub, True)
+    OmegaConf.set_readonly(sub, True)
+    return sub

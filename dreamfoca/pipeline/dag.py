@@ -1,0 +1,178 @@
+"""A Snakefile-like DAG: rules declare what they need, which config keys they read and what they write.
+
+A stage's output directory is `outputs/<stage>/<hash>/`, the hash covering the rule's version, the
+values of its declared keys and its upstream hashes. `done.json` is written last, atomically, and only
+after every declared output exists; a directory without it is an interrupted run that the stage resumes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from dreamfoca.pipeline.config import select
+
+log = logging.getLogger("dreamfoca")
+
+
+@dataclass(frozen=True)
+class Rule:
+    name: str
+    run: Callable[[StageContext], None]
+    needs: tuple[str, ...] = ()
+    keys: tuple[str, ...] = ()
+    outputs: tuple[str, ...] = ()
+    version: str = "1"
+    doc: str = ""
+
+
+@dataclass
+class StageContext:
+    """What a stage's `run` receives: its config subset, output dir and upstream output dirs."""
+
+    rule: Rule
+    cfg: DictConfig
+    out_dir: Path
+    inputs: dict[str, Path]
+    workers: int = 1
+    logger: logging.Logger = field(default_factory=lambda: log)
+
+
+RULES: dict[str, Rule] = {}
+
+
+def register(rule: Rule) -> Rule:
+    if rule.name in RULES:
+        raise ValueError(f"stage {rule.name!r} registered twice")
+    RULES[rule.name] = rule
+    return rule
+
+
+def get_rule(name: str) -> Rule:
+    if name not in RULES:
+        raise KeyError(f"unknown stage {name!r}; valid stages: {', '.join(sorted(RULES))}")
+    return RULES[name]
+
+
+def write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, path)
+
+
+def stage_hash(rule: Rule, cfg: DictConfig, upstream: dict[str, str]) -> str:
+    values = OmegaConf.to_container(select(cfg, list(rule.keys)), resolve=True)
+    blob = json.dumps({"stage": rule.name, "version": rule.version, "config": values, "upstream": upstream},
+                      sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+@dataclass
+class PlannedStage:
+    rule: Rule
+    hash: str
+    out_dir: Path
+    status: str  # done | missing | stale | forced
+
+    @property
+    def needs_run(self) -> bool:
+        return self.status != "done"
+
+
+def is_complete(rule: Rule, out_dir: Path) -> bool:
+    return (out_dir / "done.json").exists() and all((out_dir / o).exists() for o in rule.outputs)
+
+
+def plan(target: str, cfg: DictConfig, outputs: Path, force: bool = False) -> list[PlannedStage]:
+    """Topologically ordered stages needed for `target`, each marked done / missing / stale / forced."""
+    order: list[str] = []
+
+    def visit(name: str, trail: tuple[str, ...]) -> None:
+        if name in trail:
+            raise ValueError(f"cycle in stage needs: {' -> '.join(trail + (name,))}")
+        if name in order:
+            return
+        for need in get_rule(name).needs:
+            visit(need, trail + (name,))
+        order.append(name)
+
+    visit(target, ())
+    hashes: dict[str, str] = {}
+    planned: list[PlannedStage] = []
+    for name in order:
+        rule = RULES[name]
+        h = stage_hash(rule, cfg, {n: hashes[n] for n in rule.needs})
+        hashes[name] = h
+        out_dir = outputs / name / h
+        if force and name == target:
+            status = "forced"
+        elif is_complete(rule, out_dir):
+            status = "done"
+        elif (out_dir / "done.json").exists():
+            status = "stale"  # marked done but an output has gone missing
+        else:
+            status = "missing"
+        planned.append(PlannedStage(rule, h, out_dir, status))
+    return planned
+
+
+def _file_logger(out_dir: Path, name: str) -> logging.Logger:
+    logger = logging.getLogger(f"dreamfoca.{name}")
+    logger.setLevel(logging.INFO)
+    for h in list(logger.handlers):
+        logger.removeHandler(h)
+        h.close()
+    handler = logging.FileHandler(out_dir / "log.txt")
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(message)s"))
+    logger.addHandler(handler)
+    logger.propagate = False  # per-episode lines go to the stage's log file; the console shows tqdm
+    return logger
+
+
+def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> None:
+    dirs = {p.rule.name: p.out_dir for p in planned}
+    for p in planned:
+        if not p.needs_run:
+            log.info("skip %s (done: %s)", p.rule.name, p.out_dir)
+            continue
+        if p.status in ("forced", "stale") and p.out_dir.exists():
+            shutil.rmtree(p.out_dir)
+        p.out_dir.mkdir(parents=True, exist_ok=True)
+        ctx = StageContext(rule=p.rule, cfg=select(cfg, list(p.rule.keys)), out_dir=p.out_dir,
+                           inputs={n: dirs[n] for n in p.rule.needs}, workers=workers,
+                           logger=_file_logger(p.out_dir, p.rule.name))
+        log.info("run %s -> %s", p.rule.name, p.out_dir)
+        start = time.time()
+        p.rule.run(ctx)
+        missing = [o for o in p.rule.outputs if not (p.out_dir / o).exists()]
+        if missing:
+            raise RuntimeError(f"stage {p.rule.name} finished without writing {missing}; not marking it done")
+        write_json_atomic(p.out_dir / "done.json", {
+            "stage": p.rule.name, "hash": p.hash, "version": p.rule.version,
+            "config": OmegaConf.to_container(ctx.cfg, resolve=True),
+            "upstream": {n: str(dirs[n]) for n in p.rule.needs},
+            "outputs": list(p.rule.outputs), "seconds": round(time.time() - start, 2),
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        })
+        log.info("done %s in %.1fs", p.rule.name, time.time() - start)
+
+
+def describe_rules() -> str:
+    lines = []
+    for name in sorted(RULES):
+        r = RULES[name]
+        lines.append(f"{name}: {r.doc}")
+        lines.append(f"  needs:   {', '.join(r.needs) or '-'}")
+        lines.append(f"  keys:    {', '.join(r.keys) or '-'}")
+        lines.append(f"  outputs: {', '.join(r.outputs) or '-'}")
+    return "\n".join(lines)

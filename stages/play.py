@@ -1,0 +1,25 @@
+"""Stage `play`: the pretraining suite — primitive skills and exploration, never a target task."""
+
+from __future__ import annotations
+
+from dreamfoca.data.suite_dataset import build_suite_dataset
+from dreamfoca.pipeline.dag import Rule, StageContext, register
+from dreamfoca.sim.tasks import EXPLORE_TASK, PLAY_TASKS, resolve_tasks
+
+
+def run(ctx: StageContext) -> None:
+    c = ctx.cfg
+    tasks = resolve_tasks(c.play.tasks, PLAY_TASKS)
+    counts = {t.name: c.play.explore_episodes if t.name == EXPLORE_TASK else c.play.episodes_per_task
+              for t in tasks}
+    tasks = [t for t in tasks if counts[t.name] > 0]
+    build_suite_dataset(ctx, tasks, counts, c.play.seed_start, 2 * max(counts.values()), repo_id="dreamfoca/play")
+
+
+register(Rule(
+    name="play", run=run, version="1",
+    doc="pretraining play data: reach / lift / push / place skills and exploration over all objects",
+    keys=("sim.image_size", "sim.max_steps", "play.tasks", "play.episodes_per_task", "play.explore_episodes",
+          "play.seed_start"),
+    outputs=("dataset", "episodes.jsonl", "expert_stats.json", "montage.png"),
+))
