@@ -6,6 +6,7 @@ never sees a half-written dataset and a rerun after a crash starts the build cle
 
 from __future__ import annotations
 
+import itertools
 import json
 import logging
 import os
@@ -45,21 +46,40 @@ def features(image_size: int, with_action: bool = True, with_roi: bool = True) -
 
 
 def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo_id: str = "dreamfoca/demos",
-                  fps: int = CONTROL_HZ) -> int:
-    """Write episodes (in order) as a LeRobot dataset at `root`, atomically. Returns the episode count."""
+                  fps: int = CONTROL_HZ, with_action: bool | None = None, with_roi: bool | None = None) -> int:
+    """Write episodes (in order) as a LeRobot dataset at `root`, atomically. Returns the episode count.
+
+    `with_action` / `with_roi` default to what the first episode carries: a recording imported from elsewhere
+    (MCAP) has no interaction boxes (`roi` empty) and may have no actions (`action` None).
+    """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    it = iter(episodes)
+    first = next(it, None)
+    if with_action is None:
+        with_action = first is None or first.action is not None
+    if with_roi is None:
+        with_roi = first is None or bool(first.roi)
     partial = root.with_name(root.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features(image_size), root=partial,
-                               robot_type="dreamfoca_tabletop", use_videos=True)
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features(image_size, with_action, with_roi),
+                               root=partial, robot_type="dreamfoca_tabletop", use_videos=True)
     count = 0
-    for ep in episodes:
-        for t in range(len(ep)):
+    for ep in itertools.chain([] if first is None else [first], it):
+        lacks = [k for k, miss in (("action", with_action and ep.action is None), ("roi", with_roi and not ep.roi))
+                 if miss]
+        if lacks:
+            raise DatasetError(f"episode {count} ({ep.task_name}) lacks {lacks} but the dataset is being written "
+                               f"with them; give every episode the same fields")
+        for t in range(len(ep.state)):
             frame = {IMAGE_KEY.format(c): ep.images[c][t] for c in CAMERAS}
-            frame.update({ROI_KEY.format(c): ep.roi[c][t] for c in CAMERAS})
-            frame.update({"observation.state": ep.state[t], "action": ep.action[t], "task": ep.instruction})
+            if with_roi:
+                frame.update({ROI_KEY.format(c): ep.roi[c][t] for c in CAMERAS})
+            frame["observation.state"] = ep.state[t]
+            if with_action:
+                frame["action"] = ep.action[t]
+            frame["task"] = ep.instruction
             ds.add_frame(frame)
         ds.save_episode()
         count += 1
@@ -115,7 +135,8 @@ def check_video_files(root: Path, info: dict) -> None:
                     decoded += sum(1 for _ in container.decode(video=0))
             except Exception as e:  # noqa: BLE001 - any decoder failure means the same thing to the user
                 raise DatasetError(f"video file {f} is corrupt or unreadable ({type(e).__name__}: {e}); "
-                                   f"delete the dataset and rebuild it (python runner.py stage=demos force=true)") from e
+                                   f"delete the dataset and rebuild it "
+                                   f"(python runner.py stage=demos force=true)") from e
         if decoded < info["total_frames"]:
             raise DatasetError(f"videos for {key!r} in {root} hold {decoded} frames but the dataset has "
                                f"{info['total_frames']}: a file is truncated; rebuild the dataset")

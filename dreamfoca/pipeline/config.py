@@ -16,7 +16,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 CHOICES: dict[str, tuple] = {"regime": (10, 40, 100)}
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {
-    "stage": None, "profile": "smoke", "force": False, "dry_run": False, "list": False,
+    "stage": None, "profile": "", "force": False, "dry_run": False, "list": False,
     "outputs": "outputs", "workers": 2,
 }
 
@@ -96,11 +96,12 @@ def load_config(pairs: dict[str, str], config_dir: Path = CONFIG_DIR) -> tuple[D
             control[key] = raw if CONTROL_KEYS[key] is None else coerce(key, raw, CONTROL_KEYS[key])
     cfg = OmegaConf.load(config_dir / "default.yaml")
     defaults = flatten(cfg)
-    profile_path = config_dir / "profiles" / f"{control['profile']}.yaml"
-    if not profile_path.exists():
-        names = sorted(p.stem for p in (config_dir / "profiles").glob("*.yaml"))
-        raise ConfigError(f"unknown profile {control['profile']!r}; valid profiles: {', '.join(names)}")
-    _apply(cfg, defaults, flatten(OmegaConf.load(profile_path)), f"profile {profile_path.name}")
+    if control["profile"]:  # no profile: default.yaml as written
+        profile_path = config_dir / "profiles" / f"{control['profile']}.yaml"
+        if not profile_path.exists():
+            names = sorted(p.stem for p in (config_dir / "profiles").glob("*.yaml"))
+            raise ConfigError(f"unknown profile {control['profile']!r}; valid profiles: {', '.join(names)}")
+        _apply(cfg, defaults, flatten(OmegaConf.load(profile_path)), f"profile {profile_path.name}")
     _apply(cfg, defaults, pairs, "the command line")
     validate(cfg)
     return cfg, control

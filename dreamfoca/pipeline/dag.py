@@ -152,6 +152,7 @@ def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> N
                            inputs={n: dirs[n] for n in p.rule.needs}, workers=workers,
                            logger=_file_logger(p.out_dir, p.rule.name))
         log.info("run %s -> %s", p.rule.name, p.out_dir)
+        ctx.logger.info("start %s %s", p.rule.name, p.hash)
         start = time.time()
         p.rule.run(ctx)
         missing = [o for o in p.rule.outputs if not (p.out_dir / o).exists()]

@@ -1,0 +1,219 @@
+"""MCAP export/import: real simulator episodes, real LeRobot datasets, real MCAP files read back with ROS 2 decoding."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from mcap_ros2.writer import Writer
+from PIL import Image
+
+from dreamfoca.data.lerobot_io import ACTION_NAMES, IMAGE_KEY, ROI_KEY, STATE_NAMES, DatasetError, open_dataset
+from dreamfoca.data.mcap_io import (
+    CAMERA_TOPIC,
+    export_episode,
+    import_mcap,
+    main,
+    msgdef,
+    resolve_topic_map,
+    stamp,
+)
+from dreamfoca.sim.env import CAMERAS
+
+NS = 1_000_000_000
+START_NS = 1_700_000_000 * NS + 123_456_789  # a realistic wall-clock start; exercises the sec/nanosec split
+SCHEMAS = {
+    **{CAMERA_TOPIC.format(c): "sensor_msgs/msg/CompressedImage" for c in CAMERAS},
+    "/joint_states": "sensor_msgs/msg/JointState",
+    "/action": "std_msgs/msg/Float64MultiArray",
+    "/task": "std_msgs/msg/String",
+}
+
+
+def _frames(ds, index: int) -> dict:
+    """All frames of one dataset episode: images HWC uint8, vectors float32, plus the task string."""
+    ep = ds.meta.episodes[index]
+    items = [ds[i] for i in range(int(ep["dataset_from_index"]), int(ep["dataset_to_index"]))]
+    out = {k: np.stack([it[k].numpy() for it in items]) for k in items[0] if k != "task"}
+    for k in list(out):
+        if k.startswith("observation.images."):
+            out[k] = (out[k].transpose(0, 2, 3, 1) * 255).round().clip(0, 255).astype(np.uint8)
+    out["task"] = items[0]["task"]
+    return out
+
+
+def _read(path: Path) -> tuple[dict[str, list], dict[str, str], dict[str, dict]]:
+    """topic -> [(schema name, message, decoded)], channel topic -> schema name, metadata name -> dict."""
+    msgs: dict[str, list] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        assert reader.get_header().profile == "ros2"
+        summary = reader.get_summary()
+        schemas = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            msgs.setdefault(channel.topic, []).append((schema.name, message, decoded))
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+    return msgs, schemas, meta
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory) -> dict:
+    """Two recorded expert episodes written as a LeRobot dataset with the stages' `episodes.jsonl` sidecar."""
+    from dreamfoca.data.lerobot_io import write_dataset
+    from dreamfoca.data.recording import record_episode
+    from dreamfoca.sim.env import TabletopEnv
+
+    stage = tmp_path_factory.mktemp("stage")
+    env = TabletopEnv("goal_push_blue_front", image_size=64)
+    eps = [record_episode(env, seed=s) for s in (0, 1)]
+    env.close()
+    assert write_dataset(eps, stage / "dataset", 64) == 2
+    rows = [{"episode_index": i, "task_name": e.task_name, "seed": e.seed, "success": e.success,
+             "instruction": e.instruction, "length": len(e)} for i, e in enumerate(eps)]
+    (stage / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    ds = open_dataset(stage / "dataset")
+    return {"root": stage / "dataset", "episodes": eps, "frames": [_frames(ds, i) for i in range(2)], "dir": stage}
+
+
+@pytest.fixture(scope="module")
+def exported(source) -> list[Path]:
+    """Episode 0 through the CLI, episode 1 through the function with a wall-clock start offset."""
+    out = source["dir"] / "mcap"
+    p0 = out / "ep0.mcap"
+    assert main(["export", "--dataset", str(source["root"]), "--episode", "0", "--out", str(p0)]) == 0
+    p1 = export_episode(source["root"], 1, out / "ep1.mcap", start_ns=START_NS)
+    assert sorted(p.name for p in out.iterdir()) == ["ep0.mcap", "ep1.mcap"]  # no temp files left behind
+    return [p0, p1]
+
+
+@pytest.mark.parametrize("index,start", [(0, 0), (1, START_NS)])
+def test_export_topics_schemas_timestamps_and_metadata(source, exported, index, start):
+    msgs, schemas, meta = _read(exported[index])
+    n = len(source["frames"][index]["observation.state"])
+    assert schemas == SCHEMAS
+    for topic in SCHEMAS:
+        assert all(s == SCHEMAS[topic] for s, _, _ in msgs[topic])
+        assert len(msgs[topic]) == (1 if topic == "/task" else n), topic
+        for t, (_, m, d) in enumerate(msgs[topic]):
+            assert isinstance(m.log_time, int) and m.log_time == m.publish_time == start + t * NS // 10
+            if hasattr(d, "header"):
+                assert d.header.stamp.sec * NS + d.header.stamp.nanosec == m.log_time
+    assert msgs["/task"][0][2].data == source["episodes"][index].instruction
+    ep = meta["episode"]
+    assert ep["index"] == str(index) and ep["task"] == source["episodes"][index].instruction
+    assert ep["fps"] == "10" and ep["seed"] == str(index) and ep["success"] == str(source["episodes"][index].success)
+    assert all(isinstance(v, str) for v in ep.values())
+
+
+def test_export_values_match_the_dataset(source, exported):
+    msgs, _, _ = _read(exported[0])
+    ref = source["frames"][0]
+    for cam in CAMERAS:
+        for t, (_, _, d) in enumerate(msgs[CAMERA_TOPIC.format(cam)]):
+            assert d.format == "jpeg" and d.header.frame_id == cam
+            img = np.asarray(Image.open(io.BytesIO(bytes(d.data))).convert("RGB"))
+            assert img.shape == (64, 64, 3)
+            mae = np.abs(img.astype(int) - ref[IMAGE_KEY.format(cam)][t].astype(int)).mean()
+            assert mae < 12, (cam, t, mae)
+    joints = [d for _, _, d in msgs["/joint_states"]]
+    assert all(list(d.name) == STATE_NAMES for d in joints)
+    np.testing.assert_allclose([d.position for d in joints], ref["observation.state"], atol=1e-6)
+    actions = [d for _, _, d in msgs["/action"]]
+    np.testing.assert_allclose([d.data for d in actions], ref["action"], atol=1e-6)
+    assert actions[0].layout.dim[0].size == len(ACTION_NAMES)
+
+
+def test_round_trip_import_gives_the_same_episodes(source, exported, tmp_path):
+    assert import_mcap(exported, tmp_path / "imported") == 2
+    ds = open_dataset(tmp_path / "imported", required=["observation.state", "action"])
+    assert ds.meta.fps == 10 and ds.meta.total_episodes == 2
+    assert not any(k.startswith("observation.roi.") for k in ds.meta.features)  # imported recordings have no ROI
+    for i in range(2):
+        got, ref = _frames(ds, i), source["frames"][i]
+        assert len(got["observation.state"]) == len(ref["observation.state"])
+        np.testing.assert_allclose(got["observation.state"], ref["observation.state"], atol=1e-6)
+        np.testing.assert_allclose(got["action"], ref["action"], atol=1e-6)
+        for cam in CAMERAS:
+            key = IMAGE_KEY.format(cam)
+            assert got[key].shape == ref[key].shape
+            assert np.abs(got[key].astype(int) - ref[key].astype(int)).mean() < 12
+        assert got["task"] == source["episodes"][i].instruction
+
+
+def _solid(value: int, size: int) -> np.ndarray:
+    img = np.zeros((size, size, 3), np.uint8)
+    img[..., 0], img[..., 1], img[..., 2] = value, 255 - value, 128
+    return img
+
+
+def test_custom_topic_map_aligns_on_the_camera_clock(tmp_path):
+    """A hand-written recording with other topic names, a raw 80x80 camera, a PNG wrist camera, joint states at
+    20 Hz in another joint order, no action topic and the task only in metadata; imported through the CLI."""
+    path, t0 = tmp_path / "mine.mcap", 5 * NS
+    with open(path, "wb") as f:
+        w = Writer(f)
+        raw, comp, js = (w.register_msgdef(n, msgdef(n)) for n in (
+            "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/JointState"))
+        for k in range(10):  # front camera (the frame clock) at 10 Hz from t0
+            ns = t0 + k * NS // 10
+            w.write_message("/front/image_raw", raw, {
+                "header": {"stamp": stamp(ns), "frame_id": "front"}, "height": 80, "width": 80, "encoding": "rgb8",
+                "is_bigendian": 0, "step": 240, "data": _solid(20 * k, 80).tobytes()}, log_time=ns)
+        for k in range(10):  # wrist camera at 10 Hz, 30 ms after the front one
+            ns, buf = t0 + k * NS // 10 + 30_000_000, io.BytesIO()
+            Image.fromarray(_solid(200 - 20 * k, 64)).save(buf, format="PNG")
+            w.write_message("/hand/compressed", comp, {"header": {"stamp": stamp(ns)}, "format": "png",
+                                                       "data": buf.getvalue()}, log_time=ns)
+        for j in range(20):  # joints at 20 Hz, starting 50 ms late: the first camera frame has none and is dropped
+            ns = t0 + 50_000_000 + j * NS // 20
+            w.write_message("/robot/joints", js, {"header": {"stamp": stamp(ns)}, "name": STATE_NAMES[::-1],
+                                                  "position": [j + 3.0, j + 2.0, j + 1.0, float(j)]}, log_time=ns)
+        w.add_metadata("episode", {"task": "stack the mugs"})
+        w.finish()
+    topic_map = {"/front/image_raw": IMAGE_KEY.format("agentview"), "/hand/compressed": IMAGE_KEY.format("wrist"),
+                 "/robot/joints": "observation.state"}
+    out = tmp_path / "ds"
+    assert main(["import", "--out", str(out), str(path), "--topic-map", json.dumps(topic_map),
+                 "--image-size", "64"]) == 0
+    ds = open_dataset(out)
+    assert ds.meta.fps == 10 and "action" not in ds.meta.features and ROI_KEY.format("wrist") not in ds.meta.features
+    got = _frames(ds, 0)
+    assert len(got["observation.state"]) == 9 and got["task"] == "stack the mugs"
+    for i, k in enumerate(range(1, 10)):  # front frame k at t0 + 100k ms
+        j = 2 * k - 1  # latest joints at or before it: t0 + 50 + 50 j ms = t0 + 100 k ms exactly
+        np.testing.assert_allclose(got["observation.state"][i], [j, j + 1, j + 2, j + 3])
+        front, wrist = got[IMAGE_KEY.format("agentview")][i], got[IMAGE_KEY.format("wrist")][i]
+        assert abs(front[..., 0].astype(int).mean() - 20 * k) < 6
+        assert abs(wrist[..., 0].astype(int).mean() - (200 - 20 * (k - 1))) < 6  # wrist k-1 (30 ms earlier)
+
+
+def test_missing_camera_topic_is_a_clear_error(tmp_path):
+    path = tmp_path / "nocam.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        comp, js = (w.register_msgdef(n, msgdef(n)) for n in ("sensor_msgs/msg/CompressedImage",
+                                                               "sensor_msgs/msg/JointState"))
+        buf = io.BytesIO()
+        Image.fromarray(_solid(0, 64)).save(buf, format="JPEG")
+        for k in range(3):
+            w.write_message(CAMERA_TOPIC.format("wrist"), comp, {"format": "jpeg", "data": buf.getvalue()},
+                            log_time=k * NS // 10)
+            w.write_message("/joint_states", js, {"name": STATE_NAMES, "position": [0.0] * 4}, log_time=k * NS // 10)
+        w.finish()
+    with pytest.raises(DatasetError, match=r"/camera/agentview/image_raw/compressed.*'/joint_states'"):
+        import_mcap([path], tmp_path / "ds")
+    assert not (tmp_path / "ds").exists()
+    assert main(["import", "--out", str(tmp_path / "ds"), str(path)]) == 2
+
+
+def test_topic_map_rejects_unknown_keys_and_keeps_defaults_for_the_rest():
+    with pytest.raises(DatasetError, match="unknown keys"):
+        resolve_topic_map({"/cam": "observation.images.top"})
+    merged = resolve_topic_map({"/my_cam/compressed": IMAGE_KEY.format("agentview")})
+    assert merged["/my_cam/compressed"] == IMAGE_KEY.format("agentview")
+    assert CAMERA_TOPIC.format("agentview") not in merged and merged["/joint_states"] == "observation.state"
