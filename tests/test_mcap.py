@@ -8,7 +8,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
+from mcap.reader import SeekingReader, make_reader
+from mcap.records import Chunk
+from mcap.stream_reader import StreamReader
 from mcap_ros2.decoder import DecoderFactory
 from mcap_ros2.writer import Writer
 from PIL import Image
@@ -77,6 +79,7 @@ def source(tmp_path_factory) -> dict:
              "instruction": e.instruction, "length": len(e)} for i, e in enumerate(eps)]
     (stage / "episodes.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     ds = open_dataset(stage / "dataset")
+    assert {"action", *(ROI_KEY.format(c) for c in CAMERAS)} <= set(ds.meta.features)  # default write keeps them
     return {"root": stage / "dataset", "episodes": eps, "frames": [_frames(ds, i) for i in range(2)], "dir": stage}
 
 
@@ -108,6 +111,12 @@ def test_export_topics_schemas_timestamps_and_metadata(source, exported, index, 
     assert ep["index"] == str(index) and ep["task"] == source["episodes"][index].instruction
     assert ep["fps"] == "10" and ep["seed"] == str(index) and ep["success"] == str(source["episodes"][index].success)
     assert all(isinstance(v, str) for v in ep.values())
+    with open(exported[index], "rb") as f:
+        chunks = [r for r in StreamReader(f, emit_chunks=True).records if isinstance(r, Chunk)]
+        assert chunks and all(c.compression == "zstd" for c in chunks)
+        f.seek(0)
+        n_msgs = sum(1 for _ in SeekingReader(f, validate_crcs=True).iter_messages())
+        assert n_msgs == 4 * n + 1  # 2 cameras, joints, action per frame; one task
 
 
 def test_export_values_match_the_dataset(source, exported):

@@ -41,7 +41,8 @@ def test_overlapping_seed_ranges_are_refused():
 
 
 def test_profile_and_override_precedence():
-    cfg, control = load_config(parse_cli(["profile=quick", "demos.episodes_per_task=7", "demos.tasks=[object_red_plate]"]))
+    args = ["profile=quick", "demos.episodes_per_task=7", "demos.tasks=[object_red_plate]"]
+    cfg, control = load_config(parse_cli(args))
     assert cfg.demos.episodes_per_task == 7 and list(cfg.demos.tasks) == ["object_red_plate"]
     assert cfg.play.episodes_per_task == 20  # from quick.yaml
     assert control["profile"] == "quick"

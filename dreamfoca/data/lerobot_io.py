@@ -93,6 +93,15 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
     return count
 
 
+def default_video_backend() -> str:
+    """torchcodec when its FFmpeg libraries load (2-4x faster), else LeRobot's pyav backend."""
+    try:
+        import torchcodec.decoders  # noqa: F401  (raises when system FFmpeg is missing)
+    except Exception:  # noqa: BLE001 - any load failure means: use pyav
+        return "pyav"
+    return "torchcodec"
+
+
 def open_dataset(root: Path | str, required: Iterable[str] = (), delta_timestamps: dict | None = None,
                  video_backend: str | None = None, check_videos: bool = True):
     """Open a LeRobot dataset from a local root with clear errors for the usual ways it can be broken."""
@@ -114,7 +123,7 @@ def open_dataset(root: Path | str, required: Iterable[str] = (), delta_timestamp
         check_video_files(root, info)
     logging.getLogger("lerobot").setLevel(logging.WARNING)
     return LeRobotDataset(repo_id=f"local/{root.name}", root=root, delta_timestamps=delta_timestamps,
-                          video_backend=video_backend)
+                          video_backend=video_backend or default_video_backend())
 
 
 def check_video_files(root: Path, info: dict) -> None:
