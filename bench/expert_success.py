@@ -50,8 +50,9 @@ def main() -> None:
     table = {}
     for name in tqdm(suite, desc="tasks"):
         ok, lengths = expert_success(name, seeds)
-        table[name] = {"success_rate": float(np.mean(ok)), "n": len(ok), "failed_seeds": [s for s, o in zip(seeds, ok)
-                       if not o], "mean_length": float(np.mean(lengths))}
+        failed = [s for s, o in zip(seeds, ok, strict=True) if not o]
+        table[name] = {"success_rate": float(np.mean(ok)), "n": len(ok), "failed_seeds": failed,
+                       "mean_length": float(np.mean(lengths))}
     print(f"{'task':36s} {'success':>8s} {'n':>4s} {'len':>6s}  failed seeds")
     for name, row in table.items():
         print(f"{name:36s} {row['success_rate']:8.2f} {row['n']:4d} {row['mean_length']:6.1f}  {row['failed_seeds']}")

@@ -253,7 +253,7 @@ class _Stream:
 
     def latest_at(self, t: int) -> int:
         """Index of the latest message logged at or before t, or -1."""
-        return int(np.searchsorted(np.asarray(self.times, dtype=np.int64), t, side="left")) - 1
+        return int(np.searchsorted(np.asarray(self.times, dtype=np.int64), t, side="right")) - 1
 
 
 def resolve_topic_map(topic_map: dict[str, str] | None) -> dict[str, str]:

@@ -42,7 +42,7 @@ def build_suite_dataset(ctx: StageContext, tasks: list[Task], n_per_task: dict[s
             ep = load_episode(cache, t, seed)
             by_task[t].append(len(rows))
             rows.append({"episode_index": len(rows), "task_name": t, "family": family[t], "seed": seed,
-                         "instruction": ep.instruction, "length": len(ep)})
+                         "instruction": ep.instruction, "length": len(ep), "success": ep.success})
 
     def episodes():
         for r in rows:
