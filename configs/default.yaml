@@ -23,3 +23,22 @@ play:
 eval:
   seed_start: 1000000  # held-out initial states; must not overlap any demo or play seed
   n_seeds: 50
+
+annotate:
+  annotator: grounded  # grounded (offline, from simulator facts) | openai (any OpenAI-compatible VLM server)
+  openai:
+    base_url: ""       # e.g. http://localhost:8000/v1 (vLLM, SGLang, Ollama) or a hosted API
+    model: ""
+    api_key_env: OPENAI_API_KEY   # name of the environment variable holding the key (never the key itself)
+    frames: 8          # frames sampled across the episode, per camera
+    timeout_s: 60.0
+    max_retries: 3
+    backoff_s: 1.0
+    concurrency: 4
+  # edited or new instructions for `synthesize`: the source task's real first frames, another instruction
+  prompt_variations:
+    - {source: object_red_plate, instruction: put the green cube on the plate}
+    - {source: object_blue_plate, instruction: put the red cube on the plate}
+    - {source: goal_red_basket, instruction: put the blue cube in the basket}
+    - {source: spatial_left_basket, instruction: put the yellow cube on the right in the basket}
+    - {source: goal_stack_red_blue, instruction: stack the blue cube on the red cube}

@@ -1,3 +1,3 @@
 """One module per pipeline stage; importing this package registers every implemented stage."""
 
-from stages import demos, play  # noqa: F401
+from stages import annotate, demos, play  # noqa: F401

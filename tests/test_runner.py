@@ -29,7 +29,8 @@ def test_wrong_type_names_expected_type(capsys):
 
 def test_unknown_stage_and_profile(capsys):
     assert main(["stage=dmeos"]) == 2
-    assert "valid stages: demos, play" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "unknown stage 'dmeos'" in err and "valid stages:" in err and "demos" in err and "play" in err
     assert main(["stage=demos", "profile=huge"]) == 2
     assert "valid profiles: paper, quick, smoke" in capsys.readouterr().err
     assert main(["stage"]) == 2

@@ -20,7 +20,7 @@ from dreamfoca.sim.tasks import Task
 
 def write_jsonl_atomic(path: Path, rows: list[dict]) -> None:
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text("".join(json.dumps(r, sort_keys=True) + "\n" for r in rows))
+    tmp.write_text("".join(json.dumps(r) + "\n" for r in rows))
     os.replace(tmp, path)
 
 

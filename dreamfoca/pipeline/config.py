@@ -13,7 +13,7 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-CHOICES: dict[str, tuple] = {"regime": (10, 40, 100)}
+CHOICES: dict[str, tuple] = {"regime": (10, 40, 100), "annotate.annotator": ("grounded", "openai")}
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {
     "stage": None, "profile": "", "force": False, "dry_run": False, "list": False,

@@ -31,7 +31,10 @@ class Rule:
     run: Callable[[StageContext], None]
     needs: tuple[str, ...] = ()
     keys: tuple[str, ...] = ()
+    # keys a stage may read that cannot change its results (server address, timeouts): not hashed
+    runtime_keys: tuple[str, ...] = ()
     outputs: tuple[str, ...] = ()
+    files: tuple[str, ...] = ()  # repo files (e.g. prompt templates) whose content the outputs depend on
     version: str = "1"
     doc: str = ""
 
@@ -70,10 +73,21 @@ def write_json_atomic(path: Path, obj: Any) -> None:
     os.replace(tmp, path)
 
 
+REPO_ROOT = Path(__file__).resolve().parents[2]
+
+
+def file_digest(relpath: str) -> str:
+    path = REPO_ROOT / relpath
+    if not path.exists():
+        raise FileNotFoundError(f"stage input file {path} is missing; restore it from the repository")
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
 def stage_hash(rule: Rule, cfg: DictConfig, upstream: dict[str, str]) -> str:
     values = OmegaConf.to_container(select(cfg, list(rule.keys)), resolve=True)
-    blob = json.dumps({"stage": rule.name, "version": rule.version, "config": values, "upstream": upstream},
-                      sort_keys=True)
+    files = {f: file_digest(f) for f in rule.files}
+    blob = json.dumps({"stage": rule.name, "version": rule.version, "config": values, "upstream": upstream,
+                       **({"files": files} if files else {})}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
 
 
@@ -148,7 +162,7 @@ def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> N
         if p.status in ("forced", "stale") and p.out_dir.exists():
             shutil.rmtree(p.out_dir)
         p.out_dir.mkdir(parents=True, exist_ok=True)
-        ctx = StageContext(rule=p.rule, cfg=select(cfg, list(p.rule.keys)), out_dir=p.out_dir,
+        ctx = StageContext(rule=p.rule, cfg=select(cfg, [*p.rule.keys, *p.rule.runtime_keys]), out_dir=p.out_dir,
                            inputs={n: dirs[n] for n in p.rule.needs}, workers=workers,
                            logger=_file_logger(p.out_dir, p.rule.name))
         log.info("run %s -> %s", p.rule.name, p.out_dir)
@@ -175,5 +189,9 @@ def describe_rules() -> str:
         lines.append(f"{name}: {r.doc}")
         lines.append(f"  needs:   {', '.join(r.needs) or '-'}")
         lines.append(f"  keys:    {', '.join(r.keys) or '-'}")
+        if r.runtime_keys:
+            lines.append(f"  runtime: {', '.join(r.runtime_keys)} (not hashed)")
         lines.append(f"  outputs: {', '.join(r.outputs) or '-'}")
+        if r.files:
+            lines.append(f"  files:   {', '.join(r.files)}")
     return "\n".join(lines)
