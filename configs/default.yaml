@@ -42,3 +42,28 @@ annotate:
     - {source: goal_red_basket, instruction: put the blue cube in the basket}
     - {source: spatial_left_basket, instruction: put the yellow cube on the right in the basket}
     - {source: goal_stack_red_blue, instruction: stack the blue cube on the red cube}
+
+vision:                # the frozen encoder V (+ decoder), trained on play frames by `pretrain`
+  channels: 32         # patch feature dim C (grid 8x8 at 64x64)
+  width: 32
+  steps: 6000
+  batch: 32
+  lr: 0.002
+
+worldmodel:            # the video model, in V's latent space
+  keyframes: 8         # K keyframes predicted per chunk
+  stride: 2            # dataset frames between keyframes (synthetic videos run at 10 / stride fps)
+  hidden: 128
+  blocks: 4
+  batch: 32
+  pretrain_steps: 6000
+  pretrain_lr: 0.001
+  variant: full        # fine-tuning: full | lora
+  lora_rank: 8
+  finetune_steps: 3000
+  finetune_lr: 0.0005
+  sample_steps: 8      # Euler steps per chunk
+  guidance: 1.5        # classifier-free guidance weight (1 = off)
+  heldout_per_task: 3  # fresh expert episodes per task for video metrics
+  heldout_seed_start: 2000000
+  eval_keyframes: 16   # horizon of the held-out metrics, in keyframes

@@ -6,3 +6,10 @@ play:
   explore_episodes: 30
 eval:
   n_seeds: 20
+vision:
+  steps: 2000
+worldmodel:
+  pretrain_steps: 1800
+  finetune_steps: 1200
+  heldout_per_task: 2
+  eval_keyframes: 12

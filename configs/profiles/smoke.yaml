@@ -6,3 +6,11 @@ play:
   explore_episodes: 2
 eval:
   n_seeds: 5
+vision:
+  steps: 30
+worldmodel:
+  pretrain_steps: 20
+  finetune_steps: 20
+  heldout_per_task: 1
+  eval_keyframes: 4
+  hidden: 32

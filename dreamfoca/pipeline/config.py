@@ -13,7 +13,8 @@ import yaml
 from omegaconf import DictConfig, OmegaConf
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-CHOICES: dict[str, tuple] = {"regime": (10, 40, 100), "annotate.annotator": ("grounded", "openai")}
+CHOICES: dict[str, tuple] = {"regime": (10, 40, 100), "annotate.annotator": ("grounded", "openai"),
+                             "worldmodel.variant": ("full", "lora")}
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {
     "stage": None, "profile": "", "force": False, "dry_run": False, "list": False,
@@ -111,8 +112,10 @@ def validate(cfg: DictConfig) -> None:
     """Cross-key rules: evaluation seeds must never meet a demo or play seed."""
     demo_hi = cfg.demos.seed_start + cfg.demos.max_attempts_factor * cfg.demos.episodes_per_task
     play_hi = cfg.play.seed_start + 2 * (cfg.play.episodes_per_task + cfg.play.explore_episodes)
+    held = cfg.worldmodel.heldout_seed_start
     ranges = {"demos": (cfg.demos.seed_start, demo_hi), "play": (cfg.play.seed_start, play_hi),
-              "eval": (cfg.eval.seed_start, cfg.eval.seed_start + cfg.eval.n_seeds)}
+              "eval": (cfg.eval.seed_start, cfg.eval.seed_start + cfg.eval.n_seeds),
+              "worldmodel.heldout": (held, held + cfg.worldmodel.heldout_per_task)}
     names = list(ranges)
     for i, a in enumerate(names):
         for b in names[i + 1:]:

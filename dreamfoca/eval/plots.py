@@ -1,0 +1,45 @@
+"""Plots people look at: loss curves, metric-vs-horizon lines (PNG, written atomically)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _save(fig, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def loss_curves(curves: dict[str, list[float]], path: Path, title: str = "") -> None:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, values in curves.items():
+        v = np.asarray(values, dtype=float)
+        window = max(1, len(v) // 50)
+        smooth = np.convolve(v, np.ones(window) / window, mode="valid") if len(v) >= window else v
+        ax.plot(np.arange(len(smooth)) + window - 1, smooth, label=name)
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss")
+    ax.set_yscale("log")
+    ax.set_title(title)
+    ax.legend()
+    _save(fig, path)
+
+
+def metric_lines(series: dict[str, list[float]], x: list[float], path: Path, ylabel: str, title: str = "") -> None:
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    for name, values in series.items():
+        ax.plot(x, values, marker="o", label=name)
+    ax.set_xlabel("horizon (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.legend()
+    _save(fig, path)

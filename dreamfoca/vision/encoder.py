@@ -1,0 +1,161 @@
+"""The frozen vision encoder V (+ decoder): a small conv autoencoder trained on play frames.
+
+V maps a 64x64 image to an 8x8 grid of C-dim patch features (stride 8) and a pooled C-dim vector. It gives
+the policy's image tokens, FOCA's future targets, and the latent space the video model works in; the
+decoder turns generated latents back into pixels. Latents are standardised with per-channel statistics
+measured on the training frames, so every consumer sees unit-scale features.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+
+@dataclass(frozen=True)
+class VisionConfig:
+    image_size: int = 64
+    channels: int = 32  # C, the patch feature dimension
+    width: int = 32     # hidden conv width (kept small: this trains on 2 CPU cores)
+
+
+def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:
+    conv = nn.Conv2d(cin, cout, 4 if stride == 2 else 3, stride=stride, padding=1)
+    return nn.Sequential(conv, nn.GroupNorm(8, cout), nn.SiLU())
+
+
+def _up(cin: int, cout: int) -> nn.Sequential:
+    return nn.Sequential(nn.ConvTranspose2d(cin, cout, 4, stride=2, padding=1), nn.GroupNorm(8, cout), nn.SiLU())
+
+
+class VisionEncoder(nn.Module):
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        w, c = cfg.width, cfg.channels
+        self.net = nn.Sequential(
+            _conv(3, w, 2),                                # 64 -> 32
+            _conv(w, 2 * w, 2), _conv(2 * w, 2 * w, 1),    # 32 -> 16
+            _conv(2 * w, 2 * w, 2),                        # 16 -> 8
+            nn.Conv2d(2 * w, c, 3, padding=1),
+        )
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """images (B, 3, H, W) in [0, 1] -> raw patch features (B, C, H/8, W/8)."""
+        return self.net(images * 2.0 - 1.0)
+
+
+class VisionDecoder(nn.Module):
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        w, c = cfg.width, cfg.channels
+        self.net = nn.Sequential(
+            _conv(c, 2 * w, 1), _conv(2 * w, 2 * w, 1),
+            _up(2 * w, 2 * w),   # 8 -> 16
+            _up(2 * w, w),       # 16 -> 32
+            _up(w, w // 2),      # 32 -> 64
+            nn.Conv2d(w // 2, 3, 3, padding=1),
+        )
+
+    def forward(self, grid: torch.Tensor) -> torch.Tensor:
+        """raw patch features -> images (B, 3, H, W) in [0, 1]."""
+        return torch.sigmoid(self.net(grid))
+
+
+class FrozenVision(nn.Module):
+    """V with its decoder and latent statistics; `encode` gives standardised features, never gradients."""
+
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = VisionEncoder(cfg)
+        self.decoder = VisionDecoder(cfg)
+        self.register_buffer("latent_mean", torch.zeros(cfg.channels))
+        self.register_buffer("latent_std", torch.ones(cfg.channels))
+
+    def _norm(self, raw: torch.Tensor) -> torch.Tensor:
+        return (raw - self.latent_mean[:, None, None]) / self.latent_std[:, None, None]
+
+    def _denorm(self, z: torch.Tensor) -> torch.Tensor:
+        return z * self.latent_std[:, None, None] + self.latent_mean[:, None, None]
+
+    @torch.no_grad()
+    def encode(self, images: torch.Tensor) -> torch.Tensor:
+        """(B, 3, H, W) in [0, 1] -> standardised patch grid (B, C, h, w)."""
+        return self._norm(self.encoder(images))
+
+    @torch.no_grad()
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder(self._denorm(z))
+
+    @staticmethod
+    def pool(grid: torch.Tensor) -> torch.Tensor:
+        """Pooled features (B, C): the mean over the patch grid."""
+        return grid.mean(dim=(-2, -1))
+
+    @torch.no_grad()
+    def encode_uint8(self, frames: np.ndarray, batch: int = 512) -> torch.Tensor:
+        """(N, H, W, 3) uint8 -> (N, C, h, w) standardised features, in batches (the feature cache)."""
+        out = []
+        for i in range(0, len(frames), batch):
+            x = torch.from_numpy(frames[i:i + batch]).permute(0, 3, 1, 2).float() / 255.0
+            out.append(self.encode(x))
+        return torch.cat(out) if out else torch.zeros(0, self.cfg.channels, 8, 8)
+
+
+def to_tensor(frames: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+
+
+def to_uint8(images: torch.Tensor) -> np.ndarray:
+    return (images.clamp(0, 1).permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be loaded; the message names the file and the fix."""
+
+
+def save_checkpoint(path: Path, kind: str, config: dict, state: dict, extra: dict | None = None) -> str:
+    """torch.save atomically; returns the content hash recorded beside it."""
+    buf = io.BytesIO()
+    torch.save({"kind": kind, "config": config, "state": state, "extra": extra or {}}, buf)
+    data = buf.getvalue()
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
+def load_checkpoint(path: Path, kind: str) -> dict:
+    path = Path(path)
+    if not path.exists():
+        raise CheckpointError(f"checkpoint {path} does not exist; run the stage that writes it")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unpickling failure means a broken file
+        raise CheckpointError(f"checkpoint {path} is corrupt ({type(e).__name__}: {e}); delete it and rerun "
+                              f"its stage with force=true") from e
+    if not isinstance(blob, dict) or blob.get("kind") != kind:
+        found = blob.get("kind") if isinstance(blob, dict) else type(blob).__name__
+        raise CheckpointError(f"checkpoint {path} holds {found!r}, expected {kind!r}")
+    return blob
+
+
+def save_vision(path: Path, model: FrozenVision) -> str:
+    return save_checkpoint(path, "vision", asdict(model.cfg), model.state_dict())
+
+
+def load_vision(path: Path) -> FrozenVision:
+    blob = load_checkpoint(path, "vision")
+    model = FrozenVision(VisionConfig(**blob["config"]))
+    model.load_state_dict(blob["state"])
+    model.eval()
+    for p in model.parameters():
+        p.requires_grad_(False)
+    return model

@@ -1,0 +1,72 @@
+"""Latent episodes for the video model: every frame encoded once by the frozen V, cached on disk.
+
+The cache key is (dataset identity, V's checkpoint hash), so a stage that reruns, or another stage reading the
+same dataset with the same V, never re-encodes. Prompts come from the one conditioning-prompt template.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dreamfoca.annotate.caption import conditioning_prompt
+from dreamfoca.annotate.grounded import GroundedAnnotator
+from dreamfoca.data.frames import episode_slices, load_video_frames
+from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
+from dreamfoca.sim.env import CAMERAS
+from dreamfoca.sim.tasks import ALL_TASKS
+from dreamfoca.vision.encoder import FrozenVision
+from dreamfoca.worldmodel.train import LatentEpisode
+
+
+def dataset_identity(root: Path) -> str:
+    info = (Path(root) / "meta" / "info.json").read_bytes()
+    return hashlib.sha256(str(Path(root).resolve()).encode() + info).hexdigest()[:16]
+
+
+def encoded_dataset(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path) -> list[torch.Tensor]:
+    """Per episode, standardised V features (T, 2, C, h, w) for (agentview, wrist), from the cache if present."""
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    path = cache_dir / f"features_{dataset_identity(root)}_{vision_hash}.pt"
+    if path.exists():
+        return torch.load(path)
+    ds = open_dataset(root, required=[IMAGE_KEY.format(c) for c in CAMERAS], check_videos=False)
+    per_cam = [vision.encode_uint8(load_video_frames(ds, IMAGE_KEY.format(c))) for c in CAMERAS]
+    latents = torch.stack(per_cam, dim=1)
+    episodes = [latents[s].clone() for s in episode_slices(ds)]
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(episodes, tmp)
+    os.replace(tmp, path)
+    return episodes
+
+
+def read_rows(path: Path) -> list[dict]:
+    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
+
+
+def suite_prompts(rows: list[dict], states: list[np.ndarray], actions: list[np.ndarray]) -> list[str]:
+    """Conditioning prompts for suite episodes without an annotate stage (play): grounded sections."""
+    annotator = GroundedAnnotator()
+    out = []
+    for row, state, action in zip(rows, states, actions, strict=True):
+        sections = annotator.annotate(ALL_TASKS[row["task_name"]], int(row["seed"]), state, action)
+        out.append(conditioning_prompt(row["instruction"], sections))
+    return out
+
+
+def state_action_columns(root: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    ds = open_dataset(root, check_videos=False)
+    states = np.asarray(ds.hf_dataset["observation.state"], dtype=np.float32)
+    actions = np.asarray(ds.hf_dataset["action"], dtype=np.float32)
+    slices = episode_slices(ds)
+    return [states[s] for s in slices], [actions[s] for s in slices]
+
+
+def latent_episodes(latents: list[torch.Tensor], prompts: list[str], indices: list[int] | None = None):
+    idx = range(len(latents)) if indices is None else indices
+    return [LatentEpisode(latents[i], prompts[i]) for i in idx]

@@ -1,0 +1,139 @@
+"""The video world model: first frame (both views) + text -> a chunk of K future keyframes, in V's latent space.
+
+Flow matching with clean-sample prediction: the network sees x_tau = tau * r + (1 - tau) * eps, where r is the
+chunk's residual from the first frame (z_{t+k*stride} - z_t), and predicts r itself. Conditioning enters by
+FiLM: flow time, the text embedding (dropped for classifier-free guidance), which view, and the noise level
+added to the conditioning frame (chunk chaining conditions on generated frames, so training corrupts it).
+Both views are processed as one batch with shared weights; each view also sees the other view's first frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from dreamfoca.worldmodel.text import make_text_encoder
+
+
+@dataclass(frozen=True)
+class VideoModelConfig:
+    latent_channels: int = 32  # C of V's patch grid
+    grid: int = 8
+    keyframes: int = 8         # K frames predicted per chunk
+    stride: int = 2            # dataset frames between keyframes
+    hidden: int = 128
+    blocks: int = 4
+    text_dim: int = 64
+    text_encoder: str = "hashed_bag"
+    cond_dim: int = 128
+    lora_rank: int = 0         # > 0: LoRA adapters on every conv (fine-tuning variant)
+
+
+def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
+    half = dim // 2
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=torch.float32) / half)
+    args = t[:, None].float() * 1000.0 * freqs[None]
+    return torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
+
+
+class LoRAConv2d(nn.Module):
+    """A frozen conv plus a trainable low-rank update (zero at init, so fine-tuning starts at the base)."""
+
+    def __init__(self, base: nn.Conv2d, rank: int):
+        super().__init__()
+        self.base = base
+        for p in self.base.parameters():
+            p.requires_grad_(False)
+        self.down = nn.Conv2d(base.in_channels, rank, base.kernel_size, padding=base.padding, bias=False)
+        self.up = nn.Conv2d(rank, base.out_channels, 1, bias=False)
+        nn.init.zeros_(self.up.weight)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.base(x) + self.up(self.down(x))
+
+
+class FiLMBlock(nn.Module):
+    def __init__(self, channels: int, cond_dim: int):
+        super().__init__()
+        self.norm1 = nn.GroupNorm(8, channels)
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.norm2 = nn.GroupNorm(8, channels)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.film = nn.Linear(cond_dim, 2 * channels)
+        nn.init.zeros_(self.conv2.weight)
+        nn.init.zeros_(self.conv2.bias)
+
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+        h = self.conv1(torch.nn.functional.silu(self.norm1(x)))
+        scale, shift = self.film(cond)[:, :, None, None].chunk(2, dim=1)
+        h = torch.nn.functional.silu(self.norm2(h) * (1 + scale) + shift)
+        return x + self.conv2(h)
+
+
+class VideoModel(nn.Module):
+    def __init__(self, cfg: VideoModelConfig):
+        super().__init__()
+        self.cfg = cfg
+        c, k, hdim = cfg.latent_channels, cfg.keyframes, cfg.hidden
+        self.text = make_text_encoder(cfg.text_encoder, cfg.text_dim)
+        self.null_text = nn.Parameter(torch.zeros(cfg.text_dim))
+        self.view_emb = nn.Embedding(2, cfg.cond_dim)
+        self.cond = nn.Sequential(nn.Linear(2 * 64 + cfg.text_dim, cfg.cond_dim), nn.SiLU(),
+                                  nn.Linear(cfg.cond_dim, cfg.cond_dim))
+        self.stem = nn.Conv2d(2 * c + k * c, hdim, 3, padding=1)
+        self.blocks = nn.ModuleList([FiLMBlock(hdim, cfg.cond_dim) for _ in range(cfg.blocks)])
+        self.head = nn.Sequential(nn.GroupNorm(8, hdim), nn.SiLU(), nn.Conv2d(hdim, k * c, 3, padding=1))
+        if cfg.lora_rank > 0:
+            self.add_lora(cfg.lora_rank)
+
+    def add_lora(self, rank: int) -> None:
+        """Freeze every weight and wrap each conv with a LoRA adapter."""
+        for p in self.parameters():
+            p.requires_grad_(False)
+        for module in list(self.modules()):
+            for name, child in list(module.named_children()):
+                if isinstance(child, nn.Conv2d) and not isinstance(module, LoRAConv2d):
+                    setattr(module, name, LoRAConv2d(child, rank))
+
+    def text_embedding(self, prompts: list[str] | None, batch: int) -> torch.Tensor:
+        if prompts is None:
+            return self.null_text[None].expand(batch, -1)
+        return self.text.encode(prompts)
+
+    def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, z0: torch.Tensor, text: torch.Tensor,
+                cond_sigma: torch.Tensor) -> torch.Tensor:
+        """x_tau (B, 2, K, C, h, w), tau (B,), z0 (B, 2, C, h, w), text (B, D), cond_sigma (B,) -> residual."""
+        b, views, k, c, h, w = x_tau.shape
+        other = z0.flip(1)
+        inp = torch.cat([z0, other, x_tau.reshape(b, views, k * c, h, w)], dim=2).reshape(b * views, -1, h, w)
+        base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
+        cond = self.cond(base).repeat_interleave(views, dim=0)
+        cond = cond + self.view_emb(torch.arange(views).repeat(b))
+        hid = self.stem(inp)
+        for block in self.blocks:
+            hid = block(hid, cond)
+        return self.head(hid).reshape(b, views, k, c, h, w)
+
+    @torch.no_grad()
+    def sample(self, z0: torch.Tensor, prompts: list[str], steps: int = 8, guidance: float = 1.0,
+               generator: torch.Generator | None = None) -> torch.Tensor:
+        """Euler integration of the flow from noise to a residual chunk; returns absolute latents (B,2,K,C,h,w)."""
+        b = z0.shape[0]
+        cfg = self.cfg
+        x = torch.randn(b, 2, cfg.keyframes, cfg.latent_channels, cfg.grid, cfg.grid, generator=generator)
+        text = self.text_embedding(prompts, b)
+        null = self.text_embedding(None, b)
+        sigma = torch.zeros(b)
+        taus = torch.linspace(0.0, 1.0, steps + 1)
+        for i in range(steps):
+            tau = taus[i].expand(b)
+            pred = self(x, tau, z0, text, sigma)
+            if guidance != 1.0:
+                uncond = self(x, tau, z0, null, sigma)
+                pred = uncond + guidance * (pred - uncond)
+            velocity = (pred - x) / (1.0 - taus[i]).clamp_min(0.05)
+            x = x + (taus[i + 1] - taus[i]) * velocity
+        return z0[:, :, None] + x

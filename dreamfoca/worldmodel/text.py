@@ -1,0 +1,51 @@
+"""Pluggable offline text encoders for the video model's conditioning prompt.
+
+Nothing may be downloaded, so the default encoder is trained with the model: words and word pairs are
+hashed into buckets and averaged by a learned embedding bag. Word pairs keep "red cube on the plate" apart
+from "plate on the red cube". Another encoder only needs `tokenize` and `forward(ids, offsets) -> (B, D)`.
+"""
+
+from __future__ import annotations
+
+import re
+import zlib
+
+import torch
+from torch import nn
+
+_WORD = re.compile(r"[a-z0-9]+")
+
+
+class HashedBagTextEncoder(nn.Module):
+    def __init__(self, dim: int = 64, buckets: int = 4096):
+        super().__init__()
+        self.dim, self.buckets = dim, buckets
+        self.bag = nn.EmbeddingBag(buckets, dim, mode="mean")
+        self.out = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim))
+
+    def token_ids(self, text: str) -> list[int]:
+        words = _WORD.findall(text.lower())
+        grams = words + [f"{a}_{b}" for a, b in zip(words, words[1:], strict=False)]
+        return [zlib.crc32(g.encode()) % self.buckets for g in grams] or [0]
+
+    def tokenize(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        ids, offsets = [], []
+        for t in texts:
+            offsets.append(len(ids))
+            ids.extend(self.token_ids(t))
+        return torch.tensor(ids, dtype=torch.long), torch.tensor(offsets, dtype=torch.long)
+
+    def forward(self, ids: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        return self.out(self.bag(ids, offsets))
+
+    def encode(self, texts: list[str]) -> torch.Tensor:
+        return self(*self.tokenize(texts))
+
+
+TEXT_ENCODERS = {"hashed_bag": HashedBagTextEncoder}
+
+
+def make_text_encoder(name: str, dim: int) -> nn.Module:
+    if name not in TEXT_ENCODERS:
+        raise ValueError(f"unknown text encoder {name!r}; valid: {', '.join(TEXT_ENCODERS)}")
+    return TEXT_ENCODERS[name](dim=dim)

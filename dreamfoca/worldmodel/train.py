@@ -1,0 +1,118 @@
+"""Training and rollout of the video model on cached V features (frozen-encoder features, never re-encoded)."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from dreamfoca.worldmodel.model import VideoModel
+
+
+@dataclass
+class LatentEpisode:
+    """Standardised V features of one episode: (T, 2, C, h, w) for (agentview, wrist), and its prompt."""
+
+    latents: torch.Tensor
+    prompt: str
+
+
+def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.ndarray:
+    """Indices of the K keyframes after `start`, held at the last frame past the episode end."""
+    return np.minimum(start + stride * np.arange(1, keyframes + 1), length - 1)
+
+
+def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng: np.random.Generator,
+               text_dropout: float = 0.1, cond_noise: float = 0.3):
+    cfg = model.cfg
+    z0s, targets, prompts, sigmas = [], [], [], []
+    for e in rng.integers(0, len(episodes), batch):
+        ep = episodes[e]
+        t = int(rng.integers(0, len(ep.latents)))
+        idx = chunk_targets(len(ep.latents), t, cfg.keyframes, cfg.stride)
+        z0s.append(ep.latents[t])
+        targets.append(ep.latents[idx].transpose(0, 1) - ep.latents[t][:, None])
+        prompts.append(ep.prompt if rng.random() >= text_dropout else None)
+        sigmas.append(rng.uniform(0, cond_noise) if rng.random() < 0.5 else 0.0)
+    z0 = torch.stack(z0s)
+    sigma = torch.tensor(sigmas, dtype=torch.float32)
+    z0 = z0 + sigma[:, None, None, None, None] * torch.randn_like(z0)
+    return z0, torch.stack(targets), prompts, sigma
+
+
+def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor:
+    have = [p for p in prompts if p is not None]
+    emb = model.text.encode(have) if have else None
+    out, j = [], 0
+    for p in prompts:
+        if p is None:
+            out.append(model.null_text)
+        else:
+            out.append(emb[j])
+            j += 1
+    return torch.stack(out)
+
+
+def flow_loss(model: VideoModel, z0, residual, prompts, sigma, gen: torch.Generator | None = None) -> torch.Tensor:
+    b = z0.shape[0]
+    tau = torch.rand(b, generator=gen)
+    eps = torch.randn(residual.shape, generator=gen)
+    t = tau[:, None, None, None, None, None]
+    x_tau = t * residual + (1 - t) * eps
+    pred = model(x_tau, tau, z0, encode_prompts(model, prompts), sigma)
+    return torch.nn.functional.mse_loss(pred, residual)
+
+
+def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int = 32,
+                      lr: float = 1e-3, seed: int = 0, log: Callable[[str], None] | None = None,
+                      desc: str = "video model") -> list[float]:
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.1)
+    losses: list[float] = []
+    start = time.time()
+    model.train()
+    for step in tqdm(range(steps), desc=desc):
+        loss = flow_loss(model, *make_batch(episodes, model, batch, rng))
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+        if log and (step % 100 == 0 or step == steps - 1):
+            log(f"{desc} step {step} loss {np.mean(losses[-50:]):.4f} ({time.time() - start:.0f}s)")
+    model.eval()
+    return losses
+
+
+@torch.no_grad()
+def validation_loss(model: VideoModel, episodes: list[LatentEpisode], batches: int = 4, batch: int = 32,
+                    seed: int = 123) -> float:
+    rng = np.random.default_rng(seed)
+    gen = torch.Generator().manual_seed(seed)
+    model.eval()
+    vals = [flow_loss(model, *make_batch(episodes, model, batch, rng, text_dropout=0.0, cond_noise=0.0), gen=gen)
+            for _ in range(batches)]
+    return float(torch.stack(vals).mean())
+
+
+@torch.no_grad()
+def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: int, steps: int = 8,
+            guidance: float = 1.0, seed: int = 0) -> torch.Tensor:
+    """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first."""
+    gen = torch.Generator().manual_seed(seed)
+    frames = [z0[:, :, None]]
+    current, have = z0, 0
+    while have < keyframes:
+        chunk = model.sample(current, prompts, steps=steps, guidance=guidance, generator=gen)
+        frames.append(chunk)
+        have += chunk.shape[2]
+        current = chunk[:, :, -1]
+    return torch.cat(frames, dim=2)[:, :, : 1 + keyframes]

@@ -1,0 +1,144 @@
+"""Stage `finetune_video`: adapt the base video model to the regime's few demos (full or LoRA), with metrics.
+
+Held-out metrics use fresh expert episodes from a seed range disjoint from every demo, play and evaluation
+seed, conditioned on their real first frame and prompt: PSNR / SSIM per horizon and PSNR on moving pixels for
+the fine-tuned model, the base model before fine-tuning, and the copy-first-frame baseline.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+from dataclasses import replace
+
+import numpy as np
+import torch
+from PIL import Image
+
+from dreamfoca.annotate.caption import conditioning_prompt, training_prompt
+from dreamfoca.annotate.grounded import GroundedAnnotator
+from dreamfoca.data.recording import record_episode
+from dreamfoca.eval.plots import loss_curves, metric_lines
+from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
+from dreamfoca.sim.env import CAMERAS, CONTROL_HZ, TabletopEnv
+from dreamfoca.sim.tasks import TARGET_TASKS
+from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, to_tensor, to_uint8
+from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
+from dreamfoca.worldmodel.data import encoded_dataset, latent_episodes, read_rows
+from dreamfoca.worldmodel.metrics import horizon_metrics
+from dreamfoca.worldmodel.model import VideoModel
+from dreamfoca.worldmodel.train import rollout, train_video_model, validation_loss
+
+
+def load_pretrained(pretrain_dir) -> tuple[FrozenVision, str, VideoModel]:
+    vision = load_vision(pretrain_dir / "vision.pt")
+    vision_hash = json.loads((pretrain_dir / "metrics.json").read_text())["vision_hash"]
+    base, extra = load_video_model(pretrain_dir / "video_base.pt")
+    if extra.get("vision_hash") != vision_hash:
+        raise CheckpointError(f"video_base.pt in {pretrain_dir} was trained on another V ({extra.get('vision_hash')} "
+                              f"vs {vision_hash}); rerun stage=pretrain force=true")
+    return vision, vision_hash, base
+
+
+def heldout_episodes(task_names: list[str], n: int, seed_start: int, image_size: int, max_steps: int):
+    annotator = GroundedAnnotator()
+    out = []
+    for name in task_names:
+        env = TabletopEnv(name, image_size=image_size, max_steps=max_steps)
+        for seed in range(seed_start, seed_start + n):
+            ep = record_episode(env, seed)
+            sections = annotator.annotate(TARGET_TASKS[name], seed, ep.state, ep.action)
+            out.append((ep, conditioning_prompt(ep.instruction, sections)))
+    return out
+
+
+@torch.no_grad()
+def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episodes, keyframes: int, stride: int,
+                     steps: int, guidance: float, seed: int) -> tuple[dict, dict]:
+    """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0."""
+    per_model: dict[str, dict[str, list[list[float]]]] = {m: {} for m in [*models, "copy_first_frame"]}
+    previews: dict[str, np.ndarray] = {}
+    for i, (ep, prompt) in enumerate(episodes):
+        k = min(keyframes, (len(ep) - 1) // stride)
+        if k < 1:
+            continue
+        idx = np.arange(k + 1) * stride
+        real = torch.stack([to_tensor(ep.images[c][idx]) for c in CAMERAS], dim=1)  # (K+1, 2, 3, H, W)
+        z0 = torch.stack([vision.encode(real[:1, v]) for v in range(2)], dim=1)  # (1, 2, C, h, w)
+        preds = {"copy_first_frame": real[:1].expand(k + 1, -1, -1, -1, -1)}
+        for name, model in models.items():
+            lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i)[0]
+            decoded = torch.stack([vision.decode(lat[v]) for v in range(2)], dim=1)
+            decoded[0] = real[0]  # frame 0 is the given real frame
+            preds[name] = decoded
+        for name, pred in preds.items():
+            for v in range(2):
+                m = horizon_metrics(pred[None, :, v], real[None, :, v])
+                for key, values in m.items():
+                    per_model[name].setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
+            if i == 0:
+                previews[name] = to_uint8(pred[:, 0])
+        if i == 0:
+            previews["real"] = to_uint8(real[:, 0])
+    summary = {name: {key: np.nanmean(np.array(v), axis=0).round(3).tolist() for key, v in mets.items()}
+               for name, mets in per_model.items()}
+    return summary, previews
+
+
+def run(ctx: StageContext) -> None:
+    c = ctx.cfg
+    w = c.worldmodel
+    torch.manual_seed(c.seed)
+    vision, vision_hash, base = load_pretrained(ctx.inputs["pretrain"])
+    demos, annotate = ctx.inputs["demos"], ctx.inputs["annotate"]
+    regime = json.loads((demos / "regimes.json").read_text())["regimes"][str(c.regime)]
+    rows = {r["episode_index"]: r for r in read_rows(annotate / "annotations.jsonl")}
+    latents = encoded_dataset(demos / "dataset", vision, vision_hash, ctx.out_dir.parents[1] / "_cache" / "features")
+    prompts = [training_prompt(rows[i]) for i in range(len(latents))]
+    train_eps = latent_episodes(latents, prompts, regime)
+
+    model = copy.deepcopy(base)
+    if w.variant == "lora":
+        model.add_lora(w.lora_rank)
+        model.cfg = replace(model.cfg, lora_rank=w.lora_rank)
+    trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
+    before = validation_loss(model, train_eps)
+    losses = train_video_model(model, train_eps, steps=w.finetune_steps, batch=w.batch, lr=w.finetune_lr,
+                               seed=c.seed, log=ctx.logger.info, desc=f"finetune video ({w.variant})")
+    model_hash = save_video_model(ctx.out_dir / "video.pt", model,
+                                  extra={"vision_hash": vision_hash, "regime": c.regime, "variant": w.variant})
+
+    tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)
+    held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
+    held_latent = [latent_episodes([torch.stack([vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)],
+                                   [p])[0] for ep, p in held]
+    summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
+                                         w.stride, w.sample_steps, w.guidance, c.seed)
+    horizon_s = [round((k + 1) * w.stride / CONTROL_HZ, 2) for k in range(w.eval_keyframes)]
+    metric_lines({n: s["psnr_moving"] for n, s in summary.items()}, horizon_s, ctx.out_dir / "psnr_moving.png",
+                 "PSNR on moving pixels (dB)", "held-out episodes, agentview + wrist")
+    loss_curves({"finetune": losses}, ctx.out_dir / "loss.png", f"finetune_video ({w.variant}, regime {c.regime})")
+    order = ["real", "finetuned", "base", "copy_first_frame"]
+    sheet = np.concatenate([np.concatenate(list(previews[n]), axis=1) for n in order if n in previews], axis=0)
+    Image.fromarray(sheet).resize((sheet.shape[1] * 2, sheet.shape[0] * 2), Image.NEAREST).save(
+        ctx.out_dir / "heldout_preview.png")
+    write_json_atomic(ctx.out_dir / "metrics.json", {
+        "regime": c.regime, "variant": w.variant, "train_episodes": len(regime), "trainable_params": trainable,
+        "model_hash": model_hash, "vision_hash": vision_hash,
+        "train_loss_before": before, "train_loss_after": validation_loss(model, train_eps),
+        "heldout_val_loss": {"finetuned": validation_loss(model, held_latent),
+                             "base": validation_loss(base, held_latent)},
+        "heldout_episodes": len(held), "horizon_s": horizon_s, "heldout": summary,
+        "preview_rows": [n for n in order if n in previews],
+    })
+
+
+register(Rule(
+    name="finetune_video", run=run, needs=("pretrain", "demos", "annotate"), version="1",
+    doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
+    keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
+          "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch", "worldmodel.stride",
+          "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.heldout_per_task",
+          "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),
+    outputs=("video.pt", "metrics.json", "loss.png", "psnr_moving.png", "heldout_preview.png"),
+))
