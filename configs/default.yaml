@@ -67,3 +67,13 @@ worldmodel:            # the video model, in V's latent space
   heldout_per_task: 3  # fresh expert episodes per task for video metrics
   heldout_seed_start: 2000000
   eval_keyframes: 16   # horizon of the held-out metrics, in keyframes
+
+synth:
+  rollouts_per_episode: 4  # N samples per (source episode, prompt)
+  use_variations: true     # also roll out annotate.prompt_variations on their source tasks' first frames
+  max_keyframes: 32        # cap on a rollout's length, in keyframes
+  batch: 32                # rollouts generated together (speed only)
+  previews: 8              # mp4 previews and contact-sheet rows
+
+critic:
+  threshold: 0.5           # keep a rollout when instruction x consistency >= threshold

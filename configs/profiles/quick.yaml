@@ -13,3 +13,5 @@ worldmodel:
   finetune_steps: 1200
   heldout_per_task: 2
   eval_keyframes: 12
+synth:
+  rollouts_per_episode: 2

@@ -14,3 +14,7 @@ worldmodel:
   heldout_per_task: 1
   eval_keyframes: 4
   hidden: 32
+synth:
+  rollouts_per_episode: 1
+  max_keyframes: 6
+  previews: 2

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 
+from dreamfoca.sim.instructions import InstructionError, parse_instruction
 from dreamfoca.sim.scene import COLOURS
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS, Task
 
@@ -68,6 +69,10 @@ def validate_variation(source_task: str, instruction: str) -> Task:
             thing = f"{colour} {kind}".strip().replace(" ?", " object")
             raise PromptVariationError(f"prompt variation {instruction!r} names a {thing}, which is not in the "
                                        f"{task.scene} scene of {source_task}; the scene has: {described}")
+    try:
+        parse_instruction(instruction, scene)  # the critic must be able to read its goal
+    except InstructionError as e:
+        raise PromptVariationError(f"prompt variation: {e}") from e
     return task
 
 

@@ -31,12 +31,13 @@ class DatasetError(ValueError):
     """A dataset on disk that cannot be used; the message names the problem and the fix."""
 
 
-def features(image_size: int, with_action: bool = True, with_roi: bool = True) -> dict:
+def features(image_size: int, with_action: bool = True, with_roi: bool = True, with_state: bool = True) -> dict:
     feats: dict = {}
     for cam in CAMERAS:
         feats[IMAGE_KEY.format(cam)] = {"dtype": "video", "shape": (image_size, image_size, 3),
                                         "names": ["height", "width", "channels"]}
-    feats["observation.state"] = {"dtype": "float32", "shape": (4,), "names": STATE_NAMES}
+    if with_state:  # synthetic videos have neither proprioception nor actions
+        feats["observation.state"] = {"dtype": "float32", "shape": (4,), "names": STATE_NAMES}
     if with_action:
         feats["action"] = {"dtype": "float32", "shape": (4,), "names": ACTION_NAMES}
     if with_roi:
@@ -46,7 +47,8 @@ def features(image_size: int, with_action: bool = True, with_roi: bool = True) -
 
 
 def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo_id: str = "dreamfoca/demos",
-                  fps: int = CONTROL_HZ, with_action: bool | None = None, with_roi: bool | None = None) -> int:
+                  fps: int = CONTROL_HZ, with_action: bool | None = None, with_roi: bool | None = None,
+                  with_state: bool | None = None) -> int:
     """Write episodes (in order) as a LeRobot dataset at `root`, atomically. Returns the episode count.
 
     `with_action` / `with_roi` default to what the first episode carries: a recording imported from elsewhere
@@ -60,10 +62,12 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
         with_action = first is None or first.action is not None
     if with_roi is None:
         with_roi = first is None or bool(first.roi)
+    if with_state is None:
+        with_state = first is None or first.state is not None
     partial = root.with_name(root.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features(image_size, with_action, with_roi),
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features(image_size, with_action, with_roi, with_state),
                                root=partial, robot_type="dreamfoca_tabletop", use_videos=True)
     count = 0
     for ep in itertools.chain([] if first is None else [first], it):
@@ -72,11 +76,12 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
         if lacks:
             raise DatasetError(f"episode {count} ({ep.task_name}) lacks {lacks} but the dataset is being written "
                                f"with them; give every episode the same fields")
-        for t in range(len(ep.state)):
+        for t in range(len(ep.images[CAMERAS[0]])):
             frame = {IMAGE_KEY.format(c): ep.images[c][t] for c in CAMERAS}
             if with_roi:
                 frame.update({ROI_KEY.format(c): ep.roi[c][t] for c in CAMERAS})
-            frame["observation.state"] = ep.state[t]
+            if with_state:
+                frame["observation.state"] = ep.state[t]
             if with_action:
                 frame["action"] = ep.action[t]
             frame["task"] = ep.instruction

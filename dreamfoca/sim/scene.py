@@ -141,7 +141,7 @@ def build_mjcf(objects: list[SceneObject], image_size: int = 64) -> str:
   </asset>
   <worldbody>
     <light name="top" pos="0 0 1.2" dir="0 0 -1" diffuse="0.5 0.5 0.5" castshadow="false"/>
-    <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 -0.4" rgba="0.3 0.32 0.35 1"/>
+    <geom name="floor" type="plane" size="2 2 0.1" pos="0 0 -0.4" rgba="0.36 0.26 0.42 1"/>
     <geom name="table" type="box" size="{tx} {ty} 0.02" pos="0 0 -0.02" material="table"/>
     <camera name="agentview" pos="{agent_pos[0]} {agent_pos[1]} {agent_pos[2]}" xyaxes="{agent_axes}" fovy="50"/>
     <body name="hand" pos="{hx} {hy} {hz}" gravcomp="1">
