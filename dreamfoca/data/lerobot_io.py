@@ -67,8 +67,9 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
     partial = root.with_name(root.name + ".partial")
     if partial.exists():
         shutil.rmtree(partial)
-    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=features(image_size, with_action, with_roi, with_state),
-                               root=partial, robot_type="dreamfoca_tabletop", use_videos=True)
+    feats = features(image_size, with_action, with_roi, with_state)
+    ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=feats, root=partial,
+                               robot_type="dreamfoca_tabletop", use_videos=True)
     count = 0
     for ep in itertools.chain([] if first is None else [first], it):
         lacks = [k for k, miss in (("action", with_action and ep.action is None), ("roi", with_roi and not ep.roi))

@@ -46,11 +46,8 @@ def parse_instruction(instruction: str, scene: tuple[SceneObject, ...]) -> list[
     for clause in clauses:
         if verb and not clause.startswith(("put", "stack", "push")):
             clause = f"{verb} {clause}"
-        for kind, pattern in _PATTERNS:
-            m = pattern.match(clause)
-            if m:
-                break
-        else:
+        kind, m = next(((k, p.match(clause)) for k, p in _PATTERNS if p.match(clause)), ("", None))
+        if m is None:
             raise InstructionError(f"cannot read a goal from {clause!r} in {instruction!r}; the suite's forms are "
                                    f"'put the X cube on the plate / in the basket', 'stack the X cube on the Y cube', "
                                    f"'push the X cube to the front'")
