@@ -5,6 +5,7 @@ from __future__ import annotations
 import base64
 import io
 import json
+import re
 import threading
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
@@ -193,9 +194,10 @@ def test_openai_backend_sends_prompt_and_images_retries_and_caches(smoke_demos, 
 def test_openai_persistent_failure_is_a_clear_error_and_leaves_nothing_partial(smoke_demos, tmp_path, capsys):
     outputs = tmp_path / "outputs"
     _link_demos(smoke_demos, outputs)
-    with FakeVLM(always_bad_for="stack the red cube on the blue cube") as vlm, \
-            pytest.raises(Exception, match=r"episode \d+: no valid description .*missing sections: 2\. Robotic Arm"):
-        _annotate(outputs, *_openai_args(vlm.url, outputs))
+    with FakeVLM(always_bad_for="stack the red cube on the blue cube") as vlm:
+        assert _annotate(outputs, *_openai_args(vlm.url, outputs)) == 2
+    err = capsys.readouterr().err
+    assert re.search(r"episode \d+: no valid description .*missing sections: 2\. Robotic Arm", err), err
     (stage_dir,) = (outputs / "annotate").iterdir()
     assert not (stage_dir / "annotations.jsonl").exists() and not (stage_dir / "done.json").exists()
     # the fixed server completes the run, asked only for the episodes that failed
@@ -206,9 +208,18 @@ def test_openai_persistent_failure_is_a_clear_error_and_leaves_nothing_partial(s
     assert (stage_dir / "done.json").exists()
 
 
-def test_openai_server_down_is_a_clear_error(smoke_demos, tmp_path):
+def test_openai_server_down_is_a_clear_error(smoke_demos, tmp_path, capsys):
     outputs = tmp_path / "outputs"
     _link_demos(smoke_demos, outputs)
     args = _openai_args("http://127.0.0.1:9/v1", outputs) + ["annotate.openai.max_retries=1"]
-    with pytest.raises(Exception, match="no valid description from http://127.0.0.1:9/v1.*URLError"):
-        _annotate(outputs, *args)
+    assert _annotate(outputs, *args) == 2
+    assert re.search("no valid description from http://127.0.0.1:9/v1.*URLError", capsys.readouterr().err)
+
+
+def test_unknown_object_in_prompt_variations_is_a_clear_error(smoke_demos, tmp_path, capsys):
+    outputs = tmp_path / "outputs"
+    _link_demos(smoke_demos, outputs)
+    bad = "annotate.prompt_variations=[{source: object_red_plate, instruction: put the purple cube on the plate}]"
+    assert _annotate(outputs, bad) == 2
+    err = capsys.readouterr().err
+    assert "purple cube" in err and "the scene has: blue cube, green cube, red cube, white plate" in err

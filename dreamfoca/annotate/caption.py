@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 
+from dreamfoca.errors import UserFacingError
 from dreamfoca.sim.instructions import InstructionError, parse_instruction
 from dreamfoca.sim.scene import COLOURS
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS, Task
@@ -46,7 +47,7 @@ def mentioned_objects(instruction: str) -> list[tuple[str, str]]:
     return out
 
 
-class PromptVariationError(ValueError):
+class PromptVariationError(UserFacingError, ValueError):
     pass
 
 

@@ -23,9 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from dreamfoca.annotate.sections import AnnotationFormatError, parse_sections
+from dreamfoca.errors import UserFacingError
 
 
-class AnnotationError(RuntimeError):
+class AnnotationError(UserFacingError, RuntimeError):
     """An episode that could not be annotated; the message says which and why."""
 
 

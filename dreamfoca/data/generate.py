@@ -17,6 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dreamfoca.data.recording import Episode, record_episode
+from dreamfoca.errors import UserFacingError
 
 _ENVS: dict = {}
 
@@ -57,7 +58,7 @@ def _cached(task_dir: Path) -> dict[int, bool]:
     return out
 
 
-class ExpertFailure(RuntimeError):
+class ExpertFailure(UserFacingError, RuntimeError):
     pass
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamfoca.data.recording import Episode
+from dreamfoca.errors import UserFacingError
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
@@ -27,7 +28,7 @@ STATE_NAMES = ["hand_x", "hand_y", "hand_z", "finger_gap"]
 ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
 
 
-class DatasetError(ValueError):
+class DatasetError(UserFacingError, ValueError):
     """A dataset on disk that cannot be used; the message names the problem and the fix."""
 
 

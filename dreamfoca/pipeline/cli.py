@@ -7,6 +7,7 @@ import os
 import sys
 from pathlib import Path
 
+from dreamfoca.errors import UserFacingError
 from dreamfoca.pipeline.config import ConfigError, load_config, parse_cli
 from dreamfoca.pipeline.dag import RULES, describe_rules, execute, plan
 
@@ -45,5 +46,9 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    execute(planned, cfg, workers=control["workers"])
+    try:
+        execute(planned, cfg, workers=control["workers"])
+    except UserFacingError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import re
 
+from dreamfoca.errors import UserFacingError
 from dreamfoca.sim.scene import SceneObject
 from dreamfoca.sim.tasks import REGIONS, SubGoal
 
@@ -21,7 +22,7 @@ _PATTERNS = [
 ]
 
 
-class InstructionError(ValueError):
+class InstructionError(UserFacingError, ValueError):
     pass
 
 

@@ -18,6 +18,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from dreamfoca.errors import UserFacingError
+
 
 @dataclass(frozen=True)
 class VisionConfig:
@@ -59,8 +61,8 @@ class VisionDecoder(nn.Module):
             _conv(c, 2 * w, 1), _conv(2 * w, 2 * w, 1),
             _up(2 * w, 2 * w),   # 8 -> 16
             _up(2 * w, w),       # 16 -> 32
-            _up(w, w // 2),      # 32 -> 64
-            nn.Conv2d(w // 2, 3, 3, padding=1),
+            _conv(w, w, 1),
+            nn.Conv2d(w, 3 * 4, 3, padding=1), nn.PixelShuffle(2),  # 32 -> 64 by sub-pixel conv: no 64x64 stage
         )
 
     def forward(self, grid: torch.Tensor) -> torch.Tensor:
@@ -117,7 +119,7 @@ def to_uint8(images: torch.Tensor) -> np.ndarray:
     return (images.clamp(0, 1).permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserFacingError, ValueError):
     """A checkpoint that cannot be loaded; the message names the file and the fix."""
 
 
