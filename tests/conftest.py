@@ -27,3 +27,13 @@ def smoke_demos(tmp_path_factory) -> Path:
     assert main(["stage=demos", "profile=smoke", f"outputs={outputs}"]) == 0
     (stage_dir,) = (outputs / "demos").iterdir()
     return stage_dir
+
+
+@pytest.fixture(scope="session")
+def smoke_synth(smoke_demos) -> Path:
+    """`python runner.py stage=synthesize profile=smoke` in the session's outputs (reuses its demos)."""
+    from dreamfoca.pipeline.cli import main
+
+    outputs = smoke_demos.parents[1]
+    assert main(["stage=synthesize", "profile=smoke", f"outputs={outputs}"]) == 0
+    return outputs

@@ -99,13 +99,20 @@ def annotate_dataset(dataset_root: Path, sidecar: list[dict] | None, annotator: 
     # every episode is attempted (and cached) even when some fail, then all failures are reported together
     results: dict[int, dict] = {}
     errors: list[str] = []
-    with ThreadPoolExecutor(max_workers=max(1, concurrency)) as pool:
-        futures = {pool.submit(one, ep): ep for ep in range(len(bounds))}
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="annotate"):
-            try:
-                results[futures[fut]] = fut.result()
-            except AnnotationError as e:
-                errors.append(str(e))
+    def collect(ep: int, fn) -> None:
+        try:
+            results[ep] = fn()
+        except AnnotationError as e:
+            errors.append(str(e))
+
+    if concurrency <= 1:
+        for ep in tqdm(range(len(bounds)), desc="annotate"):
+            collect(ep, lambda ep=ep: one(ep))
+    else:
+        with ThreadPoolExecutor(max_workers=concurrency) as pool:
+            futures = {pool.submit(one, ep): ep for ep in range(len(bounds))}
+            for fut in tqdm(as_completed(futures), total=len(futures), desc="annotate"):
+                collect(futures[fut], fut.result)
     if errors:
         raise AnnotationError(f"{len(errors)} of {len(bounds)} episodes could not be annotated (the others are "
                               f"cached; rerun to retry only these):\n" + "\n".join(sorted(errors)))

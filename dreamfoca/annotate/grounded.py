@@ -111,7 +111,7 @@ class GroundedAnnotator:
         if task.name not in self._envs:
             self._envs[task.name] = TabletopEnv(task)
         env = self._envs[task.name]
-        env.reset(seed=seed)
+        env.reset_state(seed)  # positions only: no renderer is created
         return env.positions(), list(env.named_bodies)
 
     def annotate(self, task: Task, seed: int, state: np.ndarray, action: np.ndarray,

@@ -132,6 +132,11 @@ class TabletopEnv(gym.Env):
     # ----------------------------------------------------------------- gym API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self.reset_state(seed)
+        return self._observation(), self._info()
+
+    def reset_state(self, seed: int | None) -> None:
+        """The initial state for `seed` (layout, hand, settled cubes) without rendering an observation."""
         rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
         layout = self._sample_layout(rng)
@@ -152,7 +157,6 @@ class TabletopEnv(gym.Env):
         mujoco.mj_step(self.model, self.data, nstep=25)  # let the cubes settle onto the table
         self._resolve_aliases()
         self._steps = 0
-        return self._observation(), self._info()
 
     def step(self, action):
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(4), -1.0, 1.0)

@@ -1,0 +1,179 @@
+"""V, the video world model, its metrics and critic, and the pretrain -> finetune_video -> synthesize chain."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dreamfoca.data.lerobot_io import DatasetError, open_dataset
+from dreamfoca.data.recording import record_episode
+from dreamfoca.pipeline.cli import main
+from dreamfoca.sim.env import TabletopEnv
+from dreamfoca.sim.tasks import SCENES
+from dreamfoca.vision.encoder import CheckpointError, FrozenVision, VisionConfig, load_vision, save_vision
+from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
+from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
+from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
+from dreamfoca.worldmodel.train import LatentEpisode, rollout, train_video_model
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_vision_grid_pooling_freezing_and_checkpoints(tmp_path):
+    v = FrozenVision(VisionConfig(channels=16, width=16))
+    grid = v.encode(torch.rand(2, 3, 64, 64))
+    assert grid.shape == (2, 16, 8, 8) and v.pool(grid).shape == (2, 16)
+    assert not grid.requires_grad  # V never passes gradients to its users
+    save_vision(tmp_path / "v.pt", v)
+    loaded = load_vision(tmp_path / "v.pt")
+    assert all(not p.requires_grad for p in loaded.parameters())
+    x = torch.rand(1, 3, 64, 64)
+    torch.testing.assert_close(loaded.encode(x), v.encode(x))
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_vision(tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_vision(tmp_path / "missing.pt")
+
+
+def test_flow_matching_recovers_text_conditioned_targets():
+    """Two prompts, two fixed residual patterns: the sampler must reproduce each from noise."""
+    torch.manual_seed(0)
+    cfg = VideoModelConfig(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+    model = VideoModel(cfg)
+    z0 = torch.zeros(2, 4, 8, 8)
+    pattern = {"go left": torch.linspace(-1, 1, 8).repeat(8, 1),
+               "go right": torch.linspace(1, -1, 8)[:, None].repeat(1, 8)}
+    episodes = []
+    for prompt, p in pattern.items():
+        frames = torch.stack([z0, z0 + p, z0 + 2 * p])  # (T=3, 2, 4, 8, 8): a straight-line motion
+        episodes.append(LatentEpisode(frames, prompt))
+    train_video_model(model, episodes, steps=400, batch=16, lr=3e-3, seed=0, desc="toy")
+    for prompt, p in pattern.items():
+        out = rollout(model, z0[None], [prompt], keyframes=2, steps=10, seed=1)[0]  # (2, 3, 4, 8, 8)
+        target = torch.stack([z0, z0 + p, z0 + 2 * p]).transpose(0, 1)
+        err = (out[:, 1] - target[:, 1]).abs().mean()
+        other = [q for k, q in pattern.items() if k != prompt][0]
+        assert err < 0.15, (prompt, float(err))
+        assert (out[:, 1] - (z0 + other)).abs().mean() > 4 * err  # the text, not the frame, decides
+
+
+def test_image_metrics_against_hand_values():
+    a = torch.zeros(1, 3, 8, 8)
+    b = torch.full((1, 3, 8, 8), 0.1)
+    assert psnr(b, a) == pytest.approx(20.0, abs=1e-4)  # MSE 0.01
+    assert ssim(a + 0.5, a + 0.5) == pytest.approx(1.0, abs=1e-6)
+    mask = moving_mask(b, a, threshold=0.2)
+    assert mask.sum() == 64 and mask.shape == (1, 1, 8, 8)
+    assert np.isnan(psnr(b, a, mask & False))
+
+
+def test_critic_reads_the_goal_from_real_final_frames():
+    env = TabletopEnv("object_red_plate")
+    ep = record_episode(env, seed=5)
+    scene = SCENES["object"]
+    critic = Critic(real_step_p99=1.0)
+    last = ep.images["agentview"][-3:]
+    assert critic.instruction_score(last, "put the red cube on the plate", scene) == 1.0
+    assert critic.instruction_score(last, "put the blue cube on the plate", scene) == 0.0
+    assert critic.instruction_score(ep.images["agentview"][:1], "put the red cube on the plate", scene) == 0.0
+    assert critic.persistence(ep.images["agentview"][::4]) >= 0.9  # the gripper may briefly occlude a cube
+    blank = ep.images["agentview"][::4].copy()
+    blank[1:] = blank[1:, :1, :1]  # every object vanishes after the first frame
+    assert critic.persistence(blank) < 0.2
+    from dreamfoca.sim.tasks import SubGoal
+    push = record_episode(TabletopEnv("goal_push_blue_front"), seed=5)
+    goal = SubGoal("push", "blue_cube", "front")
+    assert subgoal_visible_done(goal, push.images["agentview"][-1])
+    assert not subgoal_visible_done(goal, push.images["agentview"][0])
+
+
+def test_pretrain_finetune_synthesize_chain(smoke_synth):
+    outputs = smoke_synth
+    (pre,) = (outputs / "pretrain").iterdir()
+    (ft,) = (outputs / "finetune_video").iterdir()
+    (syn,) = (outputs / "synthesize").iterdir()
+    pm = json.loads((pre / "metrics.json").read_text())
+    assert set(pm["vision_recon_psnr_heldout"]) == {"agentview", "wrist"}
+    fm = json.loads((ft / "metrics.json").read_text())
+    assert set(fm["heldout"]) == {"finetuned", "base", "copy_first_frame"}
+    assert all(len(v["psnr_moving"]) == 4 for v in fm["heldout"].values())
+    stats = json.loads((syn / "synth_stats.json").read_text())
+    records = [json.loads(line) for line in (syn / "all_rollouts.jsonl").read_text().splitlines()]
+    assert stats["rollouts"] == len(records) == len({r["id"] for r in records})
+    assert stats["variation_rollouts"] > 0
+    kept = [json.loads(line) for line in (syn / "episodes.jsonl").read_text().splitlines()]
+    assert len(kept) == stats["kept"] == sum(r["kept"] for r in records)
+    for r in kept:
+        assert {"source_episode", "prompt", "video_model_hash", "seed", "critic"} <= set(r)
+    if kept:
+        ds = open_dataset(syn / "dataset", required=["observation.roi.agentview", "observation.images.wrist"])
+        assert "action" not in ds.features and "observation.state" not in ds.features
+        assert ds.num_episodes == len(kept) and ds.fps == 5
+    assert (syn / "contact_sheet.png").exists() and len(list((syn / "previews").glob("*.mp4"))) == 2
+
+
+def test_dataset_without_images_is_a_clear_error(tmp_path):
+    from dreamfoca.worldmodel.data import encoded_dataset
+
+    root = tmp_path / "noimages"
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps({"features": {"observation.state": {"dtype": "float32"}},
+                                                         "total_frames": 0}))
+    with pytest.raises(DatasetError, match="lacks features.*observation.images.agentview"):
+        encoded_dataset(root, FrozenVision(VisionConfig()), "x", tmp_path / "cache")
+
+
+def test_corrupt_video_checkpoint_is_a_clear_error(smoke_synth, capsys):
+    outputs = smoke_synth
+    (ft,) = (outputs / "finetune_video").iterdir()
+    ckpt = ft / "video.pt"
+    original = ckpt.read_bytes()
+    try:
+        ckpt.write_bytes(original[: len(original) // 2])
+        assert main(["stage=synthesize", "profile=smoke", f"outputs={outputs}", "force=true",
+                     "synth.rollouts_per_episode=1"]) == 2
+        assert "video.pt is corrupt" in capsys.readouterr().err
+    finally:
+        ckpt.write_bytes(original)
+
+
+def test_interrupted_synthesize_resumes_without_duplicates(smoke_synth, tmp_path):
+    outputs = smoke_synth
+    args = [sys.executable, str(REPO / "runner.py"), "stage=synthesize", "profile=smoke", f"outputs={outputs}",
+            "synth.rollouts_per_episode=2", "synth.batch=4"]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=(tmp_path / "a.log").open("w"), stderr=subprocess.STDOUT)
+    stage_dirs = set((outputs / "synthesize").iterdir())
+    deadline = time.time() + 240
+    target = None
+    while time.time() < deadline and proc.poll() is None:
+        new = set((outputs / "synthesize").iterdir()) - stage_dirs
+        if new:
+            target = next(iter(new))
+            if len(list((target / "rollouts").glob("*.npz"))) >= 4:
+                break
+        time.sleep(0.05)
+    assert proc.poll() is None, "finished before it could be interrupted"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert target is not None and not (target / "done.json").exists()
+    done_before = {p.name for p in (target / "rollouts").glob("*.npz")}
+    assert main(["stage=synthesize", "profile=smoke", f"outputs={outputs}", "synth.rollouts_per_episode=2",
+                 "synth.batch=4"]) == 0
+    records = [json.loads(line) for line in (target / "all_rollouts.jsonl").read_text().splitlines()]
+    ids = [r["id"] for r in records]
+    assert len(ids) == len(set(ids)) == len(list((target / "rollouts").glob("*.npz")))
+    assert done_before <= {f"{i}.npz" for i in ids}
+    assert not list((target / "rollouts").glob(".*tmp*"))
+    kept = [json.loads(line) for line in (target / "episodes.jsonl").read_text().splitlines()]
+    if kept:
+        assert open_dataset(target / "dataset").num_episodes == len(kept)
