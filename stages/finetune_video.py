@@ -21,9 +21,10 @@ from dreamfoca.data.recording import record_episode
 from dreamfoca.eval.plots import loss_curves, metric_lines
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ, TabletopEnv
-from dreamfoca.sim.tasks import TARGET_TASKS
+from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, to_tensor, to_uint8
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
+from dreamfoca.worldmodel.critic import Critic
 from dreamfoca.worldmodel.data import encoded_dataset, latent_episodes, read_rows
 from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import VideoModel
@@ -48,7 +49,7 @@ def heldout_episodes(task_names: list[str], n: int, seed_start: int, image_size:
         for seed in range(seed_start, seed_start + n):
             ep = record_episode(env, seed)
             sections = annotator.annotate(TARGET_TASKS[name], seed, ep.state, ep.action)
-            out.append((ep, conditioning_prompt(ep.instruction, sections)))
+            out.append((ep, conditioning_prompt(ep.instruction, sections), sections))
     return out
 
 
@@ -58,7 +59,7 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0."""
     per_model: dict[str, dict[str, list[list[float]]]] = {m: {} for m in [*models, "copy_first_frame"]}
     previews: dict[str, np.ndarray] = {}
-    for i, (ep, prompt) in enumerate(episodes):
+    for i, (ep, prompt, _) in enumerate(episodes):
         k = min(keyframes, (len(ep) - 1) // stride)
         if k < 1:
             continue
@@ -83,6 +84,39 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     summary = {name: {key: np.nanmean(np.array(v), axis=0).round(3).tolist() for key, v in mets.items()}
                for name, mets in per_model.items()}
     return summary, previews
+
+
+def swap_alternative(task_name: str) -> str | None:
+    """Another target task in the same scene (same first frame, different instruction) for the swap test."""
+    task = TARGET_TASKS[task_name]
+    others = [t for t in TARGET_TASKS.values() if t.scene == task.scene and t.name != task_name]
+    return others[0].instruction if others else None
+
+
+@torch.no_grad()
+def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic, keyframes: int, steps: int,
+              guidance: float, seed: int) -> dict:
+    """Same real first frame, own vs another instruction: do the videos differ and follow their own text?"""
+    own_scores, alt_scores, cross_scores, diffs = [], [], [], []
+    for i, (ep, prompt, sections) in enumerate(episodes):
+        alt = swap_alternative(ep.task_name)
+        if alt is None:
+            continue
+        scene = SCENES[TARGET_TASKS[ep.task_name].scene]
+        real0 = torch.stack([to_tensor(ep.images[c][:1]) for c in CAMERAS], dim=1)
+        z0 = torch.stack([vision.encode(real0[:, v]) for v in range(2)], dim=1)
+        videos = {}
+        for name, text in (("own", prompt), ("alt", conditioning_prompt(alt, sections))):
+            lat = rollout(model, z0, [text], keyframes=keyframes, steps=steps, guidance=guidance, seed=seed + i)[0]
+            videos[name] = to_uint8(vision.decode(lat[0]))
+        own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
+        alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))
+        cross_scores.append(critic.instruction_score(videos["own"], alt, scene))
+        diffs.append(float(np.abs(videos["own"][-1].astype(float) - videos["alt"][-1].astype(float)).mean()))
+    return {"pairs": len(own_scores), "own_instruction_score": float(np.mean(own_scores)) if own_scores else None,
+            "swapped_instruction_score": float(np.mean(alt_scores)) if alt_scores else None,
+            "own_video_on_swapped_instruction": float(np.mean(cross_scores)) if cross_scores else None,
+            "final_frame_mean_abs_diff": float(np.mean(diffs)) if diffs else None}
 
 
 def run(ctx: StageContext) -> None:
@@ -111,9 +145,13 @@ def run(ctx: StageContext) -> None:
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
     held_latent = [latent_episodes([torch.stack([vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)],
-                                   [p])[0] for ep, p in held]
+                                   [p])[0] for ep, p, _ in held]
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
                                          w.stride, w.sample_steps, w.guidance, c.seed)
+    critic = Critic(Critic.calibrate([latents[i] for i in regime], w.stride))
+    swap_k = max(1, min(w.eval_keyframes, max((len(ep) - 1) // w.stride for ep, _, _ in held)))
+    swap = {name: swap_test(m, vision, held, critic, swap_k, w.sample_steps, w.guidance, c.seed)
+            for name, m in (("finetuned", model), ("base", base))}
     horizon_s = [round((k + 1) * w.stride / CONTROL_HZ, 2) for k in range(w.eval_keyframes)]
     metric_lines({n: s["psnr_moving"] for n, s in summary.items()}, horizon_s, ctx.out_dir / "psnr_moving.png",
                  "PSNR on moving pixels (dB)", "held-out episodes, agentview + wrist")
@@ -129,12 +167,12 @@ def run(ctx: StageContext) -> None:
         "heldout_val_loss": {"finetuned": validation_loss(model, held_latent),
                              "base": validation_loss(base, held_latent)},
         "heldout_episodes": len(held), "horizon_s": horizon_s, "heldout": summary,
-        "preview_rows": [n for n in order if n in previews],
+        "preview_rows": [n for n in order if n in previews], "swap_test": swap,
     })
 
 
 register(Rule(
-    name="finetune_video", run=run, needs=("pretrain", "demos", "annotate"), version="1",
+    name="finetune_video", run=run, needs=("pretrain", "demos", "annotate"), version="2",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
           "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch", "worldmodel.stride",

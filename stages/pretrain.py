@@ -74,7 +74,7 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="pretrain", run=run, needs=("play",), version="1",
+    name="pretrain", run=run, needs=("play",), version="2",  # 2: sub-pixel decoder
     doc="frozen vision encoder V (+ decoder) and the base video model, trained on play data",
     keys=("seed", "sim.image_size", "vision.channels", "vision.width", "vision.steps", "vision.batch", "vision.lr",
           "worldmodel.keyframes", "worldmodel.stride", "worldmodel.hidden", "worldmodel.blocks", "worldmodel.batch",

@@ -156,7 +156,11 @@ def save_vision(path: Path, model: FrozenVision) -> str:
 def load_vision(path: Path) -> FrozenVision:
     blob = load_checkpoint(path, "vision")
     model = FrozenVision(VisionConfig(**blob["config"]))
-    model.load_state_dict(blob["state"])
+    try:
+        model.load_state_dict(blob["state"])
+    except RuntimeError as e:
+        raise CheckpointError(f"checkpoint {path} does not match this version's V architecture ({str(e)[:200]}); "
+                              f"rerun stage=pretrain force=true") from e
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
