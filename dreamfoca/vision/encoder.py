@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import io
 import os
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -149,19 +150,24 @@ def load_checkpoint(path: Path, kind: str) -> dict:
     return blob
 
 
+def load_module(path: Path, kind: str, build: Callable[[dict], nn.Module]) -> tuple[nn.Module, dict]:
+    """Build a module from a checkpoint's config and load its weights; (module in eval mode, extra)."""
+    blob = load_checkpoint(path, kind)
+    module = build(blob["config"])
+    try:
+        module.load_state_dict(blob["state"])
+    except RuntimeError as e:
+        raise CheckpointError(f"checkpoint {path} does not match this version's {kind} architecture "
+                              f"({str(e)[:200]}); rerun the stage that wrote it with force=true") from e
+    return module.eval(), blob["extra"]
+
+
 def save_vision(path: Path, model: FrozenVision) -> str:
     return save_checkpoint(path, "vision", asdict(model.cfg), model.state_dict())
 
 
 def load_vision(path: Path) -> FrozenVision:
-    blob = load_checkpoint(path, "vision")
-    model = FrozenVision(VisionConfig(**blob["config"]))
-    try:
-        model.load_state_dict(blob["state"])
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path} does not match this version's V architecture ({str(e)[:200]}); "
-                              f"rerun stage=pretrain force=true") from e
-    model.eval()
+    model, _ = load_module(path, "vision", lambda cfg: FrozenVision(VisionConfig(**cfg)))
     for p in model.parameters():
         p.requires_grad_(False)
     return model

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import asdict
 from pathlib import Path
 
-from dreamfoca.vision.encoder import CheckpointError, load_checkpoint, save_checkpoint
+from dreamfoca.vision.encoder import load_module, save_checkpoint
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
 
 
@@ -14,12 +14,4 @@ def save_video_model(path: Path, model: VideoModel, extra: dict | None = None) -
 
 
 def load_video_model(path: Path) -> tuple[VideoModel, dict]:
-    blob = load_checkpoint(path, "video_model")
-    model = VideoModel(VideoModelConfig(**blob["config"]))
-    try:
-        model.load_state_dict(blob["state"])
-    except RuntimeError as e:
-        raise CheckpointError(f"checkpoint {path} does not match its config ({e}); rerun its stage with "
-                              f"force=true") from e
-    model.eval()
-    return model, blob["extra"]
+    return load_module(path, "video_model", lambda cfg: VideoModel(VideoModelConfig(**cfg)))
