@@ -86,6 +86,9 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     return summary, previews
 
 
+SWAP_MAX_KEYFRAMES = 64  # the swap test rolls out whole episodes (long tasks: ~50 keyframes)
+
+
 def swap_alternative(task_name: str) -> str | None:
     """Another target task in the same scene (same first frame, different instruction) for the swap test."""
     task = TARGET_TASKS[task_name]
@@ -94,20 +97,21 @@ def swap_alternative(task_name: str) -> str | None:
 
 
 @torch.no_grad()
-def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic, keyframes: int, steps: int,
-              guidance: float, seed: int) -> dict:
+def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic, keyframes: int, stride: int,
+              steps: int, guidance: float, seed: int) -> dict:
     """Same real first frame, own vs another instruction: do the videos differ and follow their own text?"""
     own_scores, alt_scores, cross_scores, diffs = [], [], [], []
     for i, (ep, prompt, sections) in enumerate(episodes):
         alt = swap_alternative(ep.task_name)
         if alt is None:
             continue
+        horizon = min(keyframes, -(-(len(ep) - 1) // stride))  # the whole episode: goals are judged at its end
         scene = SCENES[TARGET_TASKS[ep.task_name].scene]
         real0 = torch.stack([to_tensor(ep.images[c][:1]) for c in CAMERAS], dim=1)
         z0 = torch.stack([vision.encode(real0[:, v]) for v in range(2)], dim=1)
         videos = {}
         for name, text in (("own", prompt), ("alt", conditioning_prompt(alt, sections))):
-            lat = rollout(model, z0, [text], keyframes=keyframes, steps=steps, guidance=guidance, seed=seed + i)[0]
+            lat = rollout(model, z0, [text], keyframes=horizon, steps=steps, guidance=guidance, seed=seed + i)[0]
             videos[name] = to_uint8(vision.decode(lat[0]))
         own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
         alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))
@@ -149,9 +153,8 @@ def run(ctx: StageContext) -> None:
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
                                          w.stride, w.sample_steps, w.guidance, c.seed)
     critic = Critic(Critic.calibrate([latents[i] for i in regime], w.stride))
-    swap_k = max(1, min(w.eval_keyframes, max((len(ep) - 1) // w.stride for ep, _, _ in held)))
-    swap = {name: swap_test(m, vision, held, critic, swap_k, w.sample_steps, w.guidance, c.seed)
-            for name, m in (("finetuned", model), ("base", base))}
+    swap = {name: swap_test(m, vision, held, critic, SWAP_MAX_KEYFRAMES, w.stride, w.sample_steps, w.guidance,
+                            c.seed) for name, m in (("finetuned", model), ("base", base))}
     horizon_s = [round((k + 1) * w.stride / CONTROL_HZ, 2) for k in range(w.eval_keyframes)]
     metric_lines({n: s["psnr_moving"] for n, s in summary.items()}, horizon_s, ctx.out_dir / "psnr_moving.png",
                  "PSNR on moving pixels (dB)", "held-out episodes, agentview + wrist")
@@ -172,7 +175,7 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="finetune_video", run=run, needs=("pretrain", "demos", "annotate"), version="2",
+    name="finetune_video", run=run, needs=("pretrain", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
           "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch", "worldmodel.stride",

@@ -74,7 +74,7 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="pretrain", run=run, needs=("play",), version="2",  # 2: sub-pixel decoder
+    name="pretrain", run=run, needs=("play",), version="3",  # 2: sub-pixel decoder; 3: two-bag text encoder
     doc="frozen vision encoder V (+ decoder) and the base video model, trained on play data",
     keys=("seed", "sim.image_size", "vision.channels", "vision.width", "vision.steps", "vision.batch", "vision.lr",
           "worldmodel.keyframes", "worldmodel.stride", "worldmodel.hidden", "worldmodel.blocks", "worldmodel.batch",
