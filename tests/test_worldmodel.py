@@ -107,6 +107,8 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
     fm = json.loads((ft / "metrics.json").read_text())
     assert set(fm["heldout"]) == {"finetuned", "base", "copy_first_frame"}
     assert all(len(v["psnr_moving"]) == 4 for v in fm["heldout"].values())
+    assert fm["swap_test"]["finetuned"]["pairs"] == fm["heldout_episodes"]  # every target scene has 2+ tasks
+    assert 0.0 <= fm["swap_test"]["finetuned"]["own_instruction_score"] <= 1.0
     stats = json.loads((syn / "synth_stats.json").read_text())
     records = [json.loads(line) for line in (syn / "all_rollouts.jsonl").read_text().splitlines()]
     assert stats["rollouts"] == len(records) == len({r["id"] for r in records})

@@ -1,0 +1,77 @@
+"""Video-model speed on this machine: generated frames/s (both views, decoded to pixels) and training step time.
+
+    python bench/synth_speed.py [--batch 32] [--keyframes 24] [--guidance 1.5] [--checkpoint-dir outputs/...]
+
+Speed does not depend on the weights, so by default it times a freshly built model of the default config;
+pass a `pretrain` stage dir to time the trained V and base model instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dreamfoca.vision.encoder import FrozenVision, VisionConfig, load_vision
+from dreamfoca.worldmodel.checkpoint import load_video_model
+from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
+from dreamfoca.worldmodel.train import LatentEpisode, flow_loss, make_batch, rollout
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, default=32)
+    ap.add_argument("--keyframes", type=int, default=24)
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--guidance", type=float, nargs="+", default=[1.0, 1.5])
+    ap.add_argument("--train-batch", type=int, default=32)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--checkpoint-dir", default="")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.checkpoint_dir:
+        vision = load_vision(Path(args.checkpoint_dir) / "vision.pt")
+        model, _ = load_video_model(Path(args.checkpoint_dir) / "video_base.pt")
+    else:
+        vision, model = FrozenVision(VisionConfig()).eval(), VideoModel(VideoModelConfig()).eval()
+    cfg = model.cfg
+    z0 = torch.randn(args.batch, 2, cfg.latent_channels, cfg.grid, cfg.grid)
+    prompts = ["put the red cube on the plate. Setting: a table"] * args.batch
+    result: dict = {"batch": args.batch, "keyframes": args.keyframes, "euler_steps": args.steps,
+                    "threads": args.threads, "hidden": cfg.hidden, "K": cfg.keyframes}
+    rollout(model, z0[:2], prompts[:2], keyframes=cfg.keyframes, steps=2)  # warm-up
+    for g in args.guidance:
+        start = time.perf_counter()
+        lat = rollout(model, z0, prompts, keyframes=args.keyframes, steps=args.steps, guidance=g)
+        gen_s = time.perf_counter() - start
+        start = time.perf_counter()
+        for v in range(2):
+            vision.decode(lat[:, v].reshape(-1, *lat.shape[3:]))
+        dec_s = time.perf_counter() - start
+        frames = args.batch * args.keyframes * 2
+        result[f"guidance_{g}"] = {"frames_per_s": round(frames / (gen_s + dec_s), 1),
+                                   "latent_frames_per_s": round(frames / gen_s, 1), "decode_s": round(dec_s, 2)}
+    episodes = [LatentEpisode(torch.randn(50, 2, cfg.latent_channels, cfg.grid, cfg.grid), "put the red cube")
+                for _ in range(8)]
+    rng = np.random.default_rng(0)
+    model.train()
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad])
+    times = []
+    for i in range(12):
+        start = time.perf_counter()
+        loss = flow_loss(model, *make_batch(episodes, model, args.train_batch, rng))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if i >= 2:
+            times.append(time.perf_counter() - start)
+    result["train_step_s"] = round(float(np.median(times)), 4)
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
