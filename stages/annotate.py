@@ -37,7 +37,7 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="annotate", run=run, needs=("demos",), version="1",
+    name="annotate", run=run, needs=("demos",), version="2",
     doc="seven-section structured descriptions and conditioning prompts for every demo episode",
     keys=("annotate.annotator", "annotate.openai.model", "annotate.openai.frames", "annotate.prompt_variations"),
     runtime_keys=("annotate.openai.base_url", "annotate.openai.timeout_s", "annotate.openai.max_retries",

@@ -187,10 +187,12 @@ class GroundedAnnotator:
                        f"{stats['min_height_cm']:.0f} cm only above its targets; {neighbour}.")
 
         corrections = int(np.sum(np.linalg.norm(action[:, :3], axis=1) < 0.15))
+        fine = f"{corrections} steps are small corrective motions" if corrections else "there are no corrective steps"
+        grip = (" The flat fingertip pads hold the cube by friction alone."
+                if any(e.kind == "grasp" for e in events) else "")
         focus = ("Fine control shows in the approach: " + ("; ".join(details) if details else
                  f"the gripper hovers within {stats['min_height_cm']:.0f} cm of its target")
-                 + f". About {corrections} steps are small corrective motions. The flat fingertip pads grip the "
-                 f"cube faces by friction alone.")
+                 + f"; {fine}.{grip}")
 
         goals = [_goal_sentence(g.kind, objects.get(_resolve(g.obj, named, task)),
                                 objects.get(_resolve(g.target, named, task)), positions,
