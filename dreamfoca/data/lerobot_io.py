@@ -14,8 +14,6 @@ import shutil
 from collections.abc import Iterable
 from pathlib import Path
 
-import numpy as np
-
 from dreamfoca.data.recording import Episode
 from dreamfoca.errors import UserFacingError
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
@@ -156,14 +154,3 @@ def check_video_files(root: Path, info: dict) -> None:
         if decoded < info["total_frames"]:
             raise DatasetError(f"videos for {key!r} in {root} hold {decoded} frames but the dataset has "
                                f"{info['total_frames']}: a file is truncated; rebuild the dataset")
-
-
-def episode_frames(ds, episode_index: int, key: str) -> np.ndarray:
-    """All frames of one episode for `key` as a numpy array (images as HWC uint8)."""
-    ep = ds.meta.episodes[episode_index]
-    start, end = int(ep["dataset_from_index"]), int(ep["dataset_to_index"])
-    frames = [ds[i][key] for i in range(start, end)]
-    arr = np.stack([f.numpy() for f in frames])
-    if arr.ndim == 4 and arr.shape[1] == 3:  # CHW float in [0, 1] -> HWC uint8
-        arr = (arr.transpose(0, 2, 3, 1) * 255).round().clip(0, 255).astype(np.uint8)
-    return arr
