@@ -76,7 +76,7 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
         if lacks:
             raise DatasetError(f"episode {count} ({ep.task_name}) lacks {lacks} but the dataset is being written "
                                f"with them; give every episode the same fields")
-        for t in range(len(ep.images[CAMERAS[0]])):
+        for t in range(len(ep)):
             frame = {IMAGE_KEY.format(c): ep.images[c][t] for c in CAMERAS}
             if with_roi:
                 frame.update({ROI_KEY.format(c): ep.roi[c][t] for c in CAMERAS})

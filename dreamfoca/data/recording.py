@@ -30,7 +30,8 @@ class Episode:
     meta: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
-        return len(self.action)
+        """Frames in the episode (synthetic and imported episodes may have no actions)."""
+        return len(next(iter(self.images.values())))
 
     def save(self, path: Path) -> None:
         """Write atomically (temp file, then rename) so an interrupted run never leaves a half episode."""
