@@ -77,3 +77,44 @@ synth:
 
 critic:
   threshold: 0.5           # keep a rollout when instruction x consistency >= threshold
+
+policy:                # the VLA every policy stage trains (same optimiser, steps and seeding for every method)
+  hidden: 128
+  heads: 4
+  layers: 3            # transformer F over [text, image, r_exp, r_imp]
+  expert_layers: 2     # flow-matching action expert (cross-attends to every F output)
+  chunk: 8             # actions predicted per call
+  execute: 4           # receding horizon: actions executed before re-planning
+  flow_steps: 10       # Euler steps at inference
+  batch: 64
+  lr: 0.0003
+  steps: 3000          # adaptation steps on the target demos (baseline, foca, phase2, igm)
+  pretrain_steps: 6000 # pretrain_policy on play
+  init: pretrained     # pretrained (from pretrain_policy) | scratch
+  checkpoint_every: 500
+
+foca:
+  losses: fm+exp+imp   # stage foca: '+'-joined terms of fm, exp, imp
+  n_exp: 8             # explicit tokens (n_exp / 2 per view)
+  exp_init: adaptive   # adaptive (from V's pooled features) | random
+  exp_weight: 0.1
+  imp_weight: 0.1
+  temperature: 0.1
+  gamma: 0.9           # future offset k ~ truncated Geometric(1 - gamma) on 1..k_max
+  k_max: 20
+  future_frames: 1     # 1: single future frame; 3: t+k, t+2k, t+3k (multi-frame variant)
+  roi_grid: 3          # N_p = roi_grid^2 future patch features per view
+
+phase1:                # FOCA pre-training on synthetic videos only (no actions, no L_fm)
+  losses: imp+exp
+  steps: 2000
+
+phase2:                # from phase1, co-train on the regime's real demos
+  losses: fm+imp
+
+evaluate:
+  policy: baseline     # which policy stage to evaluate
+  suite: target        # target: the 10 target tasks | play: held-out play skills (pretrain_policy's zero-shot check)
+  horizon_factor: 1.5  # step limit per task = factor x the longest expert demo of that task
+  videos: 4            # rollout mp4s written
+  envs: 50             # simulators stepped in lockstep (one batched policy call for all)

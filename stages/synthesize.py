@@ -13,7 +13,6 @@ import json
 import math
 import os
 
-import av
 import numpy as np
 import torch
 from tqdm import tqdm
@@ -21,7 +20,7 @@ from tqdm import tqdm
 from dreamfoca.annotate.caption import synthesis_prompt
 from dreamfoca.data import grounder
 from dreamfoca.data.lerobot_io import write_dataset
-from dreamfoca.data.preview import frame_grid
+from dreamfoca.data.preview import frame_grid, write_preview_mp4
 from dreamfoca.data.recording import Episode
 from dreamfoca.data.suite_dataset import write_jsonl_atomic
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
@@ -59,21 +58,6 @@ def _save_npz(path, **arrays) -> None:
     np.savez_compressed(buf, **arrays)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
-
-
-def write_preview_mp4(frames: dict[str, np.ndarray], path, fps: int, scale: int = 3) -> None:
-    """Side-by-side agentview | wrist video, upscaled for viewing (H.264)."""
-    both = np.concatenate([frames[c] for c in CAMERAS], axis=2).repeat(scale, 1).repeat(scale, 2)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.mp4")
-    with av.open(str(tmp), "w") as out:
-        stream = out.add_stream("libx264", rate=fps)
-        stream.width, stream.height, stream.pix_fmt = both.shape[2], both.shape[1], "yuv420p"
-        for f in both:
-            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
-                out.mux(packet)
-        for packet in stream.encode():
-            out.mux(packet)
     os.replace(tmp, path)
 
 

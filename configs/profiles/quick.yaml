@@ -15,3 +15,8 @@ worldmodel:
   eval_keyframes: 12
 synth:
   rollouts_per_episode: 2
+policy:
+  pretrain_steps: 5000
+  steps: 2000
+phase1:
+  steps: 1000

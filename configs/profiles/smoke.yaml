@@ -18,3 +18,16 @@ synth:
   rollouts_per_episode: 1
   max_keyframes: 6
   previews: 2
+policy:
+  hidden: 32
+  heads: 2
+  layers: 1
+  expert_layers: 1
+  batch: 16
+  steps: 20
+  pretrain_steps: 20
+  checkpoint_every: 10
+phase1:
+  steps: 10
+evaluate:
+  horizon_factor: 0.3

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+import av
 import numpy as np
 
 from dreamfoca.data.recording import Episode
@@ -40,3 +41,18 @@ def frame_grid(frames: list[np.ndarray], cols: int) -> np.ndarray:
     for i, f in enumerate(frames):
         grid[(i // cols) * h:(i // cols + 1) * h, (i % cols) * w:(i % cols + 1) * w] = f
     return grid
+
+
+def write_preview_mp4(frames: dict[str, np.ndarray], path, fps: int, scale: int = 3) -> None:
+    """Side-by-side agentview | wrist video, upscaled for viewing (H.264)."""
+    both = np.concatenate([frames[c] for c in CAMERAS], axis=2).repeat(scale, 1).repeat(scale, 2)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.mp4")
+    with av.open(str(tmp), "w") as out:
+        stream = out.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = both.shape[2], both.shape[1], "yuv420p"
+        for f in both:
+            for packet in stream.encode(av.VideoFrame.from_ndarray(f, format="rgb24")):
+                out.mux(packet)
+        for packet in stream.encode():
+            out.mux(packet)
+    os.replace(tmp, path)

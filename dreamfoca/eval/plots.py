@@ -43,3 +43,18 @@ def metric_lines(series: dict[str, list[float]], x: list[float], path: Path, yla
     ax.set_title(title)
     ax.legend()
     _save(fig, path)
+
+
+def success_bars(per_task: dict[str, dict], path: Path, title: str = "") -> None:
+    """Per-task success rate with its Wilson 95% interval as error bars."""
+    names = list(per_task)
+    rates = np.array([per_task[n]["success_rate"] for n in names])
+    lo = np.array([per_task[n]["ci95"][0] for n in names])
+    hi = np.array([per_task[n]["ci95"][1] for n in names])
+    fig, ax = plt.subplots(figsize=(max(6, 0.6 * len(names)), 3.8))
+    ax.bar(range(len(names)), rates, yerr=[rates - lo, hi - rates], capsize=3, color="#4c72b0")
+    ax.set_xticks(range(len(names)), names, rotation=60, ha="right", fontsize=7)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate")
+    ax.set_title(title, fontsize=8)
+    _save(fig, path)

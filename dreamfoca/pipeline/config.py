@@ -14,7 +14,10 @@ from omegaconf import DictConfig, OmegaConf
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 CHOICES: dict[str, tuple] = {"regime": (10, 40, 100), "annotate.annotator": ("grounded", "openai"),
-                             "worldmodel.variant": ("full", "lora")}
+                             "worldmodel.variant": ("full", "lora"), "policy.init": ("pretrained", "scratch"),
+                             "foca.exp_init": ("adaptive", "random"),
+                             "evaluate.policy": ("pretrain_policy", "baseline", "foca", "phase1", "phase2"),
+                             "evaluate.suite": ("target", "play")}
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {
     "stage": None, "profile": "", "force": False, "dry_run": False, "list": False,

@@ -37,6 +37,11 @@ class Rule:
     files: tuple[str, ...] = ()  # repo files (e.g. prompt templates) whose content the outputs depend on
     version: str = "1"
     doc: str = ""
+    # needs that depend on the config (evaluate's policy=..., init=scratch): cfg -> extra/replacement needs
+    dynamic_needs: Callable[[DictConfig], tuple[str, ...]] | None = None
+
+    def needs_for(self, cfg: DictConfig) -> tuple[str, ...]:
+        return self.dynamic_needs(cfg) if self.dynamic_needs is not None else self.needs
 
 
 @dataclass
@@ -116,7 +121,7 @@ def plan(target: str, cfg: DictConfig, outputs: Path, force: bool = False) -> li
             raise ValueError(f"cycle in stage needs: {' -> '.join(trail + (name,))}")
         if name in order:
             return
-        for need in get_rule(name).needs:
+        for need in get_rule(name).needs_for(cfg):
             visit(need, trail + (name,))
         order.append(name)
 
@@ -125,7 +130,7 @@ def plan(target: str, cfg: DictConfig, outputs: Path, force: bool = False) -> li
     planned: list[PlannedStage] = []
     for name in order:
         rule = RULES[name]
-        h = stage_hash(rule, cfg, {n: hashes[n] for n in rule.needs})
+        h = stage_hash(rule, cfg, {n: hashes[n] for n in rule.needs_for(cfg)})
         hashes[name] = h
         out_dir = outputs / name / h
         if force and name == target:
@@ -163,7 +168,7 @@ def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> N
             shutil.rmtree(p.out_dir)
         p.out_dir.mkdir(parents=True, exist_ok=True)
         ctx = StageContext(rule=p.rule, cfg=select(cfg, [*p.rule.keys, *p.rule.runtime_keys]), out_dir=p.out_dir,
-                           inputs={n: dirs[n] for n in p.rule.needs}, workers=workers,
+                           inputs={n: dirs[n] for n in p.rule.needs_for(cfg)}, workers=workers,
                            logger=_file_logger(p.out_dir, p.rule.name))
         log.info("run %s -> %s", p.rule.name, p.out_dir)
         ctx.logger.info("start %s %s", p.rule.name, p.hash)
@@ -175,7 +180,7 @@ def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> N
         write_json_atomic(p.out_dir / "done.json", {
             "stage": p.rule.name, "hash": p.hash, "version": p.rule.version,
             "config": OmegaConf.to_container(ctx.cfg, resolve=True),
-            "upstream": {n: str(dirs[n]) for n in p.rule.needs},
+            "upstream": {n: str(dirs[n]) for n in p.rule.needs_for(cfg)},
             "outputs": list(p.rule.outputs), "seconds": round(time.time() - start, 2),
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
         })
@@ -187,7 +192,8 @@ def describe_rules() -> str:
     for name in sorted(RULES):
         r = RULES[name]
         lines.append(f"{name}: {r.doc}")
-        lines.append(f"  needs:   {', '.join(r.needs) or '-'}")
+        dyn = " (+ depends on the config)" if r.dynamic_needs else ""
+        lines.append(f"  needs:   {', '.join(r.needs) or '-'}{dyn}")
         lines.append(f"  keys:    {', '.join(r.keys) or '-'}")
         if r.runtime_keys:
             lines.append(f"  runtime: {', '.join(r.runtime_keys)} (not hashed)")

@@ -1,0 +1,1 @@
+"""The policy: a small VLA (transformer F + flow-matching action expert) with FOCA's future tokens."""

@@ -1,0 +1,132 @@
+"""Policy training data: V features of every frame (from the shared feature cache) plus state, actions and
+interaction boxes, and the minibatch sampler (action chunks, FOCA future offsets).
+
+Any LeRobot dataset with the data-contract keys works; which keys are required depends on the losses: the
+flow-matching loss needs `action` and `observation.state`, the explicit loss needs `observation.roi.*`, the
+implicit loss falls back to whole-image pooling without boxes.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dreamfoca.data.frames import episode_slices
+from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, DatasetError, open_dataset
+from dreamfoca.policy.foca import future_indices, sample_future_offsets
+from dreamfoca.sim.env import CAMERAS
+from dreamfoca.vision.encoder import FrozenVision
+from dreamfoca.worldmodel.data import encoded_dataset
+
+log = logging.getLogger("dreamfoca.policy")
+
+
+@dataclass
+class PolicyData:
+    grids: torch.Tensor               # (N, views, C, h, w) standardised V features, every frame
+    state: torch.Tensor | None        # (N, 4)
+    action: torch.Tensor | None       # (N, 4)
+    roi: torch.Tensor | None          # (N, views, 4) boxes in [0, 1]; zeros = unknown / empty
+    starts: np.ndarray                # (E,) first frame of each episode
+    ends: np.ndarray                  # (E,) one past its last frame
+    instructions: list[str]           # (E,)
+    task_ids: np.ndarray              # (E,) equal ids <=> equal instruction
+
+    @property
+    def frames(self) -> int:
+        return len(self.grids)
+
+    @property
+    def episodes(self) -> int:
+        return len(self.starts)
+
+
+def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path,
+                     episodes: list[int] | None = None, need_actions: bool = True, need_roi: bool = False
+                     ) -> PolicyData:
+    """Read a LeRobot dataset (optionally a subset of its episodes) into a PolicyData."""
+    required = [IMAGE_KEY.format(c) for c in CAMERAS]
+    required += ["action", "observation.state"] if need_actions else []
+    if need_roi:
+        required += [ROI_KEY.format(c) for c in CAMERAS]
+    try:
+        ds = open_dataset(root, required=required, check_videos=False)
+    except DatasetError as e:
+        if need_roi and "observation.roi" in str(e):
+            raise DatasetError(f"{e}. The explicit FOCA loss needs interaction boxes: record them "
+                               f"(demos do) or run the grounder, or turn the loss off (losses without 'exp')"
+                               ) from None
+        raise
+    latents = encoded_dataset(root, vision, vision_hash, cache_dir)
+    slices = episode_slices(ds)
+    picked = list(range(len(slices))) if episodes is None else list(episodes)
+    bad = [i for i in picked if not 0 <= i < len(slices)]
+    if bad:
+        raise DatasetError(f"episode indices {bad[:5]} are not in {root} ({len(slices)} episodes)")
+    cols = ds.hf_dataset.column_names
+
+    def column(key: str) -> torch.Tensor | None:
+        if key not in cols:
+            return None
+        values = torch.tensor(np.asarray(ds.hf_dataset[key], dtype=np.float32))
+        return torch.cat([values[slices[i]] for i in picked]) if picked else values[:0]
+
+    roi = None
+    if all(ROI_KEY.format(c) in cols for c in CAMERAS):
+        roi = torch.stack([column(ROI_KEY.format(c)) for c in CAMERAS], dim=1)
+    else:
+        log.info("dataset %s has no interaction boxes: implicit targets pool the whole image", root)
+    lengths = np.array([slices[i].stop - slices[i].start for i in picked], dtype=np.int64)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    instructions = [ds.meta.episodes[i]["tasks"][0] for i in picked]
+    ids = {t: j for j, t in enumerate(sorted(set(instructions)))}
+    return PolicyData(
+        grids=torch.cat([latents[i] for i in picked]), state=column("observation.state"),
+        action=column("action") if need_actions else None, roi=roi, starts=starts, ends=starts + lengths,
+        instructions=instructions, task_ids=np.array([ids[t] for t in instructions], dtype=np.int64))
+
+
+@dataclass(frozen=True)
+class FutureSpec:
+    gamma: float = 0.9      # k ~ truncated Geometric(1 - gamma) on 1..k_max
+    k_max: int = 20
+    frames: int = 1         # 1: the single future frame t+k; >1: t+k, t+2k, ... (the multi-frame variant)
+
+
+@dataclass
+class Batch:
+    grids: torch.Tensor                    # (B, views, C, h, w) at t
+    texts: list[str]
+    task_ids: torch.Tensor                 # (B,)
+    state: torch.Tensor | None = None      # (B, 4)
+    actions: torch.Tensor | None = None    # (B, H, 4)
+    action_valid: torch.Tensor | None = None  # (B, H) False past the episode end
+    future_grids: torch.Tensor | None = None  # (B, frames, views, C, h, w)
+    future_boxes: torch.Tensor | None = None  # (B, frames, views, 4)
+
+
+def sample_batch(data: PolicyData, batch: int, rng: np.random.Generator, chunk: int,
+                 future: FutureSpec | None = None) -> Batch:
+    """Uniform over frames; the action chunk a_t..a_{t+H-1} (masked past the end) and, for FOCA, futures."""
+    ep = np.searchsorted(data.ends, rng.integers(0, data.frames, batch), side="right")
+    t = data.starts[ep] + (rng.random(batch) * (data.ends[ep] - data.starts[ep])).astype(np.int64)
+    out = Batch(grids=data.grids[t], texts=[data.instructions[e] for e in ep],
+                task_ids=torch.from_numpy(data.task_ids[ep]))
+    if data.action is not None:
+        idx = t[:, None] + np.arange(chunk)[None]
+        valid = idx < data.ends[ep][:, None]
+        idx = np.minimum(idx, data.ends[ep][:, None] - 1)
+        out.actions = data.action[idx]
+        out.action_valid = torch.from_numpy(valid)
+        out.state = data.state[t]
+    if future is not None:
+        k = sample_future_offsets(rng, batch, future.gamma, future.k_max)
+        fidx = future_indices(t, k, data.ends[ep] - 1, future.frames)
+        out.future_grids = data.grids[fidx]
+        out.future_boxes = data.roi[fidx] if data.roi is not None else torch.zeros(batch, future.frames,
+                                                                                    data.grids.shape[1], 4)
+    return out
