@@ -197,21 +197,21 @@ register(Rule(
     dynamic_needs=_adaptation_needs("pretrain", "demos"),
     doc="the pi0-like baseline: flow matching only, on the regime's real demos",
     keys=(*POLICY_KEYS, "vision.channels", "regime", "policy.steps", "policy.init"),
-    runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS))
+    runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="foca", run=run_foca, needs=("pretrain", "demos", "pretrain_policy"), version="1",
     dynamic_needs=_adaptation_needs("pretrain", "demos"),
     doc="FOCA on real demos only (foca.losses: fm+imp | fm+exp | fm+exp+imp)",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "foca.losses"),
-    runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS))
+    runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="1",
     dynamic_needs=_adaptation_needs("pretrain", "synthesize"),
     doc="FOCA phase 1: implicit (+ explicit) future losses on synthetic videos only, no action loss",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "phase1.steps", "phase1.losses", "policy.init"),
-    runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS))
+    runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="phase2", run=run_phase2, needs=("pretrain", "demos", "phase1"), version="1",
     doc="FOCA phase 2: from phase 1, co-train on the regime's real demos (phase2.losses)",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "phase2.losses"),
-    runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS))
+    runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))

@@ -11,8 +11,7 @@ import torch
 from dreamfoca.eval.stats import wilson_interval
 from dreamfoca.policy.data import Batch
 from dreamfoca.policy.flow import euler_sample, noisy_chunk, sample_rho
-from dreamfoca.policy.foca import (future_indices, geometric_pmf, info_nce, region_pool, roi_align,
-                                   sample_future_offsets)
+from dreamfoca.policy.foca import future_indices, geometric_pmf, info_nce, region_pool, roi_align, sample_future_offsets
 from dreamfoca.policy.losses import LossWeights, parse_losses, policy_losses
 from dreamfoca.policy.model import VLA, PolicyConfig
 

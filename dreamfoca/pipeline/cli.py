@@ -19,6 +19,18 @@ def _setup_environment(outputs: Path) -> None:
     os.environ.setdefault("HF_LEROBOT_HOME", str(outputs / ".hf" / "lerobot"))
 
 
+def init_distributed() -> None:
+    """Under torchrun / accelerate launch: one process group (NCCL on GPUs, gloo on CPUs)."""
+    from datetime import timedelta
+
+    import torch
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend=backend, timeout=timedelta(hours=6))  # upstream stages run on rank 0
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     logging.getLogger("dreamfoca").setLevel(logging.INFO)
@@ -45,7 +57,10 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     import torch
 
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    local = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
+    torch.set_num_threads(max(1, (os.cpu_count() or 1) // local))
+    if int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        init_distributed()
     try:
         execute(planned, cfg, workers=control["workers"])
     except UserFacingError as e:

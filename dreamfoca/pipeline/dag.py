@@ -37,6 +37,8 @@ class Rule:
     files: tuple[str, ...] = ()  # repo files (e.g. prompt templates) whose content the outputs depend on
     version: str = "1"
     doc: str = ""
+    # runs on every rank under torchrun (DDP training); other stages run on rank 0 while the rest wait
+    distributed: bool = False
     # needs that depend on the config (evaluate's policy=..., init=scratch): cfg -> extra/replacement needs
     dynamic_needs: Callable[[DictConfig], tuple[str, ...]] | None = None
 
@@ -158,33 +160,65 @@ def _file_logger(out_dir: Path, name: str) -> logging.Logger:
     return logger
 
 
+def _rank() -> tuple[int, int]:
+    import torch.distributed as dist
+
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def _barrier(size: int) -> None:
+    if size > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
 def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> None:
+    """Run the planned stages in order. Under torchrun, rank 0 owns the files; `distributed` rules train on
+    every rank, the others run on rank 0 while the remaining ranks wait at a barrier."""
+    rank, size = _rank()
     dirs = {p.rule.name: p.out_dir for p in planned}
     for p in planned:
         if not p.needs_run:
-            log.info("skip %s (done: %s)", p.rule.name, p.out_dir)
+            if rank == 0:
+                log.info("skip %s (done: %s)", p.rule.name, p.out_dir)
             continue
-        if p.status in ("forced", "stale") and p.out_dir.exists():
-            shutil.rmtree(p.out_dir)
-        p.out_dir.mkdir(parents=True, exist_ok=True)
-        ctx = StageContext(rule=p.rule, cfg=select(cfg, [*p.rule.keys, *p.rule.runtime_keys]), out_dir=p.out_dir,
-                           inputs={n: dirs[n] for n in p.rule.needs_for(cfg)}, workers=workers,
-                           logger=_file_logger(p.out_dir, p.rule.name))
+        if rank == 0:
+            if p.status in ("forced", "stale") and p.out_dir.exists():
+                shutil.rmtree(p.out_dir)
+            p.out_dir.mkdir(parents=True, exist_ok=True)
+        _barrier(size)
+        participates = rank == 0 or p.rule.distributed
+        if participates:
+            _run_stage(p, cfg, dirs, workers, rank)
+        _barrier(size)
+
+
+def _run_stage(p: PlannedStage, cfg: DictConfig, dirs: dict[str, Path], workers: int, rank: int) -> None:
+    needs = p.rule.needs_for(cfg)
+    logger = _file_logger(p.out_dir, p.rule.name) if rank == 0 else logging.getLogger(f"dreamfoca.rank{rank}")
+    ctx = StageContext(rule=p.rule, cfg=select(cfg, [*p.rule.keys, *p.rule.runtime_keys]), out_dir=p.out_dir,
+                       inputs={n: dirs[n] for n in needs}, workers=workers, logger=logger)
+    if rank == 0:
         log.info("run %s -> %s", p.rule.name, p.out_dir)
         ctx.logger.info("start %s %s", p.rule.name, p.hash)
-        start = time.time()
-        p.rule.run(ctx)
-        missing = [o for o in p.rule.outputs if not (p.out_dir / o).exists()]
-        if missing:
-            raise RuntimeError(f"stage {p.rule.name} finished without writing {missing}; not marking it done")
-        write_json_atomic(p.out_dir / "done.json", {
-            "stage": p.rule.name, "hash": p.hash, "version": p.rule.version,
-            "config": OmegaConf.to_container(ctx.cfg, resolve=True),
-            "upstream": {n: str(dirs[n]) for n in p.rule.needs_for(cfg)},
-            "outputs": list(p.rule.outputs), "seconds": round(time.time() - start, 2),
-            "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
-        })
-        log.info("done %s in %.1fs", p.rule.name, time.time() - start)
+    start = time.time()
+    p.rule.run(ctx)
+    if rank != 0:
+        return
+    missing = [o for o in p.rule.outputs if not (p.out_dir / o).exists()]
+    if missing:
+        raise RuntimeError(f"stage {p.rule.name} finished without writing {missing}; not marking it done")
+    write_json_atomic(p.out_dir / "done.json", {
+        "stage": p.rule.name, "hash": p.hash, "version": p.rule.version,
+        "config": OmegaConf.to_container(ctx.cfg, resolve=True),
+        "upstream": {n: str(dirs[n]) for n in needs},
+        "outputs": list(p.rule.outputs), "seconds": round(time.time() - start, 2),
+        "finished": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    })
+    log.info("done %s in %.1fs", p.rule.name, time.time() - start)
 
 
 def describe_rules() -> str:

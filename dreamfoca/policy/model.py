@@ -38,6 +38,7 @@ class PolicyConfig:
     exp_init: str = "adaptive"  # adaptive: e_j + W_exp(Pool(V(I_t^i))) | random: learnable e_j only
     roi_grid: int = 3       # N_p = roi_grid² future patch features predicted per view
     exp_blocks: int = 2     # P_exp depth
+    exp_width: int = 64     # P_exp width (a narrow decoder keeps FOCA's step-time overhead small)
 
     @property
     def image_tokens(self) -> int:
@@ -130,12 +131,13 @@ class VLA(nn.Module):
                 raise ValueError(f"n_exp={cfg.n_exp} must be a multiple of the {cfg.views} views")
             self.exp_tokens = nn.Parameter(torch.randn(cfg.n_exp, d) * 0.02)
             self.exp_from_v = nn.Linear(cfg.channels, d) if cfg.exp_init == "adaptive" else None
-            n_p = cfg.roi_grid ** 2
-            self.exp_queries = nn.Parameter(torch.randn(n_p, d) * 0.02)
-            self.box_pe = nn.Sequential(nn.Linear(4, d), nn.SiLU(), nn.Linear(d, d))
-            self.exp_view = nn.Parameter(torch.randn(cfg.views, d) * 0.02)
-            self.exp_decoder = nn.ModuleList(Block(d, cfg.heads) for _ in range(cfg.exp_blocks))
-            self.exp_out = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, cfg.channels))
+            n_p, w = cfg.roi_grid ** 2, cfg.exp_width
+            self.exp_in = nn.Linear(d, w)
+            self.exp_queries = nn.Parameter(torch.randn(n_p, w) * 0.02)
+            self.box_pe = nn.Sequential(nn.Linear(4, w), nn.SiLU(), nn.Linear(w, w))
+            self.exp_view = nn.Parameter(torch.randn(cfg.views, w) * 0.02)
+            self.exp_decoder = nn.ModuleList(Block(w, cfg.heads) for _ in range(cfg.exp_blocks))
+            self.exp_out = nn.Sequential(nn.LayerNorm(w), nn.Linear(w, cfg.channels))
         if cfg.implicit:
             self.imp_from_v = nn.Linear(cfg.channels, d)  # W_imp, shared across views
             self.imp_view = nn.Parameter(torch.randn(cfg.views, d) * 0.02)
@@ -196,7 +198,7 @@ class VLA(nn.Module):
         cfg = self.cfg
         b = exp_out.shape[0]
         per_view = cfg.n_exp // cfg.views
-        tokens = exp_out.view(b, cfg.views, per_view, -1) + self.exp_view[None, :, None]
+        tokens = self.exp_in(exp_out).view(b, cfg.views, per_view, -1) + self.exp_view[None, :, None]
         queries = self.exp_queries[None, None] + self.box_pe(future_boxes)[:, :, None]  # (B, views, N_p, d)
         x = torch.cat([tokens, queries], dim=2).flatten(0, 1)
         for blk in self.exp_decoder:

@@ -1,0 +1,1 @@
+"""DreamGen's comparison branch: an inverse dynamics model that pseudo-labels synthetic videos."""

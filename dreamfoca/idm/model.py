@@ -1,0 +1,81 @@
+"""The inverse dynamics model: V features of frames t and t+H (both views) -> the action chunk a_t..a_{t+H-1}.
+
+Regression (MSE) by default; `objective=flow` trains a flow-matching head instead (DreamGen's choice) with
+the same encoder, so the two can be compared on the same held-out episodes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from dreamfoca.policy.flow import euler_sample, noisy_chunk, sample_rho
+from dreamfoca.policy.model import Block, timestep_embedding
+
+
+@dataclass(frozen=True)
+class IDMConfig:
+    channels: int = 32
+    grid: int = 8
+    views: int = 2
+    action_dim: int = 4
+    horizon: int = 8          # H: frame offset in control steps = actions predicted
+    hidden: int = 128
+    heads: int = 4
+    layers: int = 2
+    objective: str = "regression"  # regression | flow
+
+
+class InverseDynamics(nn.Module):
+    def __init__(self, cfg: IDMConfig):
+        super().__init__()
+        self.cfg = cfg
+        d = cfg.hidden
+        self.patch = nn.Conv2d(cfg.channels, d, kernel_size=2, stride=2)
+        n_tokens = 2 * cfg.views * (cfg.grid // 2) ** 2
+        self.pos = nn.Parameter(torch.randn(n_tokens, d) * 0.02)
+        self.blocks = nn.ModuleList(Block(d, cfg.heads) for _ in range(cfg.layers))
+        self.norm = nn.LayerNorm(d)
+        out = cfg.horizon * cfg.action_dim
+        if cfg.objective == "flow":
+            self.time = nn.Sequential(nn.Linear(d, d), nn.SiLU())
+            self.head = nn.Sequential(nn.Linear(2 * d + out, 2 * d), nn.SiLU(), nn.Linear(2 * d, 2 * d), nn.SiLU(),
+                                      nn.Linear(2 * d, out))
+        else:
+            self.head = nn.Sequential(nn.Linear(d, 2 * d), nn.SiLU(), nn.Linear(2 * d, out))
+
+    def features(self, pair: torch.Tensor) -> torch.Tensor:
+        """pair: (B, 2 frames, views, C, h, w) standardised V grids -> pooled (B, d)."""
+        b = pair.shape[0]
+        x = self.patch(pair.flatten(0, 2)).flatten(2).transpose(1, 2).reshape(b, -1, self.cfg.hidden) + self.pos
+        for blk in self.blocks:
+            x = blk(x)
+        return self.norm(x).mean(dim=1)
+
+    def loss(self, pair: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+        """Masked per-step loss; actions (B, H, A), valid (B, H)."""
+        h = self.features(pair)
+        if self.cfg.objective == "flow":
+            rho = sample_rho(len(pair))
+            noisy, target = noisy_chunk(actions, rho, torch.randn_like(actions))
+            pred = self._velocity(h, noisy, rho)
+        else:
+            pred, target = self.head(h).view_as(actions), actions
+        err = ((pred - target) ** 2).mean(-1)
+        m = valid.float()
+        return (err * m).sum() / m.sum().clamp_min(1.0)
+
+    def _velocity(self, h: torch.Tensor, noisy: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
+        t = self.time(timestep_embedding(rho, self.cfg.hidden))
+        return self.head(torch.cat([h, t, noisy.flatten(1)], dim=1)).view_as(noisy)
+
+    @torch.no_grad()
+    def predict(self, pair: torch.Tensor, steps: int = 10, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, H, A) action chunks for frame pairs."""
+        h = self.features(pair)
+        shape = (len(pair), self.cfg.horizon, self.cfg.action_dim)
+        if self.cfg.objective == "flow":
+            return euler_sample(lambda x, r: self._velocity(h, x, r), shape, steps=steps, generator=generator)
+        return self.head(h).view(shape)

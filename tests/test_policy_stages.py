@@ -1,0 +1,202 @@
+"""Policy stages end to end on the smoke profile: train, evaluate closed-loop, phases, DDP, failure modes."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+import torch
+
+from dreamfoca.data.lerobot_io import DatasetError
+from dreamfoca.pipeline.cli import main
+from dreamfoca.policy.data import FutureSpec, PolicyData, load_policy_data
+from dreamfoca.policy.losses import LossWeights
+from dreamfoca.policy.model import VLA, PolicyConfig
+from dreamfoca.policy.train import TrainingDiverged, TrainSpec, train_policy
+from dreamfoca.sim.tasks import TARGET_TASKS
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _only(path: Path) -> Path:
+    (d,) = [p for p in path.iterdir() if (p / "done.json").exists()]
+    return d
+
+
+def _stage_dirs(outputs: Path, stage: str) -> list[Path]:
+    return sorted(p for p in (outputs / stage).iterdir() if (p / "done.json").exists())
+
+
+@pytest.fixture(scope="module")
+def foca_eval(smoke_demos) -> Path:
+    outputs = smoke_demos.parents[1]
+    assert main(["stage=evaluate", "profile=smoke", f"outputs={outputs}", "evaluate.policy=foca"]) == 0
+    return outputs
+
+
+def test_evaluate_reports_every_task_with_wilson_intervals_and_videos(foca_eval, smoke_demos):
+    (ev,) = [d for d in _stage_dirs(foca_eval, "evaluate")
+             if json.loads((d / "metrics.json").read_text())["policy_stage"] == "foca"]
+    m = json.loads((ev / "metrics.json").read_text())
+    assert set(m["per_task"]) == set(TARGET_TASKS)
+    seeds = json.loads((smoke_demos / "eval_seeds.json").read_text())
+    assert m["seeds"] == seeds["seeds"][:5] and min(m["seeds"]) >= seeds["demo_seed_range"][1]
+    for task, row in m["per_task"].items():
+        assert row["trials"] == 5
+        lo, hi = row["ci95"]
+        assert 0.0 <= lo <= row["success_rate"] <= hi <= 1.0
+        assert row["mean_steps"] <= m["horizons"][task]
+    assert m["trials"] == 50 and 0.0 <= m["mean_success"] <= 1.0
+    with open(ev / "trials.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 50 and sum(int(r["success"]) for r in rows) == m["successes"]
+    videos = sorted((ev / "videos").glob("*.mp4"))
+    assert len(videos) == 4 and [v.name for v in videos] == m["videos"]
+    with av.open(str(videos[0])) as c:
+        frames = sum(1 for _ in c.decode(video=0))
+    task = videos[0].name.split("_seed")[0]
+    steps = {int(r["seed"]): int(r["steps"]) for r in rows if r["task"] == task}
+    assert frames == steps[int(videos[0].name.split("_seed")[1].split("_")[0])] + 1
+
+
+def test_foca_starts_from_the_base_vla_and_adds_only_foca_parameters(foca_eval):
+    base = _only(foca_eval / "pretrain_policy")
+    foca = _only(foca_eval / "foca")
+    mb = json.loads((base / "metrics.json").read_text())
+    mf = json.loads((foca / "metrics.json").read_text())
+    assert mf["losses"] == ["exp", "fm", "imp"] and mf["init"] == "pretrained"
+    assert mf["parameters"] - mf["foca_parameters"] == mb["parameters"] > 0 and mf["foca_parameters"] > 0
+    done = json.loads((foca / "done.json").read_text())
+    assert done["upstream"]["pretrain_policy"] == str(base)
+    assert not (foca / "train_state.pt").exists()  # the resume state is dropped once the policy is written
+    assert all(np.isfinite(v) for v in mf["final_loss"].values())
+
+
+def test_scratch_init_does_not_need_the_base(foca_eval, capsys):
+    assert main(["stage=baseline", "profile=smoke", f"outputs={foca_eval}", "policy.init=scratch",
+                 "dry_run=true"]) == 0
+    plan = capsys.readouterr().out
+    assert "baseline" in plan and "pretrain_policy" not in plan
+
+
+def test_phase1_on_synthetic_videos_then_phase2_on_demos(smoke_synth):
+    assert main(["stage=phase2", "profile=smoke", f"outputs={smoke_synth}"]) == 0
+    p1 = json.loads((_only(smoke_synth / "phase1") / "metrics.json").read_text())
+    p2 = json.loads((_only(smoke_synth / "phase2") / "metrics.json").read_text())
+    assert p1["losses"] == ["exp", "imp"] and "fm" not in p1["final_loss"]
+    synth_info = json.loads((_only(smoke_synth / "synthesize") / "dataset" / "meta" / "info.json").read_text())
+    assert p1["train_frames"] == synth_info["total_frames"]
+    assert p2["losses"] == ["fm", "imp"] and p2["init"] == "phase1"
+    assert p2["parameters"] == p1["parameters"]
+
+
+def test_phase1_refuses_an_action_loss(smoke_synth, capsys):
+    assert main(["stage=phase1", "profile=smoke", f"outputs={smoke_synth}", "phase1.losses=imp+fm"]) == 2
+    assert "no actions" in capsys.readouterr().err
+
+
+def test_explicit_loss_without_boxes_is_a_clear_error(smoke_demos, tmp_path):
+    """A dataset without observation.roi.*: explicit -> error naming the fix; implicit falls back (logged)."""
+    from dreamfoca.data.lerobot_io import write_dataset
+    from dreamfoca.data.recording import record_episode
+    from dreamfoca.sim.env import TabletopEnv
+    from dreamfoca.vision.encoder import FrozenVision, VisionConfig
+
+    env = TabletopEnv("object_red_plate", image_size=64, max_steps=80)
+    ep = record_episode(env, 7)
+    root = tmp_path / "no_roi"
+    write_dataset([ep], root, 64, with_roi=False)
+    vision = FrozenVision(VisionConfig())
+    with pytest.raises(DatasetError, match="explicit FOCA loss needs interaction boxes"):
+        load_policy_data(root, vision, "v0", tmp_path / "cache", need_roi=True)
+    data = load_policy_data(root, vision, "v0", tmp_path / "cache", need_roi=False)
+    assert data.roi is None and data.frames == len(ep)
+
+
+def _toy_data(n_episodes: int = 6, length: int = 12, nan_episode: int | None = None) -> PolicyData:
+    g = torch.Generator().manual_seed(0)
+    n = n_episodes * length
+    action = torch.randn(n, 4, generator=g).clamp(-1, 1)
+    if nan_episode is not None:
+        action[nan_episode * length:(nan_episode + 1) * length] = float("nan")
+    starts = np.arange(n_episodes) * length
+    return PolicyData(grids=torch.randn(n, 2, 32, 8, 8, generator=g), state=torch.randn(n, 4, generator=g),
+                      action=action, roi=torch.tensor([0.2, 0.2, 0.7, 0.7]).expand(n, 2, 4).clone(),
+                      starts=starts, ends=starts + length, instructions=[f"task {i % 3}" for i in range(n_episodes)],
+                      task_ids=np.arange(n_episodes) % 3)
+
+
+TOY = PolicyConfig(hidden=32, heads=2, layers=1, expert_layers=1, n_exp=4, implicit=True, roi_grid=2)
+TERMS = frozenset({"fm", "exp", "imp"})
+
+
+def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path):
+    data = _toy_data()
+    spec = TrainSpec(steps=16, batch=8, lr=1e-3, checkpoint_every=8, log_every=1)
+    torch.manual_seed(0)
+    straight = VLA(TOY)
+    train_policy(straight, data, spec, TERMS, LossWeights(), FutureSpec(k_max=4), tmp_path / "a.pt",
+                 log=lambda s: None)
+
+    class Interrupt(Exception):
+        pass
+
+    def stop_after_checkpoint(msg: str) -> None:
+        if " step 10 " in msg:
+            raise Interrupt
+    torch.manual_seed(0)
+    first = VLA(TOY)
+    with pytest.raises(Interrupt):
+        train_policy(first, data, spec, TERMS, LossWeights(), FutureSpec(k_max=4), tmp_path / "b.pt",
+                     log=stop_after_checkpoint)
+    assert torch.load(tmp_path / "b.pt", weights_only=False)["step"] == 8
+    torch.manual_seed(123)  # a fresh process: different init, overwritten by the checkpoint
+    resumed = VLA(TOY)
+    history = train_policy(resumed, data, spec, TERMS, LossWeights(), FutureSpec(k_max=4), tmp_path / "b.pt",
+                           log=lambda s: None)
+    assert len(history["total"]) == 16
+    for (name, a), b in zip(straight.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
+    data = _toy_data(n_episodes=40, nan_episode=39)
+    spec = TrainSpec(steps=200, batch=2, lr=1e-3, checkpoint_every=1, log_every=1000)
+    state = tmp_path / "state.pt"
+    with pytest.raises(TrainingDiverged, match=r"loss became nan at step (\d+)") as err:
+        train_policy(VLA(TOY), data, spec, frozenset({"fm"}), LossWeights(), None, state, log=lambda s: None)
+    failed_at = int(str(err.value).split("at step ")[1].split(";")[0])
+    assert failed_at > 0, "the toy set-up should fail after at least one good step"
+    kept = torch.load(state, weights_only=False)
+    assert kept["step"] == failed_at
+    assert all(torch.isfinite(v).all() for v in kept["model"].values() if v.is_floating_point())
+    assert "policy.lr" in str(err.value)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_ddp_two_cpu_processes_keep_parameters_in_sync(foca_eval):
+    """torchrun with 2 gloo processes: the baseline trains under DDP and both ranks end with equal weights."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_addr=127.0.0.1",
+           f"--master_port={_free_port()}", str(REPO / "runner.py"), "stage=baseline", "profile=smoke",
+           f"outputs={foca_eval}", "policy.steps=12", "policy.checkpoint_every=6"]
+    proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    runs = [json.loads((d / "metrics.json").read_text()) for d in _stage_dirs(foca_eval, "baseline")]
+    (m,) = [r for r in runs if r["steps"] == 12]
+    assert m["world_size"] == 2
+    assert m["ddp_param_max_abs_diff"] == 0.0
+    assert all(np.isfinite(v) for v in m["final_loss"].values())
