@@ -105,7 +105,7 @@ def _needs(cfg) -> tuple[str, ...]:
 
 
 register(Rule(
-    name="evaluate", run=run, needs=("pretrain", "demos"), dynamic_needs=_needs, version="1",
+    name="evaluate", run=run, needs=("pretrain", "demos"), dynamic_needs=_needs, version="2",  # 2: per-trial noise
     doc="closed-loop success of evaluate.policy on held-out initial states, per task with Wilson 95% CIs",
     keys=("seed", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.policy", "evaluate.suite",
           "evaluate.horizon_factor", "evaluate.videos", "policy.execute", "policy.flow_steps"),

@@ -14,11 +14,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dreamfoca.data.lerobot_io import DatasetError
 from dreamfoca.eval.plots import loss_curves
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.policy.checkpoint import adapt_from, load_policy, save_policy
 from dreamfoca.policy.data import FutureSpec, PolicyData, load_policy_data
-from dreamfoca.policy.losses import LossWeights, parse_losses
+from dreamfoca.policy.losses import LossSpecError, LossWeights, parse_losses
 from dreamfoca.policy.model import VLA, PolicyConfig
 from dreamfoca.policy.train import TrainSpec, parameter_sync_error, train_policy, world
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision
@@ -156,7 +157,12 @@ def run_phase1(ctx: StageContext) -> None:
     c = ctx.cfg
     terms = parse_losses(c.phase1.losses)
     if "fm" in terms:
-        raise ValueError(f"phase1.losses={c.phase1.losses!r}: synthetic videos have no actions; use imp or imp+exp")
+        raise LossSpecError(f"phase1.losses={c.phase1.losses!r}: synthetic videos have no actions; "
+                            f"use imp or imp+exp")
+    stats = json.loads((ctx.inputs["synthesize"] / "synth_stats.json").read_text())
+    if stats["kept"] == 0:
+        raise DatasetError(f"the synthetic dataset in {ctx.inputs['synthesize']} is empty: the critic kept 0 of "
+                           f"{stats['rollouts']} rollouts; lower critic.threshold or improve the video model")
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
     data = load_policy_data(ctx.inputs["synthesize"] / "dataset", vision, vision_hash, feature_cache(ctx),
                             need_actions=False, need_roi="exp" in terms)

@@ -200,3 +200,24 @@ def test_ddp_two_cpu_processes_keep_parameters_in_sync(foca_eval):
     assert m["world_size"] == 2
     assert m["ddp_param_max_abs_diff"] == 0.0
     assert all(np.isfinite(v) for v in m["final_loss"].values())
+
+
+def test_rollout_results_do_not_depend_on_how_many_envs_step_together(foca_eval):
+    """evaluate.envs is a runtime key (unhashed): per-trial noise streams make it unable to change outcomes."""
+    from dreamfoca.eval.rollout import Trial, run_trials
+    from dreamfoca.policy.checkpoint import load_policy
+    from stages.policy import load_v
+
+    policy, _ = load_policy(_only(foca_eval / "foca") / "policy.pt")
+    vision, _ = load_v(_only(foca_eval / "pretrain"))
+    tasks = ["object_red_plate", "goal_push_blue_front"]
+    horizons = dict.fromkeys(tasks, 12)
+
+    def outcome(at_once: int):
+        trials = [Trial(t, 1_000_000 + s) for t in tasks for s in range(3)]
+        run_trials(policy, vision, trials, horizons, 64, 4, 4, record={0}, seed=3, envs_at_once=at_once)
+        return [(t.success, t.steps) for t in trials], trials[0].frames["agentview"]
+
+    (a, frames_a), (b, frames_b) = outcome(2), outcome(6)
+    assert a == b
+    assert len(frames_a) == a[0][1] + 1 and all(np.array_equal(x, y) for x, y in zip(frames_a, frames_b, strict=True))

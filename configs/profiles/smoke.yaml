@@ -31,3 +31,5 @@ phase1:
   steps: 10
 evaluate:
   horizon_factor: 0.3
+critic:
+  threshold: 0.0   # the tiny smoke video model follows no instruction; keep every rollout so phase1 has data

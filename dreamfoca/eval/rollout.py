@@ -7,6 +7,7 @@ re-planning (receding horizon). An episode ends on success or at its task's step
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -39,14 +40,25 @@ def observe(vision: FrozenVision, observations: list[dict]) -> tuple[torch.Tenso
 def run_trials(policy: VLA, vision: FrozenVision, trials: list[Trial], horizons: dict[str, int], image_size: int,
                execute: int, flow_steps: int, record: set[int], seed: int = 0, envs_at_once: int = 50,
                log: Callable[[str], None] | None = None) -> list[Trial]:
-    """Run every trial (in waves of `envs_at_once`); trials whose index is in `record` keep their frames."""
-    gen = torch.Generator().manual_seed(seed)
+    """Run every trial (in waves of `envs_at_once`); trials whose index is in `record` keep their frames.
+
+    Waves interleave tasks (seed-major order) and simulators are pooled per task, so each MuJoCo renderer
+    (~0.15 s to create) is built once per pool slot rather than once per trial.
+    """
+    # one noise stream per trial: a trial's actions do not depend on which others share its policy batch
+    gens = [torch.Generator().manual_seed(seed * 1_000_003 + t.seed * 1009 + zlib.crc32(t.task.encode()) % 1009)
+            for t in trials]
+    order = sorted(range(len(trials)), key=lambda i: (trials[i].seed, i))
+    pool: dict[str, list[TabletopEnv]] = {}
     bar = tqdm(total=len(trials), desc="evaluate")
-    for lo in range(0, len(trials), envs_at_once):
-        wave = list(range(lo, min(lo + envs_at_once, len(trials))))
-        envs = {i: TabletopEnv(trials[i].task, image_size=image_size, max_steps=horizons[trials[i].task])
-                for i in wave}
-        obs = {i: envs[i].reset(seed=trials[i].seed)[0] for i in wave}
+    for lo in range(0, len(order), envs_at_once):
+        wave = order[lo:lo + envs_at_once]
+        envs: dict[int, TabletopEnv] = {}
+        for i in wave:
+            free = pool.setdefault(trials[i].task, [])
+            envs[i] = free.pop() if free else TabletopEnv(trials[i].task, image_size=image_size,
+                                                          max_steps=horizons[trials[i].task])
+        obs: dict[int, dict | None] = {i: envs[i].reset(seed=trials[i].seed)[0] for i in wave}
         plans: dict[int, list[np.ndarray]] = {i: [] for i in wave}
         active = set(wave)
         for i in wave:
@@ -55,13 +67,19 @@ def run_trials(policy: VLA, vision: FrozenVision, trials: list[Trial], horizons:
         while active:
             need = sorted(i for i in active if not plans[i])
             if need:
+                for i in need:
+                    if obs[i] is None:
+                        obs[i] = envs[i].observe()
                 grids, state = observe(vision, [obs[i] for i in need])
+                shape = (policy.cfg.chunk, policy.cfg.action_dim)
+                noise = torch.stack([torch.randn(shape, generator=gens[i]) for i in need])
                 chunks = policy.sample_actions(grids, [envs[i].task_description() for i in need], state,
-                                               steps=flow_steps, generator=gen).numpy()
+                                               steps=flow_steps, noise=noise).numpy()
                 for j, i in enumerate(need):
                     plans[i] = list(chunks[j, :execute])
             for i in sorted(active):
-                obs[i], _, success, truncated, _ = envs[i].step(plans[i].pop(0))
+                success, truncated = envs[i].advance(plans[i].pop(0))
+                obs[i] = envs[i].observe() if i in record else None  # others render only to re-plan
                 trials[i].steps += 1
                 if i in record:
                     for c in CAMERAS:
@@ -70,11 +88,14 @@ def run_trials(policy: VLA, vision: FrozenVision, trials: list[Trial], horizons:
                     trials[i].success = bool(success)
                     active.discard(i)
                     bar.update(1)
-        for env in envs.values():
-            env.close()
+        for i, env in envs.items():
+            pool[trials[i].task].append(env)
         if log:
-            done = trials[: wave[-1] + 1]
-            log(f"evaluate: {wave[-1] + 1}/{len(trials)} trials, success so far "
+            done = [trials[i] for i in order[: lo + len(wave)]]
+            log(f"evaluate: {len(done)}/{len(trials)} trials, success so far "
                 f"{np.mean([t.success for t in done]):.3f}")
+    for envs_of_task in pool.values():
+        for env in envs_of_task:
+            env.close()
     bar.close()
     return trials

@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 import torch
 
+from dreamfoca.errors import UserFacingError
 from dreamfoca.policy.data import Batch
 from dreamfoca.policy.flow import noisy_chunk, sample_rho
 from dreamfoca.policy.foca import explicit_loss, info_nce, region_pool, roi_align, valid_boxes
@@ -14,12 +15,16 @@ from dreamfoca.policy.model import VLA
 LOSS_NAMES = ("fm", "exp", "imp")
 
 
+class LossSpecError(UserFacingError, ValueError):
+    """A losses= value that names no valid combination of terms."""
+
+
 def parse_losses(spec: str) -> frozenset[str]:
     """'fm+exp+imp' -> {'fm', 'exp', 'imp'}; an unknown or empty term is an error naming the valid ones."""
     terms = frozenset(t.strip() for t in str(spec).split("+") if t.strip())
     bad = sorted(terms - set(LOSS_NAMES))
     if bad or not terms:
-        raise ValueError(f"losses={spec!r}: unknown terms {bad}; use '+'-joined terms from {list(LOSS_NAMES)}, "
+        raise LossSpecError(f"losses={spec!r}: unknown terms {bad}; use '+'-joined terms from {list(LOSS_NAMES)}, "
                          f"e.g. fm+imp or fm+exp+imp")
     return terms
 

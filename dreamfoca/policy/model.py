@@ -226,8 +226,9 @@ class VLA(nn.Module):
 
     @torch.no_grad()
     def sample_actions(self, grids: torch.Tensor, texts: list[str], state: torch.Tensor, steps: int = 10,
-                       generator: torch.Generator | None = None) -> torch.Tensor:
-        """An action chunk (B, H, A) by Euler integration of the learned velocity from noise."""
+                       generator: torch.Generator | None = None, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """An action chunk (B, H, A) by Euler integration of the learned velocity from noise (given or drawn)."""
         ctx = self.context(grids, texts)
         shape = (grids.shape[0], self.cfg.chunk, self.cfg.action_dim)
-        return euler_sample(lambda x, r: self.velocity(ctx, x, r, state), shape, steps=steps, generator=generator)
+        return euler_sample(lambda x, r: self.velocity(ctx, x, r, state), shape, steps=steps, generator=generator,
+                            noise=noise)

@@ -159,15 +159,23 @@ class TabletopEnv(gym.Env):
         self._steps = 0
 
     def step(self, action):
+        success, truncated = self.advance(action)
+        return self._observation(), float(success), success, truncated, self._info()
+
+    def advance(self, action) -> tuple[bool, bool]:
+        """`step` without rendering: (success, truncated). Closed-loop evaluation renders only when the
+        policy re-plans (every `execute` steps), which is most of an evaluation's cost otherwise."""
         a = np.clip(np.asarray(action, dtype=np.float64).reshape(4), -1.0, 1.0)
         target = np.clip(self.hand_pos() + a[:3] * self.max_delta, HAND_LOW, HAND_HIGH)
         self.data.ctrl[:3] = target - np.asarray(HAND_START)
         self.data.ctrl[3:5] = gripper_to_finger_target(a[3])
         mujoco.mj_step(self.model, self.data, nstep=self.n_substeps)
         self._steps += 1
-        obs, info = self._observation(), self._info()
-        success = info["is_success"]
-        return obs, float(success), success, self._steps >= self.max_steps, info
+        return self.is_success(), self._steps >= self.max_steps
+
+    def observe(self) -> dict:
+        """The current observation (renders both cameras)."""
+        return self._observation()
 
     def render(self):
         return self.render_camera("agentview")
