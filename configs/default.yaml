@@ -118,3 +118,14 @@ evaluate:
   horizon_factor: 1.5  # step limit per task = factor x the longest expert demo of that task
   videos: 4            # rollout mp4s written
   envs: 50             # simulators stepped in lockstep (one batched policy call for all)
+
+idm:                   # DreamGen's inverse dynamics model (stage idm), trained on play + the regime's demos
+  horizon: 8           # H: frame pair (t, t+H) -> a_t..a_{t+H-1}; a multiple of worldmodel.stride
+  objective: regression  # regression | flow
+  steps: 3000
+  batch: 64
+  lr: 0.0005
+  heldout_per_task: 2
+
+igm:
+  synthetic_fraction: 0.5  # share of each IGM minibatch drawn from the pseudo-labelled synthetic data

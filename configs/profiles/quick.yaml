@@ -20,3 +20,5 @@ policy:
   steps: 2000
 phase1:
   steps: 1000
+idm:
+  steps: 1500

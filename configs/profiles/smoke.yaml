@@ -33,3 +33,7 @@ evaluate:
   horizon_factor: 0.3
 critic:
   threshold: 0.0   # the tiny smoke video model follows no instruction; keep every rollout so phase1 has data
+idm:
+  steps: 20
+  batch: 16
+  heldout_per_task: 1

@@ -39,6 +39,9 @@ class InverseDynamics(nn.Module):
         self.blocks = nn.ModuleList(Block(d, cfg.heads) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(d)
         out = cfg.horizon * cfg.action_dim
+        self.register_buffer("state_mean", torch.zeros(4))
+        self.register_buffer("state_std", torch.ones(4))
+        self.state_head = nn.Linear(d, 4)  # proprio at t: synthetic videos have none, and the policy needs it
         if cfg.objective == "flow":
             self.time = nn.Sequential(nn.Linear(d, d), nn.SiLU())
             self.head = nn.Sequential(nn.Linear(2 * d + out, 2 * d), nn.SiLU(), nn.Linear(2 * d, 2 * d), nn.SiLU(),
@@ -54,9 +57,13 @@ class InverseDynamics(nn.Module):
             x = blk(x)
         return self.norm(x).mean(dim=1)
 
-    def loss(self, pair: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-        """Masked per-step loss; actions (B, H, A), valid (B, H)."""
+    def loss(self, pair: torch.Tensor, actions: torch.Tensor, valid: torch.Tensor,
+             state: torch.Tensor | None = None) -> torch.Tensor:
+        """Masked per-step action loss (+ the state at t, standardised); actions (B, H, A), valid (B, H)."""
         h = self.features(pair)
+        state_loss = 0.0
+        if state is not None:
+            state_loss = ((self.state_head(h) - (state - self.state_mean) / self.state_std) ** 2).mean()
         if self.cfg.objective == "flow":
             rho = sample_rho(len(pair))
             noisy, target = noisy_chunk(actions, rho, torch.randn_like(actions))
@@ -65,7 +72,12 @@ class InverseDynamics(nn.Module):
             pred, target = self.head(h).view_as(actions), actions
         err = ((pred - target) ** 2).mean(-1)
         m = valid.float()
-        return (err * m).sum() / m.sum().clamp_min(1.0)
+        return (err * m).sum() / m.sum().clamp_min(1.0) + state_loss
+
+    @torch.no_grad()
+    def predict_state(self, pair: torch.Tensor) -> torch.Tensor:
+        """The proprio state at the pair's first frame, (B, 4) in physical units."""
+        return self.state_head(self.features(pair)) * self.state_std + self.state_mean
 
     def _velocity(self, h: torch.Tensor, noisy: torch.Tensor, rho: torch.Tensor) -> torch.Tensor:
         t = self.time(timestep_embedding(rho, self.cfg.hidden))

@@ -16,7 +16,8 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 CHOICES: dict[str, tuple] = {"regime": (10, 40, 100), "annotate.annotator": ("grounded", "openai"),
                              "worldmodel.variant": ("full", "lora"), "policy.init": ("pretrained", "scratch"),
                              "foca.exp_init": ("adaptive", "random"),
-                             "evaluate.policy": ("pretrain_policy", "baseline", "foca", "phase1", "phase2"),
+                             "evaluate.policy": ("pretrain_policy", "baseline", "foca", "phase1", "phase2", "igm"),
+                             "idm.objective": ("regression", "flow"),
                              "evaluate.suite": ("target", "play")}
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {

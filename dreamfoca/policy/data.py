@@ -130,3 +130,50 @@ def sample_batch(data: PolicyData, batch: int, rng: np.random.Generator, chunk: 
         out.future_boxes = data.roi[fidx] if data.roi is not None else torch.zeros(batch, future.frames,
                                                                                     data.grids.shape[1], 4)
     return out
+
+
+def concat_data(parts: list[PolicyData]) -> PolicyData:
+    """One PolicyData from several (e.g. play + demos for the IDM); instructions keep one id space."""
+    offsets = np.cumsum([0] + [p.frames for p in parts[:-1]])
+    instructions = [t for p in parts for t in p.instructions]
+    ids = {t: j for j, t in enumerate(sorted(set(instructions)))}
+
+    def cat(name: str):
+        values = [getattr(p, name) for p in parts]
+        return None if any(v is None for v in values) else torch.cat(values)
+    shifted = list(zip(parts, offsets, strict=True))
+    return PolicyData(grids=torch.cat([p.grids for p in parts]), state=cat("state"), action=cat("action"),
+                      roi=cat("roi"), starts=np.concatenate([p.starts + o for p, o in shifted]),
+                      ends=np.concatenate([p.ends + o for p, o in shifted]),
+                      instructions=instructions, task_ids=np.array([ids[t] for t in instructions], dtype=np.int64))
+
+
+@dataclass
+class Mixture:
+    """Minibatches drawn from several datasets in fixed proportions (IGM: real demos + pseudo-labelled)."""
+
+    parts: list[PolicyData]
+    fractions: list[float]
+
+    def sample(self, batch: int, rng: np.random.Generator, chunk: int, future: FutureSpec | None) -> Batch:
+        counts = np.floor(np.array(self.fractions) / sum(self.fractions) * batch).astype(int)
+        counts[0] += batch - counts.sum()
+        batches = [sample_batch(p, int(n), rng, chunk, future) for p, n in zip(self.parts, counts, strict=True) if n]
+        tasks = {t for p in self.parts for t in p.instructions}
+        ids = {t: j for j, t in enumerate(sorted(tasks))}
+
+        def cat(name: str):
+            values = [getattr(b, name) for b in batches]
+            return None if any(v is None for v in values) else torch.cat(values)
+        texts = [t for b in batches for t in b.texts]
+        return Batch(grids=cat("grids"), texts=texts, task_ids=torch.tensor([ids[t] for t in texts]),
+                     state=cat("state"), actions=cat("actions"), action_valid=cat("action_valid"),
+                     future_grids=cat("future_grids"), future_boxes=cat("future_boxes"))
+
+    @property
+    def frames(self) -> int:
+        return sum(p.frames for p in self.parts)
+
+    @property
+    def episodes(self) -> int:
+        return sum(p.episodes for p in self.parts)

@@ -22,7 +22,7 @@ from torch import nn
 from tqdm import tqdm
 
 from dreamfoca.errors import UserFacingError
-from dreamfoca.policy.data import FutureSpec, PolicyData, sample_batch
+from dreamfoca.policy.data import FutureSpec, Mixture, PolicyData, sample_batch
 from dreamfoca.policy.losses import LossWeights, PolicyObjective
 from dreamfoca.policy.model import VLA
 
@@ -67,7 +67,7 @@ def lr_lambda(spec: TrainSpec) -> Callable[[int], float]:
     return f
 
 
-def train_policy(model: VLA, data: PolicyData, spec: TrainSpec, terms: frozenset[str], weights: LossWeights,
+def train_policy(model: VLA, data: PolicyData | Mixture, spec: TrainSpec, terms: frozenset[str], weights: LossWeights,
                  future: FutureSpec | None, state_path: Path | None, log: Callable[[str], None] = print,
                  desc: str = "policy", trainable: Callable[[str], bool] | None = None) -> dict[str, list[float]]:
     """Train `model` in place; returns per-step loss curves (per term). `trainable(name)` can freeze params."""
@@ -97,7 +97,8 @@ def train_policy(model: VLA, data: PolicyData, spec: TrainSpec, terms: frozenset
     started = time.time()
     for step in tqdm(range(start_step, spec.steps), desc=desc, initial=start_step, total=spec.steps,
                      disable=rank != 0):
-        batch = sample_batch(data, spec.batch, rng, model.cfg.chunk, future)
+        batch = data.sample(spec.batch, rng, model.cfg.chunk, future) if isinstance(data, Mixture) else \
+            sample_batch(data, spec.batch, rng, model.cfg.chunk, future)
         losses = net(batch)
         if not torch.isfinite(losses["total"]):
             kept = f"the last good state is {state_path} (step {history_len(history)})" if state_path and \

@@ -1,0 +1,56 @@
+"""Pseudo-labelling action-free videos with the IDM: a sliding window with overlap averaging.
+
+Synthetic videos are keyframes every `stride` control steps. Windows start at every keyframe j (control step
+c = j·stride), pair (c, c+H) — both keyframes, so H must be a multiple of the stride — and predict a_c..a_{c+H-1}.
+Each control step's label is the mean over the windows that cover it; windows are processed in start order
+with a noise stream seeded per video, so labels are deterministic.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dreamfoca.errors import UserFacingError
+from dreamfoca.idm.model import InverseDynamics
+
+
+class LabellingError(UserFacingError, ValueError):
+    pass
+
+
+@torch.no_grad()
+def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, seed: int = 0
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """keyframes (K, views, C, h, w) -> (actions (T, 4), states (T, 4)) at control rate, T = (K−1)·stride + 1.
+
+    The last control step repeats the previous action (nothing follows it); states are the IDM's estimate for
+    each keyframe, held over the control steps until the next one.
+    """
+    h = model.cfg.horizon
+    if h % stride:
+        raise LabellingError(f"the IDM's frame offset H={h} is not a multiple of the video stride {stride}: "
+                             f"its frame pairs would fall between keyframes; train the IDM with idm.horizon "
+                             f"a multiple of worldmodel.stride")
+    k = len(keyframes)
+    total = (k - 1) * stride + 1
+    sums = torch.zeros(total, model.cfg.action_dim)
+    counts = torch.zeros(total)
+    starts = np.arange(k)
+    ends = np.minimum(starts + h // stride, k - 1)
+    pairs = torch.stack([keyframes[starts], keyframes[ends]], dim=1)
+    gen = torch.Generator().manual_seed(seed)
+    chunks = model.predict(pairs, generator=gen)            # (K, H, A), in window-start order
+    states = model.predict_state(pairs)                       # (K, 4)
+    for j in range(k):
+        c = j * stride
+        n = min(h, total - 1 - c)
+        if n <= 0:
+            continue
+        sums[c:c + n] += chunks[j, :n]
+        counts[c:c + n] += 1
+    actions = sums / counts.clamp_min(1)[:, None]
+    if total > 1:
+        actions[-1] = actions[-2]
+    held_states = states[np.minimum(np.arange(total) // stride, k - 1)]
+    return actions.numpy().astype(np.float32), held_states.numpy().astype(np.float32)

@@ -1,0 +1,151 @@
+"""Stages `idm` and `igm`: DreamGen's branch — label synthetic videos with an IDM, train a policy on them.
+
+`idm` trains on every action-labelled episode available (play + the regime's demos) and reports held-out
+action error on fresh expert episodes, on real frames and on V-decoder reconstructions (generated frames
+look like the latter). `igm` labels each kept synthetic video by a sliding window, writes a pseudo-labelled
+LeRobot dataset, and trains the IGM policy on real + pseudo-labelled data with the baseline's policy, loop
+and budget.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict
+
+import numpy as np
+import torch
+
+from dreamfoca.data.frames import load_video_frames
+from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, DatasetError, open_dataset, write_dataset
+from dreamfoca.data.recording import Episode
+from dreamfoca.eval.plots import loss_curves
+from dreamfoca.idm.label import LabellingError, label_video
+from dreamfoca.idm.model import IDMConfig, InverseDynamics
+from dreamfoca.idm.train import action_error, train_idm
+from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
+from dreamfoca.policy.data import Mixture, PolicyData, concat_data, load_policy_data
+from dreamfoca.policy.train import TrainSpec
+from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
+from dreamfoca.sim.tasks import TARGET_TASKS
+from dreamfoca.vision.encoder import load_module, save_checkpoint, to_tensor, to_uint8
+from dreamfoca.worldmodel.data import encoded_dataset, read_rows
+from stages.finetune_video import heldout_episodes
+from stages.policy import feature_cache, initial_model, load_v, policy_config, regime_episodes, train_and_save
+
+
+def _episode_data(episodes: list[Episode], grids: list[torch.Tensor]) -> PolicyData:
+    lengths = np.array([len(e) for e in episodes])
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    names = [e.instruction for e in episodes]
+    ids = {t: j for j, t in enumerate(sorted(set(names)))}
+    return PolicyData(grids=torch.cat(grids), state=torch.from_numpy(np.concatenate([e.state for e in episodes])),
+                      action=torch.from_numpy(np.concatenate([e.action for e in episodes])), roi=None, starts=starts,
+                      ends=starts + lengths, instructions=names, task_ids=np.array([ids[t] for t in names]))
+
+
+def run_idm(ctx: StageContext) -> None:
+    c = ctx.cfg
+    i = c.idm
+    vision, vision_hash = load_v(ctx.inputs["pretrain"])
+    play = load_policy_data(ctx.inputs["play"] / "dataset", vision, vision_hash, feature_cache(ctx))
+    demos = load_policy_data(ctx.inputs["demos"] / "dataset", vision, vision_hash, feature_cache(ctx),
+                             episodes=regime_episodes(ctx.inputs["demos"], c.regime))
+    data = concat_data([play, demos])
+    torch.manual_seed(c.seed)
+    model = InverseDynamics(IDMConfig(channels=c.vision.channels, horizon=i.horizon, objective=i.objective))
+    model.state_mean.copy_(data.state.mean(0))
+    model.state_std.copy_(data.state.std(0).clamp_min(1e-3))
+    spec = TrainSpec(steps=i.steps, batch=i.batch, lr=i.lr, seed=c.seed)
+    losses = train_idm(model, data, spec, log=ctx.logger.info)
+    model_hash = save_checkpoint(ctx.out_dir / "idm.pt", "idm", asdict(model.cfg), model.state_dict(),
+                                 {"vision_hash": vision_hash, "horizon": i.horizon})
+    held = heldout_episodes(list(TARGET_TASKS), i.heldout_per_task, c.worldmodel.heldout_seed_start,
+                            c.sim.image_size, c.sim.max_steps)
+    eps = [e for e, _, _ in held]
+    real = [torch.stack([vision.encode_uint8(e.images[cam]) for cam in CAMERAS], 1) for e in eps]
+    recon = [torch.stack([vision.encode_uint8(to_uint8(vision.decode(vision.encode(to_tensor(e.images[cam])))))
+                          for cam in CAMERAS], 1) for e in eps]
+    loss_curves({"idm": losses}, ctx.out_dir / "loss.png", f"idm ({i.objective}, H={i.horizon})")
+    write_json_atomic(ctx.out_dir / "metrics.json", {
+        "objective": i.objective, "horizon": i.horizon, "train_frames": data.frames, "train_episodes": data.episodes,
+        "play_episodes": play.episodes, "demo_episodes": demos.episodes, "model_hash": model_hash,
+        "vision_hash": vision_hash, "final_loss": float(np.mean(losses[-50:])), "heldout_episodes": len(eps),
+        "heldout_real": action_error(model, _episode_data(eps, real)),
+        "heldout_reconstructed": action_error(model, _episode_data(eps, recon)),
+    })
+
+
+def load_idm(path) -> tuple[InverseDynamics, dict]:
+    return load_module(path, "idm", lambda cfg: InverseDynamics(IDMConfig(**cfg)))
+
+
+def pseudo_label(ctx: StageContext, vision, vision_hash) -> tuple[int, dict]:
+    """Label every kept synthetic video; write `pseudo_dataset` (control rate, frames held between keyframes)."""
+    c = ctx.cfg
+    syn = ctx.inputs["synthesize"]
+    stats = json.loads((syn / "synth_stats.json").read_text())
+    if stats["kept"] == 0:
+        raise DatasetError(f"the synthetic dataset in {syn} is empty (the critic kept 0 of {stats['rollouts']} "
+                           f"rollouts); lower critic.threshold")
+    idm, extra = load_idm(ctx.inputs["idm"] / "idm.pt")
+    if extra.get("vision_hash") != vision_hash:
+        raise LabellingError(f"the IDM in {ctx.inputs['idm']} was trained on another V; rerun stage=idm force=true")
+    root = syn / "dataset"
+    ds = open_dataset(root, required=[IMAGE_KEY.format(cam) for cam in CAMERAS], check_videos=False)
+    stride = round(CONTROL_HZ / ds.fps)
+    latents = encoded_dataset(root, vision, vision_hash, feature_cache(ctx))
+    frames = {cam: load_video_frames(ds, IMAGE_KEY.format(cam)) for cam in CAMERAS}
+    rows = read_rows(syn / "episodes.jsonl")
+    rois = {cam: np.asarray(ds.hf_dataset[ROI_KEY.format(cam)], dtype=np.float32) for cam in CAMERAS}
+    bounds = [(int(e["dataset_from_index"]), int(e["dataset_to_index"])) for e in ds.meta.episodes]
+    magnitudes = []
+
+    def episodes():
+        for k, (lo, hi) in enumerate(bounds):
+            actions, states = label_video(idm, latents[k], stride, seed=c.seed * 100_003 + k)
+            hold = np.minimum(np.arange(len(actions)) // stride, hi - lo - 1)
+            magnitudes.append(float(np.linalg.norm(actions[:, :3], axis=1).mean()))
+            yield Episode(task_name=rows[k]["source_task"], instruction=rows[k]["instruction"], seed=rows[k]["seed"],
+                          success=True, images={cam: frames[cam][lo:hi][hold] for cam in CAMERAS}, state=states,
+                          action=actions, roi={cam: rois[cam][lo:hi][hold] for cam in CAMERAS},
+                          meta={"source_synthetic_episode": k})
+    n = write_dataset(episodes(), ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo")
+    return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "mean_pseudo_speed": float(np.mean(magnitudes))}
+
+
+def run_igm(ctx: StageContext) -> None:
+    c = ctx.cfg
+    vision, vision_hash = load_v(ctx.inputs["pretrain"])
+    n, label_info = pseudo_label(ctx, vision, vision_hash)
+    pseudo = load_policy_data(ctx.out_dir / "pseudo_dataset", vision, vision_hash, feature_cache(ctx))
+    real = load_policy_data(ctx.inputs["demos"] / "dataset", vision, vision_hash, feature_cache(ctx),
+                            episodes=regime_episodes(ctx.inputs["demos"], c.regime))
+    frac = c.igm.synthetic_fraction
+    mixture = Mixture([real, pseudo], [1.0 - frac, frac])
+    torch.manual_seed(c.seed)
+    model = initial_model(ctx, policy_config(c), real)
+    train_and_save(ctx, model, mixture, frozenset({"fm"}), c.policy.steps,
+                   {"stage": "igm", "regime": c.regime, "init": c.policy.init, "vision_hash": vision_hash,
+                    "pseudo_episodes": n, "synthetic_fraction": frac, **label_info})
+
+
+def _igm_needs(cfg) -> tuple[str, ...]:
+    base = ("pretrain", "demos", "synthesize", "idm")
+    return (*base, "pretrain_policy") if cfg.policy.init == "pretrained" else base
+
+
+register(Rule(
+    name="idm", run=run_idm, needs=("pretrain", "play", "demos"), version="1",
+    doc="inverse dynamics model (frames t, t+H -> a_t..a_{t+H-1}) on play + the regime's demos, held-out error",
+    keys=("seed", "regime", "vision.channels", "sim.image_size", "sim.max_steps", "idm.horizon", "idm.objective",
+          "idm.steps", "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start"),
+    outputs=("idm.pt", "metrics.json", "loss.png")))
+register(Rule(
+    name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"), version="1",
+    dynamic_needs=_igm_needs,
+    doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
+    keys=("seed", "regime", "vision.channels", "sim.image_size", "policy.hidden", "policy.heads", "policy.layers",
+          "policy.expert_layers", "policy.chunk", "policy.batch", "policy.lr", "policy.steps", "policy.init",
+          "igm.synthetic_fraction"),
+    runtime_keys=("policy.checkpoint_every",), outputs=("policy.pt", "metrics.json", "loss.png", "pseudo_dataset"),
+    distributed=True))
