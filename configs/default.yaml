@@ -106,7 +106,7 @@ foca:
   roi_grid: 3          # N_p = roi_grid^2 future patch features per view
 
 phase1:                # FOCA pre-training on synthetic videos only (no actions, no L_fm)
-  losses: imp+exp
+  losses: imp          # implicit-only (DESIGN: "implicit-only pretrained FOCA policy"); imp+exp adds explicit
   steps: 2000
 
 phase2:                # from phase1, co-train on the regime's real demos
@@ -129,3 +129,8 @@ idm:                   # DreamGen's inverse dynamics model (stage idm), trained 
 
 igm:
   synthetic_fraction: 0.5  # share of each IGM minibatch drawn from the pseudo-labelled synthetic data
+
+seeds: 1               # ablate: training seeds seed, seed+1, ... per cell
+ablate:
+  methods: [baseline, igm, foca_imp, foca_dg, foca_full]
+  regimes: []          # empty: just `regime`

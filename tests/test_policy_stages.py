@@ -91,7 +91,7 @@ def test_phase1_on_synthetic_videos_then_phase2_on_demos(smoke_synth):
     assert main(["stage=phase2", "profile=smoke", f"outputs={smoke_synth}"]) == 0
     p1 = json.loads((_only(smoke_synth / "phase1") / "metrics.json").read_text())
     p2 = json.loads((_only(smoke_synth / "phase2") / "metrics.json").read_text())
-    assert p1["losses"] == ["exp", "imp"] and "fm" not in p1["final_loss"]
+    assert p1["losses"] == ["imp"] and "fm" not in p1["final_loss"]
     synth_info = json.loads((_only(smoke_synth / "synthesize") / "dataset" / "meta" / "info.json").read_text())
     assert p1["train_frames"] == synth_info["total_frames"]
     assert p2["losses"] == ["fm", "imp"] and p2["init"] == "phase1"

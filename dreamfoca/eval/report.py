@@ -1,0 +1,111 @@
+"""The ablation's outputs: results.csv (one row per cell and task), report.md (paper-style tables), bar plots."""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from pathlib import Path
+
+import numpy as np
+
+from dreamfoca.eval.plots import _save, plt
+from dreamfoca.eval.stats import wilson_interval
+
+CSV_FIELDS = ["method", "regime", "seed", "task", "successes", "trials", "success_rate", "ci95_lo", "ci95_hi",
+              "evaluate_dir", "policy_dir"]
+
+
+def write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def write_results_csv(rows: list[dict], path: Path) -> None:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
+    w.writeheader()
+    w.writerows({k: r[k] for k in CSV_FIELDS} for r in rows)
+    write_atomic(path, buf.getvalue())
+
+
+def cell_means(rows: list[dict]) -> dict[tuple[str, int], dict[int, float]]:
+    """(method, regime) -> {seed: mean success over tasks}."""
+    out: dict[tuple[str, int], dict[int, list[float]]] = {}
+    for r in rows:
+        out.setdefault((r["method"], r["regime"]), {}).setdefault(r["seed"], []).append(r["success_rate"])
+    return {k: {s: float(np.mean(v)) for s, v in seeds.items()} for k, seeds in out.items()}
+
+
+def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], regimes: list[int],
+                  cells: list[dict]) -> str:
+    means = cell_means(rows)
+    lines = ["# dreamfoca ablation", "",
+             "Closed-loop success on held-out initial states (disjoint from every demo and play seed). Each number is "
+             "the mean over tasks of per-task success; ± is the std over training seeds (every seed listed); the "
+             "Wilson 95% interval pools all trials of a cell.", "",
+             "## Headline (mean success over tasks)", "",
+             "| method | " + " | ".join(f"regime {g}%" for g in regimes) + " |",
+             "|---|" + "---|" * len(regimes)]
+    for m in methods:
+        cols = []
+        for g in regimes:
+            seeds = means.get((m, g), {})
+            if not seeds:
+                cols.append("–")
+                continue
+            vals = list(seeds.values())
+            mine = [r for r in rows if r["method"] == m and r["regime"] == g]
+            k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
+            lo, hi = wilson_interval(k, n)
+            listed = ", ".join(f"s{s}: {v:.3f}" for s, v in sorted(seeds.items()))
+            cols.append(f"{np.mean(vals):.3f} ± {np.std(vals):.3f} [{lo:.2f}, {hi:.2f}] ({listed})")
+        lines.append(f"| {labels[m]} | " + " | ".join(cols) + " |")
+    for g in regimes:
+        tasks = sorted({r["task"] for r in rows if r["regime"] == g})
+        lines += ["", f"## Per task, regime {g}% (success rate, mean over seeds)", "",
+                  "| task | " + " | ".join(labels[m] for m in methods) + " |", "|---|" + "---|" * len(methods)]
+        for t in tasks:
+            vals = []
+            for m in methods:
+                rs = [r["success_rate"] for r in rows if r["method"] == m and r["regime"] == g and r["task"] == t]
+                vals.append(f"{np.mean(rs):.2f}" if rs else "–")
+            lines.append(f"| {t} | " + " | ".join(vals) + " |")
+    lines += ["", "## Cells (configs and hashes behind each number)", "",
+              "| method | regime | seed | overrides | evaluate dir | policy dir | trials | successes |",
+              "|---|---|---|---|---|---|---|---|"]
+    for c in cells:
+        ov = " ".join(f"{k}={v}" for k, v in c["overrides"].items())
+        lines.append(f"| {labels[c['method']]} | {c['regime']} | {c['seed']} | `{ov}` | `{c['evaluate_dir']}` | "
+                     f"`{c['policy_dir']}` | {c['trials']} | {c['successes']} |")
+    return "\n".join(lines) + "\n"
+
+
+def bar_plots(rows: list[dict], methods: list[str], labels: dict[str, str], regimes: list[int], out: Path) -> None:
+    means = cell_means(rows)
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    width = 0.8 / len(methods)
+    for j, m in enumerate(methods):
+        mu = [np.mean(list(means.get((m, g), {0: np.nan}).values())) for g in regimes]
+        sd = [np.std(list(means.get((m, g), {0: np.nan}).values())) for g in regimes]
+        ax.bar(np.arange(len(regimes)) + j * width, mu, width, yerr=sd, capsize=3, label=labels[m])
+    ax.set_xticks(np.arange(len(regimes)) + 0.4 - width / 2, [f"{g}% demos" for g in regimes])
+    ax.set_ylabel("mean success")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=7)
+    ax.set_title("closed-loop success (± std over seeds)")
+    _save(fig, out / "success_by_method.png")
+    for g in regimes:
+        tasks = sorted({r["task"] for r in rows if r["regime"] == g})
+        fig, ax = plt.subplots(figsize=(max(7, 0.9 * len(tasks)), 4))
+        for j, m in enumerate(methods):
+            vals = [np.mean([r["success_rate"] for r in rows if r["method"] == m and r["regime"] == g
+                             and r["task"] == t] or [np.nan]) for t in tasks]
+            ax.bar(np.arange(len(tasks)) + j * width, vals, width, label=labels[m])
+        ax.set_xticks(np.arange(len(tasks)) + 0.4 - width / 2, tasks, rotation=55, ha="right", fontsize=7)
+        ax.set_ylim(0, 1.05)
+        ax.set_ylabel("success rate")
+        ax.legend(fontsize=7)
+        ax.set_title(f"per task, regime {g}%")
+        _save(fig, out / f"per_task_regime{g}.png")
