@@ -87,7 +87,8 @@ policy:                # the VLA every policy stage trains (same optimiser, step
   execute: 4           # receding horizon: actions executed before re-planning
   flow_steps: 10       # Euler steps at inference
   batch: 64
-  lr: 0.0003
+  lr: 0.001            # adaptation (every method alike)
+  pretrain_lr: 0.002   # pretrain_policy
   steps: 3000          # adaptation steps on the target demos (baseline, foca, phase2, igm)
   pretrain_steps: 6000 # pretrain_policy on play
   init: pretrained     # pretrained (from pretrain_policy) | scratch

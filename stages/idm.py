@@ -141,7 +141,7 @@ register(Rule(
           "idm.steps", "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start"),
     outputs=("idm.pt", "metrics.json", "loss.png")))
 register(Rule(
-    name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"), version="1",
+    name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"), version="2",
     dynamic_needs=_igm_needs,
     doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
     keys=("seed", "regime", "vision.channels", "sim.image_size", "policy.hidden", "policy.heads", "policy.layers",

@@ -85,7 +85,8 @@ def train_and_save(ctx: StageContext, model: VLA, data: PolicyData, terms: froze
     """The shared tail of every policy stage: train (resumable), then policy.pt, loss.png, metrics.json."""
     c = ctx.cfg
     rank, size = world()
-    spec = TrainSpec(steps=steps, batch=c.policy.batch, lr=c.policy.lr, seed=c.seed,
+    lr = c.policy.pretrain_lr if ctx.rule.name == "pretrain_policy" else c.policy.lr
+    spec = TrainSpec(steps=steps, batch=c.policy.batch, lr=lr, seed=c.seed,
                      checkpoint_every=c.policy.checkpoint_every)
     foca_on = bool(terms & {"exp", "imp"})
     future = future_spec(c) if foca_on else None
@@ -194,30 +195,31 @@ def _adaptation_needs(*base: str):
 
 
 register(Rule(
-    name="pretrain_policy", run=run_pretrain_policy, needs=("pretrain", "play"), version="1",
+    name="pretrain_policy", run=run_pretrain_policy, needs=("pretrain", "play"), version="2",
     doc="the base VLA (no FOCA tokens) trained on play with the flow-matching loss",
-    keys=(*POLICY_KEYS, "vision.channels", "policy.pretrain_steps"), runtime_keys=("policy.checkpoint_every",),
+    keys=(*POLICY_KEYS, "vision.channels", "policy.pretrain_steps", "policy.pretrain_lr"),
+    runtime_keys=("policy.checkpoint_every",),
     outputs=OUTPUTS))
 register(Rule(
-    name="baseline", run=run_baseline, needs=("pretrain", "demos", "pretrain_policy"), version="1",
+    name="baseline", run=run_baseline, needs=("pretrain", "demos", "pretrain_policy"), version="2",
     dynamic_needs=_adaptation_needs("pretrain", "demos"),
     doc="the pi0-like baseline: flow matching only, on the regime's real demos",
     keys=(*POLICY_KEYS, "vision.channels", "regime", "policy.steps", "policy.init"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
-    name="foca", run=run_foca, needs=("pretrain", "demos", "pretrain_policy"), version="1",
+    name="foca", run=run_foca, needs=("pretrain", "demos", "pretrain_policy"), version="2",
     dynamic_needs=_adaptation_needs("pretrain", "demos"),
     doc="FOCA on real demos only (foca.losses: fm+imp | fm+exp | fm+exp+imp)",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "foca.losses"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
-    name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="1",
+    name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="2",
     dynamic_needs=_adaptation_needs("pretrain", "synthesize"),
     doc="FOCA phase 1: implicit (+ explicit) future losses on synthetic videos only, no action loss",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "phase1.steps", "phase1.losses", "policy.init"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
-    name="phase2", run=run_phase2, needs=("pretrain", "demos", "phase1"), version="1",
+    name="phase2", run=run_phase2, needs=("pretrain", "demos", "phase1"), version="2",
     doc="FOCA phase 2: from phase 1, co-train on the regime's real demos (phase2.losses)",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "phase2.losses"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))

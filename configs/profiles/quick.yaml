@@ -16,7 +16,7 @@ worldmodel:
 synth:
   rollouts_per_episode: 2
 policy:
-  pretrain_steps: 5000
+  pretrain_steps: 4500
   steps: 2000
 phase1:
   steps: 1000

@@ -42,8 +42,8 @@ def policy_losses(model: VLA, batch: Batch, terms: frozenset[str], w: LossWeight
     out: dict[str, torch.Tensor] = {}
     if "fm" in terms:
         rho = sample_rho(len(batch.texts))
-        noisy, target = noisy_chunk(batch.actions, rho, torch.randn_like(batch.actions))
-        err = ((model.velocity(ctx, noisy, rho, batch.state) - target) ** 2).mean(-1)
+        noisy, _ = noisy_chunk(batch.actions, rho, torch.randn_like(batch.actions))
+        err = ((model.predict_clean(ctx, noisy, rho, batch.state) - batch.actions) ** 2).mean(-1)
         m = batch.action_valid.float()
         out["fm"] = (err * m).sum() / m.sum().clamp_min(1.0)
     if "exp" in terms or "imp" in terms:

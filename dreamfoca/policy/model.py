@@ -39,10 +39,11 @@ class PolicyConfig:
     roi_grid: int = 3       # N_p = roi_grid² future patch features predicted per view
     exp_blocks: int = 2     # P_exp depth
     exp_width: int = 64     # P_exp width (a narrow decoder keeps FOCA's step-time overhead small)
+    keypoints: int = 16     # spatial-softmax keypoints per view (0 = none): explicit image coordinates
 
     @property
     def image_tokens(self) -> int:
-        return self.views * (self.grid // 2) ** 2
+        return self.views * ((self.grid // 2) ** 2 + (1 if self.keypoints else 0))
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -109,12 +110,21 @@ class VLA(nn.Module):
         self.text_pos = nn.Parameter(torch.randn(cfg.text_len, d) * 0.02)
         self.patch = nn.Conv2d(cfg.channels, d, kernel_size=2, stride=2)  # 8x8 V grid -> 4x4 tokens per view
         self.image_pos = nn.Parameter(torch.randn(cfg.image_tokens, d) * 0.02)
+        if cfg.keypoints:  # where things are, as numbers: softmax-weighted (x, y) of K learned feature maps
+            self.keypoint_maps = nn.Conv2d(cfg.channels, cfg.keypoints, kernel_size=1)
+            self.keypoint_in = nn.Linear(2 * cfg.keypoints, d)
+            coords = (torch.arange(cfg.grid, dtype=torch.float32) + 0.5) / cfg.grid * 2 - 1
+            self.register_buffer("grid_x", coords[None, :].expand(cfg.grid, -1).reshape(-1), persistent=False)
+            self.register_buffer("grid_y", coords[:, None].expand(-1, cfg.grid).reshape(-1), persistent=False)
         self.blocks = nn.ModuleList(Block(d, cfg.heads) for _ in range(cfg.layers))
         self.norm = nn.LayerNorm(d)
         # action expert
         self.action_in = nn.Linear(cfg.action_dim, d)
         self.state_in = nn.Linear(cfg.state_dim, d)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        # a global read-out of F's outputs added to every action token: a short gradient path from the image
+        # to the action (cross-attention alone has to discover which token matters first)
+        self.context_in = nn.Sequential(nn.LayerNorm(d), nn.Linear(d, d))
         self.action_pos = nn.Parameter(torch.randn(cfg.chunk + 1, d) * 0.02)
         self.expert = nn.ModuleList(Block(d, cfg.heads, cross=True) for _ in range(cfg.expert_layers))
         self.expert_norm = nn.LayerNorm(d)
@@ -169,7 +179,12 @@ class VLA(nn.Module):
         b = grids.shape[0]
         ids, text_valid = tokenize(texts, cfg.vocab, cfg.text_len)
         text = self.word(ids) + self.text_pos
-        img = self.patch(grids.flatten(0, 1)).flatten(2).transpose(1, 2)  # (B*views, 16, d)
+        flat = grids.flatten(0, 1)
+        img = self.patch(flat).flatten(2).transpose(1, 2)  # (B*views, 16, d)
+        if cfg.keypoints:
+            attn = torch.softmax(self.keypoint_maps(flat).flatten(2), dim=-1)  # (B*views, K, h*w)
+            xy = torch.cat([attn @ self.grid_x, attn @ self.grid_y], dim=-1)  # (B*views, 2K)
+            img = torch.cat([img, self.keypoint_in(xy)[:, None]], dim=1)
         img = img.reshape(b, -1, cfg.hidden) + self.image_pos
         pooled = grids.mean(dim=(-2, -1))  # Pool(V(I_t^i)): (B, views, C)
         parts = [text, img]
@@ -215,8 +230,20 @@ class VLA(nn.Module):
 
     def velocity(self, ctx: ContextOutput, noisy: torch.Tensor, rho: torch.Tensor, state: torch.Tensor
                  ) -> torch.Tensor:
-        """v(ã, ρ | F outputs, state): (B, H, A)."""
+        """v(ã, ρ) = (â − ã) / (1 − ρ): the flow's velocity from the expert's clean-chunk estimate â."""
+        clean = self.predict_clean(ctx, noisy, rho, state)
+        return (clean - noisy) / (1.0 - rho).clamp_min(1e-3).view(-1, 1, 1)
+
+    def predict_clean(self, ctx: ContextOutput, noisy: torch.Tensor, rho: torch.Tensor, state: torch.Tensor
+                      ) -> torch.Tensor:
+        """â(ã, ρ | F outputs, state): the expert's estimate of the clean action chunk, (B, H, A).
+
+        Clean-sample parameterisation of the same flow: the expert outputs the chunk itself instead of a − ε,
+        so its target is the action (unit scale) rather than mostly noise, which learns far faster here."""
         t = self.time_mlp(timestep_embedding(rho, self.cfg.hidden))[:, None]
+        valid = ctx.key_valid[..., None].float()
+        pooled = (ctx.tokens * valid).sum(1) / valid.sum(1).clamp_min(1.0)
+        t = t + self.context_in(pooled)[:, None]
         x = torch.cat([self.state_in(self.normalise_state(state))[:, None], self.action_in(noisy) + t], dim=1)
         x = x + self.action_pos
         cmask = ctx.key_valid[:, None, None, :]
