@@ -26,25 +26,31 @@ from dreamfoca.sim.tasks import TARGET_TASKS
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _only(path: Path) -> Path:
-    (d,) = [p for p in path.iterdir() if (p / "done.json").exists()]
-    return d
-
-
 def _stage_dirs(outputs: Path, stage: str) -> list[Path]:
     return sorted(p for p in (outputs / stage).iterdir() if (p / "done.json").exists())
+
+
+FOCA_EVAL = ["stage=evaluate", "profile=smoke", "evaluate.policy=foca"]
+
+
+def planned_dir(outputs: Path, args: list[str], stage: str) -> Path:
+    """Where `runner.py args` puts `stage` (other tests may have run other configs in the same outputs)."""
+    from dreamfoca.pipeline.config import load_config, parse_cli
+    from dreamfoca.pipeline.dag import plan
+
+    cfg, control = load_config(parse_cli(args))
+    return next(p.out_dir for p in plan(control["stage"], cfg, outputs) if p.rule.name == stage)
 
 
 @pytest.fixture(scope="module")
 def foca_eval(smoke_demos) -> Path:
     outputs = smoke_demos.parents[1]
-    assert main(["stage=evaluate", "profile=smoke", f"outputs={outputs}", "evaluate.policy=foca"]) == 0
+    assert main([*FOCA_EVAL, f"outputs={outputs}"]) == 0
     return outputs
 
 
 def test_evaluate_reports_every_task_with_wilson_intervals_and_videos(foca_eval, smoke_demos):
-    (ev,) = [d for d in _stage_dirs(foca_eval, "evaluate")
-             if json.loads((d / "metrics.json").read_text())["policy_stage"] == "foca"]
+    ev = planned_dir(foca_eval, FOCA_EVAL, "evaluate")
     m = json.loads((ev / "metrics.json").read_text())
     assert set(m["per_task"]) == set(TARGET_TASKS)
     seeds = json.loads((smoke_demos / "eval_seeds.json").read_text())
@@ -68,8 +74,8 @@ def test_evaluate_reports_every_task_with_wilson_intervals_and_videos(foca_eval,
 
 
 def test_foca_starts_from_the_base_vla_and_adds_only_foca_parameters(foca_eval):
-    base = _only(foca_eval / "pretrain_policy")
-    foca = _only(foca_eval / "foca")
+    base = planned_dir(foca_eval, FOCA_EVAL, "pretrain_policy")
+    foca = planned_dir(foca_eval, FOCA_EVAL, "foca")
     mb = json.loads((base / "metrics.json").read_text())
     mf = json.loads((foca / "metrics.json").read_text())
     assert mf["losses"] == ["exp", "fm", "imp"] and mf["init"] == "pretrained"
@@ -89,10 +95,12 @@ def test_scratch_init_does_not_need_the_base(foca_eval, capsys):
 
 def test_phase1_on_synthetic_videos_then_phase2_on_demos(smoke_synth):
     assert main(["stage=phase2", "profile=smoke", f"outputs={smoke_synth}"]) == 0
-    p1 = json.loads((_only(smoke_synth / "phase1") / "metrics.json").read_text())
-    p2 = json.loads((_only(smoke_synth / "phase2") / "metrics.json").read_text())
+    args = ["stage=phase2", "profile=smoke"]
+    p1 = json.loads((planned_dir(smoke_synth, args, "phase1") / "metrics.json").read_text())
+    p2 = json.loads((planned_dir(smoke_synth, args, "phase2") / "metrics.json").read_text())
     assert p1["losses"] == ["imp"] and "fm" not in p1["final_loss"]
-    synth_info = json.loads((_only(smoke_synth / "synthesize") / "dataset" / "meta" / "info.json").read_text())
+    synth_dir = planned_dir(smoke_synth, args, "synthesize")
+    synth_info = json.loads((synth_dir / "dataset" / "meta" / "info.json").read_text())
     assert p1["train_frames"] == synth_info["total_frames"]
     assert p2["losses"] == ["fm", "imp"] and p2["init"] == "phase1"
     assert p2["parameters"] == p1["parameters"]
@@ -208,8 +216,8 @@ def test_rollout_results_do_not_depend_on_how_many_envs_step_together(foca_eval)
     from dreamfoca.policy.checkpoint import load_policy
     from stages.policy import load_v
 
-    policy, _ = load_policy(_only(foca_eval / "foca") / "policy.pt")
-    vision, _ = load_v(_only(foca_eval / "pretrain"))
+    policy, _ = load_policy(planned_dir(foca_eval, FOCA_EVAL, "foca") / "policy.pt")
+    vision, _ = load_v(planned_dir(foca_eval, FOCA_EVAL, "pretrain"))
     tasks = ["object_red_plate", "goal_push_blue_front"]
     horizons = dict.fromkeys(tasks, 12)
 
