@@ -129,3 +129,10 @@ def test_stage_that_misses_an_output_is_not_marked_done(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError, match="without writing"):
         dag.execute(planned, cfg)
     assert not (planned[0].out_dir / "done.json").exists()
+
+
+def test_idm_heldout_episodes_count_in_the_heldout_seed_range():
+    """The IDM's held-out episodes share worldmodel.heldout_seed_start: their count must be checked too."""
+    load_config(parse_cli(["worldmodel.heldout_seed_start=999990", "idm.heldout_per_task=2"]))
+    with pytest.raises(ConfigError, match="worldmodel.heldout"):
+        load_config(parse_cli(["worldmodel.heldout_seed_start=999990", "idm.heldout_per_task=20"]))

@@ -119,7 +119,8 @@ def validate(cfg: DictConfig) -> None:
     held = cfg.worldmodel.heldout_seed_start
     ranges = {"demos": (cfg.demos.seed_start, demo_hi), "play": (cfg.play.seed_start, play_hi),
               "eval": (cfg.eval.seed_start, cfg.eval.seed_start + cfg.eval.n_seeds),
-              "worldmodel.heldout": (held, held + cfg.worldmodel.heldout_per_task)}
+              # fresh expert episodes for the video-model and IDM metrics share this range
+              "worldmodel.heldout": (held, held + max(cfg.worldmodel.heldout_per_task, cfg.idm.heldout_per_task))}
     names = list(ranges)
     for i, a in enumerate(names):
         for b in names[i + 1:]:
