@@ -23,24 +23,31 @@ from dreamfoca.idm.label import LabellingError, label_video
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
 from dreamfoca.idm.train import action_error, train_idm
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
-from dreamfoca.policy.data import Mixture, PolicyData, concat_data, load_policy_data
+from dreamfoca.policy.data import Mixture, PolicyData, concat_data, instruction_ids, load_policy_data
 from dreamfoca.policy.train import TrainSpec
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.vision.encoder import load_module, save_checkpoint, to_tensor, to_uint8
 from dreamfoca.worldmodel.data import encoded_dataset, read_rows
 from stages.finetune_video import heldout_episodes
-from stages.policy import feature_cache, initial_model, load_v, policy_config, regime_episodes, train_and_save
+from stages.policy import (
+    feature_cache,
+    initial_model,
+    load_v,
+    policy_config,
+    regime_episodes,
+    set_state_stats,
+    train_and_save,
+)
 
 
 def _episode_data(episodes: list[Episode], grids: list[torch.Tensor]) -> PolicyData:
     lengths = np.array([len(e) for e in episodes])
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     names = [e.instruction for e in episodes]
-    ids = {t: j for j, t in enumerate(sorted(set(names)))}
     return PolicyData(grids=torch.cat(grids), state=torch.from_numpy(np.concatenate([e.state for e in episodes])),
                       action=torch.from_numpy(np.concatenate([e.action for e in episodes])), roi=None, starts=starts,
-                      ends=starts + lengths, instructions=names, task_ids=np.array([ids[t] for t in names]))
+                      ends=starts + lengths, instructions=names, task_ids=instruction_ids(names))
 
 
 def run_idm(ctx: StageContext) -> None:
@@ -53,8 +60,7 @@ def run_idm(ctx: StageContext) -> None:
     data = concat_data([play, demos])
     torch.manual_seed(c.seed)
     model = InverseDynamics(IDMConfig(channels=c.vision.channels, horizon=i.horizon, objective=i.objective))
-    model.state_mean.copy_(data.state.mean(0))
-    model.state_std.copy_(data.state.std(0).clamp_min(1e-3))
+    set_state_stats(model, data)
     spec = TrainSpec(steps=i.steps, batch=i.batch, lr=i.lr, seed=c.seed)
     losses = train_idm(model, data, spec, log=ctx.logger.info)
     model_hash = save_checkpoint(ctx.out_dir / "idm.pt", "idm", asdict(model.cfg), model.state_dict(),

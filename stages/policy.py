@@ -59,8 +59,9 @@ def loss_weights(c) -> LossWeights:
     return LossWeights(exp=c.foca.exp_weight, imp=c.foca.imp_weight, temperature=c.foca.temperature)
 
 
-def set_state_stats(model: VLA, data: PolicyData) -> None:
-    """Proprio normalisation from the training data (a base VLA's stats travel with its checkpoint)."""
+def set_state_stats(model: torch.nn.Module, data: PolicyData) -> None:
+    """Proprio normalisation (`state_mean` / `state_std` buffers) from the training data; a base VLA's stats
+    travel with its checkpoint."""
     model.state_mean.copy_(data.state.mean(0))
     model.state_std.copy_(data.state.std(0).clamp_min(1e-3))
 
@@ -81,7 +82,7 @@ def regime_episodes(demos_dir: Path, regime: int) -> list[int]:
 
 
 def train_and_save(ctx: StageContext, model: VLA, data: PolicyData, terms: frozenset[str], steps: int,
-                   extra: dict, trainable=None) -> None:
+                   extra: dict) -> None:
     """The shared tail of every policy stage: train (resumable), then policy.pt, loss.png, metrics.json."""
     c = ctx.cfg
     rank, size = world()
@@ -95,7 +96,7 @@ def train_and_save(ctx: StageContext, model: VLA, data: PolicyData, terms: froze
     total = sum(p.numel() for p in model.parameters())
     start = time.time()
     history = train_policy(model, data, spec, terms, weights, future, state_path, log=ctx.logger.info,
-                           desc=f"{ctx.rule.name} ({'+'.join(sorted(terms))})", trainable=trainable)
+                           desc=f"{ctx.rule.name} ({'+'.join(sorted(terms))})")
     seconds = time.time() - start
     sync = parameter_sync_error(model)
     if rank != 0:

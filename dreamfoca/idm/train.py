@@ -10,14 +10,13 @@ import torch
 from tqdm import tqdm
 
 from dreamfoca.idm.model import InverseDynamics
-from dreamfoca.policy.data import PolicyData
+from dreamfoca.policy.data import PolicyData, sample_frames
 from dreamfoca.policy.train import TrainSpec, lr_lambda
 
 
 def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generator):
     """Frame pairs (t, min(t+H, last)) with a_t..a_{t+H-1}, masked past the episode end."""
-    ep = np.searchsorted(data.ends, rng.integers(0, data.frames, batch), side="right")
-    t = data.starts[ep] + (rng.random(batch) * (data.ends[ep] - data.starts[ep])).astype(np.int64)
+    ep, t = sample_frames(data, batch, rng)
     last = data.ends[ep] - 1
     pair = torch.stack([data.grids[t], data.grids[np.minimum(t + horizon, last)]], dim=1)
     idx = t[:, None] + np.arange(horizon)[None]

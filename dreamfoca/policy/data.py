@@ -25,6 +25,12 @@ from dreamfoca.worldmodel.data import encoded_dataset
 log = logging.getLogger("dreamfoca.policy")
 
 
+def instruction_ids(instructions: list[str]) -> np.ndarray:
+    """Equal instruction <=> equal id (FOCA's negatives are rows of a different id)."""
+    ids = {t: j for j, t in enumerate(sorted(set(instructions)))}
+    return np.array([ids[t] for t in instructions], dtype=np.int64)
+
+
 @dataclass
 class PolicyData:
     grids: torch.Tensor               # (N, views, C, h, w) standardised V features, every frame
@@ -43,6 +49,9 @@ class PolicyData:
     @property
     def episodes(self) -> int:
         return len(self.starts)
+
+    def sample(self, batch: int, rng: np.random.Generator, chunk: int, future: FutureSpec | None = None) -> Batch:
+        return sample_batch(self, batch, rng, chunk, future)
 
 
 def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path,
@@ -83,11 +92,10 @@ def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_d
     lengths = np.array([slices[i].stop - slices[i].start for i in picked], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
     instructions = [ds.meta.episodes[i]["tasks"][0] for i in picked]
-    ids = {t: j for j, t in enumerate(sorted(set(instructions)))}
     return PolicyData(
         grids=torch.cat([latents[i] for i in picked]), state=column("observation.state"),
         action=column("action") if need_actions else None, roi=roi, starts=starts, ends=starts + lengths,
-        instructions=instructions, task_ids=np.array([ids[t] for t in instructions], dtype=np.int64))
+        instructions=instructions, task_ids=instruction_ids(instructions))
 
 
 @dataclass(frozen=True)
@@ -109,11 +117,17 @@ class Batch:
     future_boxes: torch.Tensor | None = None  # (B, frames, views, 4)
 
 
+def sample_frames(data: PolicyData, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(episode, global frame index) pairs: an episode drawn in proportion to its length, a frame in it."""
+    ep = np.searchsorted(data.ends, rng.integers(0, data.frames, batch), side="right")
+    t = data.starts[ep] + (rng.random(batch) * (data.ends[ep] - data.starts[ep])).astype(np.int64)
+    return ep, t
+
+
 def sample_batch(data: PolicyData, batch: int, rng: np.random.Generator, chunk: int,
                  future: FutureSpec | None = None) -> Batch:
     """Uniform over frames; the action chunk a_t..a_{t+H-1} (masked past the end) and, for FOCA, futures."""
-    ep = np.searchsorted(data.ends, rng.integers(0, data.frames, batch), side="right")
-    t = data.starts[ep] + (rng.random(batch) * (data.ends[ep] - data.starts[ep])).astype(np.int64)
+    ep, t = sample_frames(data, batch, rng)
     out = Batch(grids=data.grids[t], texts=[data.instructions[e] for e in ep],
                 task_ids=torch.from_numpy(data.task_ids[ep]))
     if data.action is not None:
@@ -132,20 +146,22 @@ def sample_batch(data: PolicyData, batch: int, rng: np.random.Generator, chunk: 
     return out
 
 
+def _cat_field(objs: list, name: str) -> torch.Tensor | None:
+    """Concatenate one tensor field across objects; None when any of them lacks it."""
+    values = [getattr(o, name) for o in objs]
+    return None if any(v is None for v in values) else torch.cat(values)
+
+
 def concat_data(parts: list[PolicyData]) -> PolicyData:
     """One PolicyData from several (e.g. play + demos for the IDM); instructions keep one id space."""
     offsets = np.cumsum([0] + [p.frames for p in parts[:-1]])
     instructions = [t for p in parts for t in p.instructions]
-    ids = {t: j for j, t in enumerate(sorted(set(instructions)))}
-
-    def cat(name: str):
-        values = [getattr(p, name) for p in parts]
-        return None if any(v is None for v in values) else torch.cat(values)
     shifted = list(zip(parts, offsets, strict=True))
-    return PolicyData(grids=torch.cat([p.grids for p in parts]), state=cat("state"), action=cat("action"),
-                      roi=cat("roi"), starts=np.concatenate([p.starts + o for p, o in shifted]),
+    return PolicyData(grids=_cat_field(parts, "grids"), state=_cat_field(parts, "state"),
+                      action=_cat_field(parts, "action"), roi=_cat_field(parts, "roi"),
+                      starts=np.concatenate([p.starts + o for p, o in shifted]),
                       ends=np.concatenate([p.ends + o for p, o in shifted]),
-                      instructions=instructions, task_ids=np.array([ids[t] for t in instructions], dtype=np.int64))
+                      instructions=instructions, task_ids=instruction_ids(instructions))
 
 
 @dataclass
@@ -155,20 +171,18 @@ class Mixture:
     parts: list[PolicyData]
     fractions: list[float]
 
-    def sample(self, batch: int, rng: np.random.Generator, chunk: int, future: FutureSpec | None) -> Batch:
+    def __post_init__(self) -> None:
+        tasks = {t for p in self.parts for t in p.instructions}
+        self._ids = {t: j for j, t in enumerate(sorted(tasks))}  # one id space across the parts, built once
+
+    def sample(self, batch: int, rng: np.random.Generator, chunk: int, future: FutureSpec | None = None) -> Batch:
         counts = np.floor(np.array(self.fractions) / sum(self.fractions) * batch).astype(int)
         counts[0] += batch - counts.sum()
         batches = [sample_batch(p, int(n), rng, chunk, future) for p, n in zip(self.parts, counts, strict=True) if n]
-        tasks = {t for p in self.parts for t in p.instructions}
-        ids = {t: j for j, t in enumerate(sorted(tasks))}
-
-        def cat(name: str):
-            values = [getattr(b, name) for b in batches]
-            return None if any(v is None for v in values) else torch.cat(values)
         texts = [t for b in batches for t in b.texts]
-        return Batch(grids=cat("grids"), texts=texts, task_ids=torch.tensor([ids[t] for t in texts]),
-                     state=cat("state"), actions=cat("actions"), action_valid=cat("action_valid"),
-                     future_grids=cat("future_grids"), future_boxes=cat("future_boxes"))
+        fields = ("grids", "state", "actions", "action_valid", "future_grids", "future_boxes")
+        return Batch(texts=texts, task_ids=torch.tensor([self._ids[t] for t in texts]),
+                     **{f: _cat_field(batches, f) for f in fields})
 
     @property
     def frames(self) -> int:

@@ -22,7 +22,7 @@ from torch import nn
 from tqdm import tqdm
 
 from dreamfoca.errors import UserFacingError
-from dreamfoca.policy.data import FutureSpec, Mixture, PolicyData, sample_batch
+from dreamfoca.policy.data import FutureSpec, Mixture, PolicyData
 from dreamfoca.policy.losses import LossWeights, PolicyObjective
 from dreamfoca.policy.model import VLA
 
@@ -69,12 +69,10 @@ def lr_lambda(spec: TrainSpec) -> Callable[[int], float]:
 
 def train_policy(model: VLA, data: PolicyData | Mixture, spec: TrainSpec, terms: frozenset[str], weights: LossWeights,
                  future: FutureSpec | None, state_path: Path | None, log: Callable[[str], None] = print,
-                 desc: str = "policy", trainable: Callable[[str], bool] | None = None) -> dict[str, list[float]]:
-    """Train `model` in place; returns per-step loss curves (per term). `trainable(name)` can freeze params."""
+                 desc: str = "policy") -> dict[str, list[float]]:
+    """Train every parameter of `model` in place; returns per-step loss curves (per term)."""
     rank, size = world()
-    for name, p in model.named_parameters():
-        p.requires_grad_(trainable(name) if trainable else True)
-    params = [p for p in model.parameters() if p.requires_grad]
+    params = list(model.parameters())
     opt = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(spec))
     torch.manual_seed(spec.seed * 1000 + rank)
@@ -97,8 +95,7 @@ def train_policy(model: VLA, data: PolicyData | Mixture, spec: TrainSpec, terms:
     started = time.time()
     for step in tqdm(range(start_step, spec.steps), desc=desc, initial=start_step, total=spec.steps,
                      disable=rank != 0):
-        batch = data.sample(spec.batch, rng, model.cfg.chunk, future) if isinstance(data, Mixture) else \
-            sample_batch(data, spec.batch, rng, model.cfg.chunk, future)
+        batch = data.sample(spec.batch, rng, model.cfg.chunk, future)
         losses = net(batch)
         if not torch.isfinite(losses["total"]):
             kept = f"the last good state is {state_path} (step {history_len(history)})" if state_path and \
