@@ -11,12 +11,12 @@ import csv
 import io
 import json
 import math
-import os
 
 import numpy as np
 
 from dreamfoca.data.preview import write_preview_mp4
 from dreamfoca.eval.plots import success_bars
+from dreamfoca.eval.report import write_atomic
 from dreamfoca.eval.rollout import Trial, run_trials
 from dreamfoca.eval.stats import wilson_interval
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
@@ -86,10 +86,8 @@ def run(ctx: StageContext) -> None:
     writer = csv.writer(buf)
     writer.writerow(["task", "seed", "success", "steps"])
     writer.writerows([t.task, t.seed, int(t.success), t.steps] for t in trials)
-    tmp = ctx.out_dir / f".trials.csv.tmp{os.getpid()}"
-    tmp.write_text(buf.getvalue())
-    os.replace(tmp, ctx.out_dir / "trials.csv")
-    success_bars({k: v for k, v in summary["per_task"].items()}, ctx.out_dir / "success.png",
+    write_atomic(ctx.out_dir / "trials.csv", buf.getvalue())
+    success_bars(summary["per_task"], ctx.out_dir / "success.png",
                  f"{e.policy} ({extra.get('losses')}, regime {extra.get('regime', '-')}): "
                  f"{summary['mean_success']:.2f} over {summary['trials']} trials")
     write_json_atomic(ctx.out_dir / "metrics.json", {

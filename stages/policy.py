@@ -15,13 +15,14 @@ import numpy as np
 import torch
 
 from dreamfoca.data.lerobot_io import DatasetError
+from dreamfoca.distributed import world
 from dreamfoca.eval.plots import loss_curves
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.policy.checkpoint import adapt_from, load_policy, save_policy
 from dreamfoca.policy.data import FutureSpec, PolicyData, load_policy_data
 from dreamfoca.policy.losses import LossSpecError, LossWeights, parse_losses
 from dreamfoca.policy.model import VLA, PolicyConfig
-from dreamfoca.policy.train import TrainSpec, parameter_sync_error, train_policy, world
+from dreamfoca.policy.train import TrainSpec, parameter_sync_error, train_policy
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision
 
 POLICY_KEYS = ("seed", "policy.hidden", "policy.heads", "policy.layers", "policy.expert_layers", "policy.chunk",
@@ -134,25 +135,23 @@ def run_pretrain_policy(ctx: StageContext) -> None:
                    {"stage": "pretrain_policy", "init": "scratch", "vision_hash": vision_hash})
 
 
-def run_baseline(ctx: StageContext) -> None:
+def train_on_demos(ctx: StageContext, terms: frozenset[str]) -> None:
+    """`baseline` (fm) and `foca` (fm + FOCA terms): the same body, so they differ only in tokens and losses."""
     c = ctx.cfg
-    vision, vision_hash = load_v(ctx.inputs["pretrain"])
-    data = demo_data(ctx, vision, vision_hash, frozenset({"fm"}))
-    torch.manual_seed(c.seed)
-    model = initial_model(ctx, policy_config(c), data)
-    train_and_save(ctx, model, data, frozenset({"fm"}), c.policy.steps,
-                   {"stage": "baseline", "regime": c.regime, "init": c.policy.init, "vision_hash": vision_hash})
-
-
-def run_foca(ctx: StageContext) -> None:
-    c = ctx.cfg
-    terms = parse_losses(c.foca.losses)
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
     data = demo_data(ctx, vision, vision_hash, terms)
     torch.manual_seed(c.seed)
     model = initial_model(ctx, policy_config(c, terms), data)
     train_and_save(ctx, model, data, terms, c.policy.steps,
-                   {"stage": "foca", "regime": c.regime, "init": c.policy.init, "vision_hash": vision_hash})
+                   {"stage": ctx.rule.name, "regime": c.regime, "init": c.policy.init, "vision_hash": vision_hash})
+
+
+def run_baseline(ctx: StageContext) -> None:
+    train_on_demos(ctx, frozenset({"fm"}))
+
+
+def run_foca(ctx: StageContext) -> None:
+    train_on_demos(ctx, parse_losses(ctx.cfg.foca.losses))
 
 
 def run_phase1(ctx: StageContext) -> None:

@@ -12,7 +12,8 @@ import torch
 from torch import nn
 
 from dreamfoca.policy.flow import euler_sample, noisy_chunk, sample_rho
-from dreamfoca.policy.model import Block, timestep_embedding
+from dreamfoca.policy.model import Block
+from dreamfoca.worldmodel.model import timestep_embedding
 
 
 @dataclass(frozen=True)

@@ -20,6 +20,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from dreamfoca.distributed import barrier, world
 from dreamfoca.pipeline.config import select
 
 log = logging.getLogger("dreamfoca")
@@ -160,25 +161,10 @@ def _file_logger(out_dir: Path, name: str) -> logging.Logger:
     return logger
 
 
-def _rank() -> tuple[int, int]:
-    import torch.distributed as dist
-
-    if dist.is_available() and dist.is_initialized():
-        return dist.get_rank(), dist.get_world_size()
-    return 0, 1
-
-
-def _barrier(size: int) -> None:
-    if size > 1:
-        import torch.distributed as dist
-
-        dist.barrier()
-
-
 def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> None:
     """Run the planned stages in order. Under torchrun, rank 0 owns the files; `distributed` rules train on
     every rank, the others run on rank 0 while the remaining ranks wait at a barrier."""
-    rank, size = _rank()
+    rank, _ = world()
     dirs = {p.rule.name: p.out_dir for p in planned}
     for p in planned:
         if not p.needs_run:
@@ -189,11 +175,10 @@ def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> N
             if p.status in ("forced", "stale") and p.out_dir.exists():
                 shutil.rmtree(p.out_dir)
             p.out_dir.mkdir(parents=True, exist_ok=True)
-        _barrier(size)
-        participates = rank == 0 or p.rule.distributed
-        if participates:
+        barrier()
+        if rank == 0 or p.rule.distributed:
             _run_stage(p, cfg, dirs, workers, rank)
-        _barrier(size)
+        barrier()
 
 
 def _run_stage(p: PlannedStage, cfg: DictConfig, dirs: dict[str, Path], workers: int, rank: int) -> None:

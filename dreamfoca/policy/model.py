@@ -8,7 +8,6 @@ exactly as they were. The action expert cross-attends to every F output (h_t, rÌ
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import torch
@@ -17,6 +16,7 @@ from torch import nn
 
 from dreamfoca.policy.flow import euler_sample
 from dreamfoca.policy.text import tokenize
+from dreamfoca.worldmodel.model import timestep_embedding
 
 
 @dataclass(frozen=True)
@@ -44,13 +44,6 @@ class PolicyConfig:
     @property
     def image_tokens(self) -> int:
         return self.views * ((self.grid // 2) ** 2 + (1 if self.keypoints else 0))
-
-
-def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
-    half = dim // 2
-    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=torch.float32) / half)
-    args = t[:, None].float() * 1000.0 * freqs[None]
-    return torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
 
 
 class Attention(nn.Module):

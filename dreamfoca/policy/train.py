@@ -21,6 +21,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from dreamfoca.distributed import world
 from dreamfoca.errors import UserFacingError
 from dreamfoca.policy.data import FutureSpec, Mixture, PolicyData
 from dreamfoca.policy.losses import LossWeights, PolicyObjective
@@ -41,13 +42,6 @@ class TrainSpec:
     seed: int = 0
     checkpoint_every: int = 500
     log_every: int = 100
-
-
-def world() -> tuple[int, int]:
-    """(rank, world size) of the running torch.distributed group, (0, 1) without one."""
-    if torch.distributed.is_available() and torch.distributed.is_initialized():
-        return torch.distributed.get_rank(), torch.distributed.get_world_size()
-    return 0, 1
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
