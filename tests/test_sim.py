@@ -11,7 +11,7 @@ from dreamfoca.sim.env import CAMERAS, TabletopEnv, gripper_to_finger_target
 from dreamfoca.sim.experts import ScriptedExpert
 from dreamfoca.sim.regions import EMPTY_BOX, box_from_mask, box_is_empty, project_points
 from dreamfoca.sim.scene import FINGER_MAX_OPEN
-from dreamfoca.sim.tasks import PLAY_TASKS, TARGET_TASKS, resolve_tasks
+from dreamfoca.sim.tasks import PLAY_TASKS, SCENE_SLOTS, SLOT_JITTER, TARGET_TASKS, resolve_tasks
 
 
 def test_suite_has_ten_tasks_in_four_families():
@@ -108,6 +108,26 @@ def test_spatial_alias_binds_the_cube_on_the_left_of_the_image():
         (u_left, _), (u_right, _) = project_points(env.model, env.data, "agentview",
                                                    np.stack([env.body_pos(left), env.body_pos(right)]), 64, 64)[0]
         assert u_left < u_right
+
+
+def test_target_scenes_jitter_objects_inside_their_slots_and_play_spreads_them():
+    for name in ("object_red_plate", "goal_push_blue_front", "long_stack_blue_red_then_plate"):
+        env = TabletopEnv(name)
+        slots = SCENE_SLOTS[env.task.scene]
+        spread = []
+        for seed in range(8):
+            env.reset(seed=seed)
+            for obj, (x, y) in slots.items():
+                dx, dy = env.body_pos(obj)[:2] - (x, y)
+                assert max(abs(dx), abs(dy)) <= SLOT_JITTER + 0.005, (name, seed, obj)  # cubes settle a little
+            spread.append(env.body_pos(next(iter(slots)))[:2])
+        assert np.ptp(np.array(spread), axis=0).min() > 0.01  # the slot is jittered, not fixed
+    env = TabletopEnv("play_reach_red")
+    xs = []
+    for seed in range(12):
+        env.reset(seed=seed)
+        xs.append(env.body_pos("red_cube")[:2])
+    assert np.ptp(np.array(xs), axis=0).min() > 4 * SLOT_JITTER  # pretraining sees layouts all over the table
 
 
 def test_box_from_mask_and_empty_encoding():

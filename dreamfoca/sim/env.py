@@ -19,7 +19,7 @@ import numpy as np  # noqa: E402
 from dreamfoca.sim import predicates  # noqa: E402
 from dreamfoca.sim.regions import geom_ids_of_bodies, interaction_box  # noqa: E402
 from dreamfoca.sim.scene import CUBE_HALF, FINGER_MAX_OPEN, HAND_START, build_mjcf  # noqa: E402
-from dreamfoca.sim.tasks import REGIONS, SCENES, SubGoal, Task, get_task  # noqa: E402
+from dreamfoca.sim.tasks import REGIONS, SCENE_SLOTS, SCENES, SLOT_JITTER, SubGoal, Task, get_task  # noqa: E402
 
 CAMERAS = ("agentview", "wrist")
 CONTROL_HZ = 10
@@ -84,9 +84,17 @@ class TabletopEnv(gym.Env):
         raise RuntimeError(f"could not sample a layout for task {self.task.name}")
 
     def _sample_position(self, obj, placed: dict[str, np.ndarray], rng: np.random.Generator):
+        """A task's region constraint first, then the scene's slot (target scenes), else anywhere."""
         region = self.task.layout.get(obj.name)
-        (x0, x1), (y0, y1) = REGIONS[region] if region else LAYOUT_BOX
-        margin = 0.0 if (region or obj.is_movable) else obj.footprint - 0.03  # receptacles stay on the table
+        slot = SCENE_SLOTS.get(self.task.scene, {}).get(obj.name)
+        if region:
+            (x0, x1), (y0, y1) = REGIONS[region]
+        elif slot:
+            (x0, x1), (y0, y1) = ((slot[0] - SLOT_JITTER, slot[0] + SLOT_JITTER),
+                                  (slot[1] - SLOT_JITTER, slot[1] + SLOT_JITTER))
+        else:
+            (x0, x1), (y0, y1) = LAYOUT_BOX
+        margin = 0.0 if (region or slot or obj.is_movable) else obj.footprint - 0.03  # receptacles on the table
         footprint = {o.name: o.footprint for o in self.scene_objects}
         for _ in range(50):
             xy = np.array([rng.uniform(x0 + margin, x1 - margin), rng.uniform(y0 + margin, y1 - margin)])

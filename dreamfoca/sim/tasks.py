@@ -48,6 +48,21 @@ SCENES: dict[str, tuple[SceneObject, ...]] = {
              SceneObject("plate", "plate", "white"), SceneObject("basket", "basket", "brown")),
 }
 
+# Target scenes place every object in its own slot: a nominal (x, y) with +-SLOT_JITTER of uniform jitter
+# (and a random yaw for cubes), as LIBERO does with per-object init regions. Layouts vary between episodes,
+# but a few dozen demos cover the variation, so the suite measures how well a method uses few demos rather
+# than open-ended visual search. The play scene has no slots: pretraining sees layouts anywhere on the table.
+SLOT_JITTER = 0.03
+SCENE_SLOTS: dict[str, dict[str, tuple[float, float]]] = {
+    "object": {"red_cube": (-0.06, -0.14), "green_cube": (-0.06, -0.02), "blue_cube": (-0.06, 0.10),
+               "plate": (0.09, 0.0)},
+    "spatial": {"yellow_cube_a": (-0.06, -0.12), "yellow_cube_b": (-0.06, 0.12), "basket": (0.08, 0.0)},
+    "goal": {"red_cube": (-0.07, -0.14), "blue_cube": (-0.07, 0.0), "plate": (0.08, -0.14),
+             "basket": (0.06, 0.15)},
+    "long": {"red_cube": (-0.08, -0.14), "green_cube": (-0.08, 0.0), "blue_cube": (-0.08, 0.14),
+             "plate": (0.09, -0.1), "basket": (0.08, 0.13)},
+}
+
 # Table regions (x range, y range) used by push / place goals and by layout constraints. +x is toward
 # the agentview camera ("front"), +y is the right of the agentview image.
 REGIONS: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
@@ -83,7 +98,7 @@ TARGET_TASKS: dict[str, Task] = {t.name: t for t in [
     _t("goal_stack_red_blue", "goal", "stack the red cube on the blue cube",
        [SubGoal("stack", "red_cube", "blue_cube")], ["red_cube", "blue_cube"]),
     _t("goal_push_blue_front", "goal", "push the blue cube to the front of the table",
-       [SubGoal("push", "blue_cube", "front")], ["blue_cube"], layout={"blue_cube": "center_back"}),
+       [SubGoal("push", "blue_cube", "front")], ["blue_cube"]),  # the goal scene's blue slot is back centre
     # long: two sub-goals in one instruction
     _t("long_red_plate_green_basket", "long", "put the red cube on the plate and the green cube in the basket",
        [SubGoal("on", "red_cube", "plate"), SubGoal("in", "green_cube", "basket")],
