@@ -135,3 +135,18 @@ seeds: 1               # ablate: training seeds seed, seed+1, ... per cell
 ablate:
   methods: [baseline, igm, foca_imp, foca_dg, foca_full]
   regimes: []          # empty: just `regime`
+
+peer:                  # stage peer: LeRobot's ACT trained by lerobot-train on the regime's demos (offline, CPU)
+  policy: act          # the LeRobot policy type (act)
+  steps: 0             # 0: matched budget, steps x batch = policy.steps x policy.batch (training samples seen)
+  batch: 0             # 0: policy.batch
+  lr: 1.0e-4           # transformer and backbone alike: the backbone starts random (no ImageNet weights offline)
+  chunk_size: 20       # actions per prediction (2 s at 10 Hz, ACT's chunk length in seconds)
+  n_action_steps: 10   # actions executed before re-planning
+  dim_model: 512       # ACT's default sizes from here on
+  n_heads: 8
+  dim_feedforward: 3200
+  n_encoder_layers: 4
+  n_vae_encoder_layers: 4
+  extra_args: []       # more lerobot-train flags, e.g. ["--policy.kl_weight=20"]
+  num_workers: 1       # dataloader workers (runtime: speed only)

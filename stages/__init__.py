@@ -1,3 +1,15 @@
 """One module per pipeline stage; importing this package registers every implemented stage."""
 
-from stages import ablate, annotate, demos, evaluate, finetune_video, idm, play, policy, pretrain, synthesize  # noqa: F401
+from stages import (  # noqa: F401
+    ablate,
+    annotate,
+    demos,
+    evaluate,
+    finetune_video,
+    idm,
+    peer,
+    play,
+    policy,
+    pretrain,
+    synthesize,
+)

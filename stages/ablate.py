@@ -3,7 +3,7 @@
 Methods (the paper's table): baseline; IGM (DreamGen: IDM pseudo-labels + policy); FOCA(Imp) = fm+imp on real
 demos; FOCA(D.G.) = phase 1 (implicit on synthetic videos) → phase 2 (fm+imp on real demos); FOCA(full) =
 fm+exp+imp on real demos. The stage's hash covers the whole configuration, so any change re-plans the grid;
-cells whose stages are already done are reused.
+cells whose stages are already done are reused. Optional peer row: `act` = LeRobot's ACT (stage `peer`).
 """
 
 from __future__ import annotations
@@ -21,9 +21,12 @@ METHODS: dict[str, tuple[str, dict]] = {
     "foca_imp": ("FOCA(Imp)", {"evaluate.policy": "foca", "foca.losses": "fm+imp"}),
     "foca_dg": ("FOCA(D.G.)", {"evaluate.policy": "phase2", "phase1.losses": "imp", "phase2.losses": "fm+imp"}),
     "foca_full": ("FOCA(full)", {"evaluate.policy": "foca", "foca.losses": "fm+exp+imp"}),
+    "act": ("LeRobot ACT (peer)", {}),
 }
+# methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)
+CELL_STAGE = {"act": "peer"}
 SECTIONS = ("seed", "regime", "seeds", "sim", "demos", "play", "eval", "annotate", "vision", "worldmodel", "synth",
-            "critic", "policy", "foca", "phase1", "phase2", "evaluate", "idm", "igm", "ablate")
+            "critic", "policy", "foca", "phase1", "phase2", "evaluate", "idm", "igm", "peer", "ablate")
 
 
 def run(ctx: StageContext) -> None:
@@ -44,7 +47,7 @@ def run(ctx: StageContext) -> None:
                 cfg = OmegaConf.create(base)
                 for k, v in overrides.items():
                     OmegaConf.update(cfg, k, v, merge=False)
-                planned = plan("evaluate", cfg, outputs)
+                planned = plan(CELL_STAGE.get(m, "evaluate"), cfg, outputs)
                 ctx.logger.info("cell %s regime %s seed %s: %s", m, g, seed,
                                 ", ".join(f"{p.rule.name}={p.status}" for p in planned))
                 execute(planned, cfg)

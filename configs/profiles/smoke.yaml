@@ -37,3 +37,12 @@ idm:
   steps: 20
   batch: 16
   heldout_per_task: 1
+peer:                  # a tiny ACT for a few steps: the stage end to end in under a minute (plumbing only)
+  steps: 4
+  batch: 8
+  dim_model: 32
+  n_heads: 2
+  dim_feedforward: 64
+  n_encoder_layers: 1
+  n_vae_encoder_layers: 1
+  n_action_steps: 4

@@ -1,0 +1,151 @@
+"""Train a LeRobot policy with `lerobot-train` in a subprocess: offline, on a local dataset, resumable.
+
+The command line is built here so the stage and the bench train ACT identically: no Hub (push_to_hub off,
+HF_HUB_OFFLINE=1), no pretrained backbone download, the pyav decoder, CPU unless told otherwise. A run
+interrupted after a checkpoint resumes with `--resume=true` from `checkpoints/last`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from dreamfoca.errors import UserFacingError
+
+SUPPORTED = ("act",)
+_LOG_LINE = re.compile(r"step:(\S+) .*?updt_s:([0-9.]+) data_s:([0-9.]+)")
+
+
+class LeRobotTrainError(UserFacingError, RuntimeError):
+    """`lerobot-train` failed; the message carries its log tail and where the full log is."""
+
+
+@dataclass(frozen=True)
+class PeerSpec:
+    """What `lerobot-train` is asked to do; `args()` is the exact command line (minus the program)."""
+
+    dataset_root: Path
+    output_dir: Path
+    episodes: list[int]
+    steps: int
+    batch: int
+    seed: int = 0
+    policy: str = "act"
+    lr: float = 1e-4
+    chunk_size: int = 20
+    n_action_steps: int = 10
+    dim_model: int = 512
+    n_heads: int = 8
+    dim_feedforward: int = 3200
+    n_encoder_layers: int = 4
+    n_vae_encoder_layers: int = 4
+    save_freq: int = 500
+    log_freq: int = 50
+    num_workers: int = 1
+    device: str = "cpu"
+    extra_args: list[str] = field(default_factory=list)
+
+    def args(self) -> list[str]:
+        if self.policy not in SUPPORTED:
+            raise LeRobotTrainError(f"peer.policy={self.policy!r} is not supported; valid: {list(SUPPORTED)}")
+        if self.n_action_steps > self.chunk_size:
+            raise LeRobotTrainError(f"peer.n_action_steps={self.n_action_steps} exceeds peer.chunk_size="
+                                    f"{self.chunk_size}; ACT executes at most one chunk per prediction")
+        return [
+            f"--dataset.repo_id=local/{self.dataset_root.name}", f"--dataset.root={self.dataset_root}",
+            f"--dataset.episodes={json.dumps(sorted(self.episodes))}", "--dataset.video_backend=pyav",
+            f"--policy.type={self.policy}", f"--policy.device={self.device}", "--policy.push_to_hub=false",
+            "--policy.pretrained_backbone_weights=null",
+            f"--policy.optimizer_lr={self.lr}", f"--policy.optimizer_lr_backbone={self.lr}",
+            f"--policy.chunk_size={self.chunk_size}", f"--policy.n_action_steps={self.n_action_steps}",
+            f"--policy.dim_model={self.dim_model}", f"--policy.n_heads={self.n_heads}",
+            f"--policy.dim_feedforward={self.dim_feedforward}",
+            f"--policy.n_encoder_layers={self.n_encoder_layers}",
+            f"--policy.n_vae_encoder_layers={self.n_vae_encoder_layers}",
+            f"--batch_size={self.batch}", f"--steps={self.steps}", f"--seed={self.seed}",
+            f"--save_freq={min(self.save_freq, self.steps)}", f"--log_freq={max(1, min(self.log_freq, self.steps))}",
+            "--eval_freq=0", f"--num_workers={self.num_workers}", "--wandb.enable=false",
+            f"--output_dir={self.output_dir}", *self.extra_args,
+        ]
+
+
+def matched_budget(policy_steps: int, policy_batch: int, peer_steps: int = 0, peer_batch: int = 0) -> tuple[int, int]:
+    """(steps, batch) with steps x batch = our baseline's policy.steps x policy.batch (training samples seen).
+
+    0 means derived: batch defaults to the baseline's, steps to the sample-matched count for that batch.
+    """
+    batch = peer_batch or policy_batch
+    steps = peer_steps or math.ceil(policy_steps * policy_batch / batch)
+    return steps, batch
+
+
+def lerobot_train_command() -> list[str]:
+    """The venv's `lerobot-train` console script, else the same entry point through `python -m`."""
+    script = Path(sys.executable).with_name("lerobot-train")
+    if script.exists():
+        return [str(script)]
+    return [sys.executable, "-m", "lerobot.scripts.lerobot_train"]
+
+
+def offline_env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["HF_HUB_OFFLINE"] = "1"
+    env.setdefault("MUJOCO_GL", "egl")
+    return env
+
+
+def last_checkpoint(output_dir: Path) -> tuple[Path, int] | None:
+    """(`checkpoints/last/pretrained_model`, its step) or None when no checkpoint was written yet."""
+    last = output_dir / "checkpoints" / "last"
+    step_file = last / "training_state" / "training_step.json"
+    model = last / "pretrained_model"
+    if not (step_file.exists() and (model / "model.safetensors").exists()):
+        return None
+    return model, int(json.loads(step_file.read_text())["step"])
+
+
+def parse_update_seconds(log_text: str) -> list[tuple[int, float, float]]:
+    """(step, update seconds, data seconds) per `lerobot-train` log line (averages over its log interval)."""
+    out = []
+    for m in _LOG_LINE.finditer(log_text):
+        step = m.group(1)
+        step = int(float(step[:-1]) * 1000) if step.endswith("K") else int(step)
+        out.append((step, float(m.group(2)), float(m.group(3))))
+    return out
+
+
+def train(spec: PeerSpec, log_path: Path) -> tuple[Path, dict]:
+    """Run (or resume, or skip if finished) `lerobot-train`; returns the final pretrained_model dir and timing."""
+    done = last_checkpoint(spec.output_dir)
+    if done is not None and done[1] >= spec.steps:
+        return done[0], {"resumed_from": done[1], "train_seconds": 0.0}
+    if done is not None:  # resume: lerobot-train reloads its saved train_config.json
+        cmd = [*lerobot_train_command(), f"--config_path={done[0] / 'train_config.json'}", "--resume=true",
+               f"--steps={spec.steps}"]
+        resumed = done[1]
+    else:
+        if spec.output_dir.exists():
+            shutil.rmtree(spec.output_dir)  # started but never checkpointed: lerobot-train refuses a used dir
+        cmd = [*lerobot_train_command(), *spec.args()]
+        resumed = 0
+    log_path.parent.mkdir(parents=True, exist_ok=True)
+    start = time.time()
+    with open(log_path, "a") as log:
+        log.write(f"$ {' '.join(cmd)}\n")
+        log.flush()
+        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=offline_env()).returncode
+    seconds = time.time() - start
+    finished = last_checkpoint(spec.output_dir)
+    if rc != 0 or finished is None or finished[1] < spec.steps:
+        tail = "\n".join(log_path.read_text(errors="replace").splitlines()[-25:])
+        raise LeRobotTrainError(f"lerobot-train exited with {rc} (checkpoint: {finished}); full log {log_path}. "
+                                f"Last lines:\n{tail}")
+    return finished[0], {"resumed_from": resumed, "train_seconds": round(seconds, 1)}

@@ -1,0 +1,132 @@
+"""Stage `peer`: LeRobot's ACT trained with `lerobot-train` on the regime's demos, evaluated like `evaluate`.
+
+Training: the `demos` dataset restricted to the regime's episodes (`regimes.json`, the same nested subset our
+policy stages load), offline, with a budget matched to the baseline in training samples:
+peer.steps x peer.batch = policy.steps x policy.batch (0 = derived; see `matched_budget`).
+Evaluation: the same trials as `evaluate` (demos' eval_seeds.json, first eval.n_seeds; per-task step limit
+evaluate.horizon_factor x the longest expert demo, capped by sim.max_steps), the checkpoint loaded in-process
+with LeRobot's own classes and stepped in lockstep; `metrics.json` has evaluate's schema, so `ablate` reads it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from dreamfoca.data.preview import write_preview_mp4
+from dreamfoca.eval.plots import success_bars
+from dreamfoca.eval.report import write_atomic
+from dreamfoca.eval.rollout import Trial
+from dreamfoca.interop.lerobot_train import PeerSpec, matched_budget, parse_update_seconds, train
+from dreamfoca.interop.lockstep import run_lockstep
+from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
+from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
+from dreamfoca.sim.tasks import TARGET_TASKS
+from dreamfoca.worldmodel.data import read_rows
+from stages.evaluate import summarise, task_horizons
+from stages.policy import regime_episodes
+
+PEER_KEYS = ("peer.policy", "peer.steps", "peer.batch", "peer.lr", "peer.chunk_size", "peer.n_action_steps",
+             "peer.dim_model", "peer.n_heads", "peer.dim_feedforward", "peer.n_encoder_layers",
+             "peer.n_vae_encoder_layers", "peer.extra_args")
+
+
+def peer_spec(ctx: StageContext) -> PeerSpec:
+    c, p = ctx.cfg, ctx.cfg.peer
+    steps, batch = matched_budget(c.policy.steps, c.policy.batch, p.steps, p.batch)
+    demos = ctx.inputs["demos"]
+    return PeerSpec(dataset_root=demos / "dataset", output_dir=ctx.out_dir / "lerobot_train",
+                    episodes=regime_episodes(demos, c.regime), steps=steps, batch=batch, seed=c.seed,
+                    policy=p.policy, lr=p.lr, chunk_size=p.chunk_size, n_action_steps=p.n_action_steps,
+                    dim_model=p.dim_model, n_heads=p.n_heads, dim_feedforward=p.dim_feedforward,
+                    n_encoder_layers=p.n_encoder_layers, n_vae_encoder_layers=p.n_vae_encoder_layers,
+                    save_freq=c.policy.checkpoint_every, num_workers=p.num_workers,
+                    extra_args=[str(a) for a in p.extra_args])
+
+
+def train_peer(ctx: StageContext, spec: PeerSpec) -> tuple[Path, dict]:
+    """`pretrained_model/` in the stage dir (kept) and training stats; lerobot-train's checkpoints are dropped."""
+    final = ctx.out_dir / "pretrained_model"
+    stats_path = ctx.out_dir / "train_stats.json"
+    if final.exists() and stats_path.exists():
+        return final, json.loads(stats_path.read_text())
+    log_path = ctx.out_dir / "train_log.txt"
+    ctx.logger.info("peer: lerobot-train %s, %d steps x batch %d on %d episodes (log %s)", spec.policy,
+                    spec.steps, spec.batch, len(spec.episodes), log_path)
+    model_dir, timing = train(spec, log_path)
+    updates = [u + d for _, u, d in parse_update_seconds(log_path.read_text(errors="replace"))]
+    updates = updates[1:] or updates  # the first interval holds the warm-up steps
+    stats = {**timing, "steps": spec.steps, "batch": spec.batch, "samples": spec.steps * spec.batch,
+             "episodes": len(spec.episodes),
+             "samples_per_second_logged": round(spec.batch / float(np.mean(updates)), 2) if updates else None,
+             "command": spec.args()}
+    tmp = final.with_name(f".{final.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(model_dir, tmp)
+    os.replace(tmp, final)
+    write_json_atomic(stats_path, stats)
+    shutil.rmtree(spec.output_dir / "checkpoints", ignore_errors=True)  # optimiser states: hundreds of MB each
+    return final, stats
+
+
+def run(ctx: StageContext) -> None:
+    c = ctx.cfg
+    spec = peer_spec(ctx)
+    policy_dir, train_stats = train_peer(ctx, spec)
+    demos = ctx.inputs["demos"]
+    rows = read_rows(demos / "episodes.jsonl")
+    horizons = {t: h for t, h in task_horizons(rows, c.evaluate.horizon_factor, c.sim.max_steps).items()
+                if t in TARGET_TASKS}
+    seeds = json.loads((demos / "eval_seeds.json").read_text())["seeds"][: c.eval.n_seeds]
+    trials = [Trial(task, s) for task in horizons for s in seeds]
+    per_video = max(1, len(horizons) // max(1, c.evaluate.videos))
+    record = {i for i, t in enumerate(trials) if t.seed == seeds[0] and list(horizons).index(t.task) % per_video == 0}
+    record = set(sorted(record)[: c.evaluate.videos])
+    from dreamfoca.interop.lerobot_policy import LeRobotPlanner  # lerobot's policy stack: import when used
+
+    planner = LeRobotPlanner(policy_dir, c.sim.image_size)
+    ctx.logger.info("peer evaluate %s (%s) on %d tasks x %d seeds %s..%s", spec.policy, policy_dir, len(horizons),
+                    len(seeds), seeds[0], seeds[-1])
+    run_lockstep(planner, trials, horizons, c.sim.image_size, record, envs_at_once=c.evaluate.envs,
+                 log=ctx.logger.info)
+    summary = summarise(trials)
+    videos = ctx.out_dir / "videos"
+    videos.mkdir(exist_ok=True)
+    for i in sorted(record):
+        t = trials[i]
+        write_preview_mp4({cam: np.stack(t.frames[cam]) for cam in CAMERAS},
+                          videos / f"{t.task}_seed{t.seed}_{'success' if t.success else 'failure'}.mp4", CONTROL_HZ)
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["task", "seed", "success", "steps"])
+    writer.writerows([t.task, t.seed, int(t.success), t.steps] for t in trials)
+    write_atomic(ctx.out_dir / "trials.csv", buf.getvalue())
+    extra = {"stage": "peer", "policy": spec.policy, "regime": c.regime, "init": "scratch (lerobot-train)",
+             "losses": [f"lerobot:{spec.policy}"], "n_action_steps": planner.n_action_steps,
+             **{k: v for k, v in train_stats.items() if k != "command"}}
+    success_bars(summary["per_task"], ctx.out_dir / "success.png",
+                 f"peer LeRobot {spec.policy} (regime {c.regime}, {spec.steps}x{spec.batch}): "
+                 f"{summary['mean_success']:.2f} over {summary['trials']} trials")
+    write_json_atomic(ctx.out_dir / "metrics.json", {
+        **summary, "policy_stage": "peer", "policy_dir": str(policy_dir), "policy_extra": extra,
+        "suite": "target", "seeds": seeds, "horizons": horizons,
+        "videos": sorted(p.name for p in videos.glob("*.mp4")),
+    })
+
+
+register(Rule(
+    name="peer", run=run, needs=("demos",), version="1",
+    doc="LeRobot ACT trained by lerobot-train on the regime's demos (budget matched in samples), evaluated "
+        "on evaluate's held-out seeds and horizons",
+    keys=("seed", "regime", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.horizon_factor",
+          "evaluate.videos", "policy.steps", "policy.batch", *PEER_KEYS),
+    runtime_keys=("evaluate.envs", "policy.checkpoint_every", "peer.num_workers"),
+    outputs=("pretrained_model", "metrics.json", "trials.csv", "success.png", "videos", "train_log.txt",
+             "train_stats.json"),
+))
