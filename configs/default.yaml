@@ -116,7 +116,7 @@ phase2:                # from phase1, co-train on the regime's real demos
 evaluate:
   policy: baseline     # which policy stage to evaluate
   suite: target        # target: the 10 target tasks | play: held-out play skills (pretrain_policy's zero-shot check)
-  horizon_factor: 1.5  # step limit per task = factor x the longest expert demo of that task
+  horizon_factor: 2.0  # step limit per task = factor x the longest expert demo of that task
   videos: 4            # rollout mp4s written
   envs: 50             # simulators stepped in lockstep (one batched policy call for all)
 

@@ -28,7 +28,7 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="demos", run=run, version="2",  # 2: target scenes place objects in jittered slots
+    name="demos", run=run, version="3",  # 2: target scenes place objects in jittered slots; 3: +-2 cm
     doc="expert demonstrations of the target tasks as a LeRobot dataset, regimes and eval seeds",
     keys=("seed", "sim.image_size", "sim.max_steps", "demos.tasks", "demos.episodes_per_task",
           "demos.seed_start", "demos.max_attempts_factor", "demos.regimes", "eval.seed_start", "eval.n_seeds"),

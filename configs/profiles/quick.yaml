@@ -1,6 +1,6 @@
 # A meaningful CPU experiment (about an hour end to end on 2 cores).
 demos:
-  episodes_per_task: 40
+  episodes_per_task: 50
 play:
   episodes_per_task: 20
   explore_episodes: 30

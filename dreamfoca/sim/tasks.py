@@ -52,7 +52,7 @@ SCENES: dict[str, tuple[SceneObject, ...]] = {
 # (and a random yaw for cubes), as LIBERO does with per-object init regions. Layouts vary between episodes,
 # but a few dozen demos cover the variation, so the suite measures how well a method uses few demos rather
 # than open-ended visual search. The play scene has no slots: pretraining sees layouts anywhere on the table.
-SLOT_JITTER = 0.03
+SLOT_JITTER = 0.02
 SCENE_SLOTS: dict[str, dict[str, tuple[float, float]]] = {
     "object": {"red_cube": (-0.06, -0.14), "green_cube": (-0.06, -0.02), "blue_cube": (-0.06, 0.10),
                "plate": (0.09, 0.0)},
