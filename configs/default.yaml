@@ -150,3 +150,4 @@ peer:                  # stage peer: LeRobot's ACT trained by lerobot-train on t
   n_vae_encoder_layers: 4
   extra_args: []       # more lerobot-train flags, e.g. ["--policy.kl_weight=20"]
   num_workers: 1       # dataloader workers (runtime: speed only)
+  device: cpu          # lerobot-train's --policy.device, e.g. cuda (runtime); evaluation runs on the CPU

@@ -46,7 +46,7 @@ def peer_spec(ctx: StageContext) -> PeerSpec:
                     policy=p.policy, lr=p.lr, chunk_size=p.chunk_size, n_action_steps=p.n_action_steps,
                     dim_model=p.dim_model, n_heads=p.n_heads, dim_feedforward=p.dim_feedforward,
                     n_encoder_layers=p.n_encoder_layers, n_vae_encoder_layers=p.n_vae_encoder_layers,
-                    save_freq=c.policy.checkpoint_every, num_workers=p.num_workers,
+                    save_freq=c.policy.checkpoint_every, num_workers=p.num_workers, device=p.device,
                     extra_args=[str(a) for a in p.extra_args])
 
 
@@ -126,7 +126,7 @@ register(Rule(
         "on evaluate's held-out seeds and horizons",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.horizon_factor",
           "evaluate.videos", "policy.steps", "policy.batch", *PEER_KEYS),
-    runtime_keys=("evaluate.envs", "policy.checkpoint_every", "peer.num_workers"),
+    runtime_keys=("evaluate.envs", "policy.checkpoint_every", "peer.num_workers", "peer.device"),
     outputs=("pretrained_model", "metrics.json", "trials.csv", "success.png", "videos", "train_log.txt",
              "train_stats.json"),
 ))

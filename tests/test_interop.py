@@ -83,8 +83,11 @@ def test_peer_stage_trains_act_and_evaluates_on_evaluates_seeds(peer_dir, smoke_
     m = json.loads((peer_dir / "metrics.json").read_text())
     assert set(m["per_task"]) == set(TARGET_TASKS) and m["policy_stage"] == "peer"
     assert m["seeds"] == json.loads((smoke_demos / "eval_seeds.json").read_text())["seeds"][:5]
+    from dreamfoca.pipeline.config import load_config, parse_cli
+
+    cfg, _ = load_config(parse_cli(PEER))
     rows = read_rows(smoke_demos / "episodes.jsonl")
-    assert m["horizons"] == task_horizons(rows, 0.3, 300)  # smoke: evaluate.horizon_factor, sim.max_steps
+    assert m["horizons"] == task_horizons(rows, cfg.evaluate.horizon_factor, cfg.sim.max_steps)  # as evaluate's
     assert m["trials"] == 50 and 0.0 <= m["mean_success"] <= 1.0
     for task, row in m["per_task"].items():
         assert row["trials"] == 5 and row["mean_steps"] <= m["horizons"][task]

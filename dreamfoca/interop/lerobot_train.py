@@ -61,7 +61,8 @@ class PeerSpec:
                                     f"{self.chunk_size}; ACT executes at most one chunk per prediction")
         return [
             f"--dataset.repo_id=local/{self.dataset_root.name}", f"--dataset.root={self.dataset_root}",
-            f"--dataset.episodes={json.dumps(sorted(self.episodes))}", "--dataset.video_backend=pyav",
+            f"--dataset.episodes={json.dumps(sorted(self.episodes), separators=(',', ':'))}",
+            "--dataset.video_backend=pyav",
             f"--policy.type={self.policy}", f"--policy.device={self.device}", "--policy.push_to_hub=false",
             "--policy.pretrained_backbone_weights=null",
             f"--policy.optimizer_lr={self.lr}", f"--policy.optimizer_lr_backbone={self.lr}",
