@@ -53,11 +53,15 @@ def test_grounded_annotations_cover_every_demo_and_parse(grounded, smoke_demos):
         assert list(r["sections"]) == list(SECTION_TITLES)
         assert r["task"] == d["instruction"] and r["backend"] == "grounded"
         assert r["conditioning_prompt"].startswith(d["instruction"] + ". Setting: ")
-    # two episodes of one task read differently where their layouts and motions differ
+    # two episodes of one task read differently where their motions differ; the setting names every object of
+    # the scene where its slot puts it (target scenes jitter objects by centimetres, below the wording's grain)
     same = [r for r in rows if r["task_name"] == "object_red_plate"]
     assert len(same) >= 2
-    for title in ("Setting", "Action Sequence", "Focus on Details"):
+    for title in ("Action Sequence", "Focus on Details"):
         assert same[0]["sections"][title] != same[1]["sections"][title], title
+    for r in same:
+        setting = r["sections"]["Setting"]
+        assert all(f"{c} cube" in setting for c in ("red", "green", "blue")) and "plate" in setting
 
 
 def test_grounded_facts_match_the_episode(grounded):
