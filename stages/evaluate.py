@@ -11,6 +11,8 @@ import csv
 import io
 import json
 import math
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -51,6 +53,53 @@ def summarise(trials: list[Trial]) -> dict:
             "ci95": [round(lo, 4), round(hi, 4)]}
 
 
+@dataclass
+class TrialPlan:
+    """The trials every closed-loop evaluation runs (ours and the LeRobot peer's): same seeds, same limits."""
+
+    trials: list[Trial]
+    horizons: dict[str, int]
+    seeds: list[int]
+    record: set[int]  # trial indices whose frames become mp4s: the first seed of evenly spaced tasks
+
+
+def plan_trials(cfg, suite_dir: Path, demos_dir: Path, suite: dict) -> TrialPlan:
+    rows = read_rows(suite_dir / "episodes.jsonl")
+    horizons = {t: h for t, h in task_horizons(rows, cfg.evaluate.horizon_factor, cfg.sim.max_steps).items()
+                if t in suite}
+    seeds = json.loads((demos_dir / "eval_seeds.json").read_text())["seeds"][: cfg.eval.n_seeds]
+    trials = [Trial(task, s) for task in horizons for s in seeds]
+    videos = cfg.evaluate.videos
+    every = max(1, len(horizons) // max(1, videos))
+    tasks = list(horizons)
+    first_seed = [i for i, t in enumerate(trials) if t.seed == seeds[0] and tasks.index(t.task) % every == 0]
+    return TrialPlan(trials, horizons, seeds, set(first_seed[:videos]))
+
+
+def write_evaluation(out_dir: Path, plan: TrialPlan, title: str, fields: dict) -> dict:
+    """metrics.json (per-task successes and Wilson intervals), trials.csv, success.png and the recorded mp4s."""
+    trials = plan.trials
+    summary = summarise(trials)
+    videos = out_dir / "videos"
+    videos.mkdir(exist_ok=True)
+    for i in sorted(plan.record):
+        t = trials[i]
+        outcome = "success" if t.success else "failure"
+        write_preview_mp4({cam: np.stack(t.frames[cam]) for cam in CAMERAS},
+                          videos / f"{t.task}_seed{t.seed}_{outcome}.mp4", CONTROL_HZ)
+    buf = io.StringIO()
+    writer = csv.writer(buf)
+    writer.writerow(["task", "seed", "success", "steps"])
+    writer.writerows([t.task, t.seed, int(t.success), t.steps] for t in trials)
+    write_atomic(out_dir / "trials.csv", buf.getvalue())
+    success_bars(summary["per_task"], out_dir / "success.png",
+                 f"{title}: {summary['mean_success']:.2f} over {summary['trials']} trials")
+    metrics = {**summary, **fields, "seeds": plan.seeds, "horizons": plan.horizons,
+               "videos": sorted(p.name for p in videos.glob("*.mp4"))}
+    write_json_atomic(out_dir / "metrics.json", metrics)
+    return metrics
+
+
 def run(ctx: StageContext) -> None:
     c = ctx.cfg
     e = c.evaluate
@@ -61,40 +110,15 @@ def run(ctx: StageContext) -> None:
         raise CheckpointError(f"{policy_dir}/policy.pt was trained on another V ({extra.get('vision_hash')}); "
                               f"rerun stage={e.policy} force=true")
     suite_dir = ctx.inputs["demos"] if e.suite == "target" else ctx.inputs["play"]
-    rows = read_rows(suite_dir / "episodes.jsonl")
     suite = TARGET_TASKS if e.suite == "target" else {k: v for k, v in PLAY_TASKS.items() if k != EXPLORE_TASK}
-    horizons = {t: h for t, h in task_horizons(rows, e.horizon_factor, c.sim.max_steps).items() if t in suite}
-    seeds = json.loads((ctx.inputs["demos"] / "eval_seeds.json").read_text())["seeds"][: c.eval.n_seeds]
-    trials = [Trial(task, s) for task in horizons for s in seeds]
-    per_video = max(1, len(horizons) // max(1, e.videos))
-    record = {i for i, t in enumerate(trials) if t.seed == seeds[0]
-              and list(horizons).index(t.task) % per_video == 0}
-    record = set(sorted(record)[: e.videos])
-    ctx.logger.info("evaluate %s (%s) on %d tasks x %d seeds %s..%s", e.policy, policy_dir, len(horizons),
-                    len(seeds), seeds[0], seeds[-1])
-    run_trials(policy, vision, trials, horizons, c.sim.image_size, c.policy.execute, c.policy.flow_steps, record,
-               seed=c.seed, envs_at_once=e.envs, log=ctx.logger.info)
-    summary = summarise(trials)
-    videos = ctx.out_dir / "videos"
-    videos.mkdir(exist_ok=True)
-    for i in sorted(record):
-        t = trials[i]
-        outcome = "success" if t.success else "failure"
-        write_preview_mp4({cam: np.stack(t.frames[cam]) for cam in CAMERAS},
-                          videos / f"{t.task}_seed{t.seed}_{outcome}.mp4", CONTROL_HZ)
-    buf = io.StringIO()
-    writer = csv.writer(buf)
-    writer.writerow(["task", "seed", "success", "steps"])
-    writer.writerows([t.task, t.seed, int(t.success), t.steps] for t in trials)
-    write_atomic(ctx.out_dir / "trials.csv", buf.getvalue())
-    success_bars(summary["per_task"], ctx.out_dir / "success.png",
-                 f"{e.policy} ({extra.get('losses')}, regime {extra.get('regime', '-')}): "
-                 f"{summary['mean_success']:.2f} over {summary['trials']} trials")
-    write_json_atomic(ctx.out_dir / "metrics.json", {
-        **summary, "policy_stage": e.policy, "policy_dir": str(policy_dir), "policy_extra": extra,
-        "suite": e.suite, "seeds": seeds, "horizons": horizons,
-        "videos": sorted(p.name for p in videos.glob("*.mp4")),
-    })
+    plan = plan_trials(c, suite_dir, ctx.inputs["demos"], suite)
+    ctx.logger.info("evaluate %s (%s) on %d tasks x %d seeds %s..%s", e.policy, policy_dir, len(plan.horizons),
+                    len(plan.seeds), plan.seeds[0], plan.seeds[-1])
+    run_trials(policy, vision, plan.trials, plan.horizons, c.sim.image_size, c.policy.execute, c.policy.flow_steps,
+               plan.record, seed=c.seed, envs_at_once=e.envs, log=ctx.logger.info)
+    write_evaluation(ctx.out_dir, plan, f"{e.policy} ({extra.get('losses')}, regime {extra.get('regime', '-')})",
+                     {"policy_stage": e.policy, "policy_dir": str(policy_dir), "policy_extra": extra,
+                      "suite": e.suite})
 
 
 def _needs(cfg) -> tuple[str, ...]:

@@ -10,8 +10,6 @@ with LeRobot's own classes and stepped in lockstep; `metrics.json` has evaluate'
 
 from __future__ import annotations
 
-import csv
-import io
 import json
 import os
 import shutil
@@ -19,17 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from dreamfoca.data.preview import write_preview_mp4
-from dreamfoca.eval.plots import success_bars
-from dreamfoca.eval.report import write_atomic
-from dreamfoca.eval.rollout import Trial
 from dreamfoca.interop.lerobot_train import PeerSpec, matched_budget, parse_update_seconds, train
 from dreamfoca.interop.lockstep import run_lockstep
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
-from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.tasks import TARGET_TASKS
-from dreamfoca.worldmodel.data import read_rows
-from stages.evaluate import summarise, task_horizons
+from stages.evaluate import plan_trials, write_evaluation
 from stages.policy import regime_episodes
 
 PEER_KEYS = ("peer.policy", "peer.steps", "peer.batch", "peer.lr", "peer.chunk_size", "peer.n_action_steps",
@@ -80,44 +72,19 @@ def run(ctx: StageContext) -> None:
     spec = peer_spec(ctx)
     policy_dir, train_stats = train_peer(ctx, spec)
     demos = ctx.inputs["demos"]
-    rows = read_rows(demos / "episodes.jsonl")
-    horizons = {t: h for t, h in task_horizons(rows, c.evaluate.horizon_factor, c.sim.max_steps).items()
-                if t in TARGET_TASKS}
-    seeds = json.loads((demos / "eval_seeds.json").read_text())["seeds"][: c.eval.n_seeds]
-    trials = [Trial(task, s) for task in horizons for s in seeds]
-    per_video = max(1, len(horizons) // max(1, c.evaluate.videos))
-    record = {i for i, t in enumerate(trials) if t.seed == seeds[0] and list(horizons).index(t.task) % per_video == 0}
-    record = set(sorted(record)[: c.evaluate.videos])
+    plan = plan_trials(c, demos, demos, TARGET_TASKS)
     from dreamfoca.interop.lerobot_policy import LeRobotPlanner  # lerobot's policy stack: import when used
 
     planner = LeRobotPlanner(policy_dir, c.sim.image_size)
-    ctx.logger.info("peer evaluate %s (%s) on %d tasks x %d seeds %s..%s", spec.policy, policy_dir, len(horizons),
-                    len(seeds), seeds[0], seeds[-1])
-    run_lockstep(planner, trials, horizons, c.sim.image_size, record, envs_at_once=c.evaluate.envs,
+    ctx.logger.info("peer evaluate %s (%s) on %d tasks x %d seeds %s..%s", spec.policy, policy_dir,
+                    len(plan.horizons), len(plan.seeds), plan.seeds[0], plan.seeds[-1])
+    run_lockstep(planner, plan.trials, plan.horizons, c.sim.image_size, plan.record, envs_at_once=c.evaluate.envs,
                  log=ctx.logger.info)
-    summary = summarise(trials)
-    videos = ctx.out_dir / "videos"
-    videos.mkdir(exist_ok=True)
-    for i in sorted(record):
-        t = trials[i]
-        write_preview_mp4({cam: np.stack(t.frames[cam]) for cam in CAMERAS},
-                          videos / f"{t.task}_seed{t.seed}_{'success' if t.success else 'failure'}.mp4", CONTROL_HZ)
-    buf = io.StringIO()
-    writer = csv.writer(buf)
-    writer.writerow(["task", "seed", "success", "steps"])
-    writer.writerows([t.task, t.seed, int(t.success), t.steps] for t in trials)
-    write_atomic(ctx.out_dir / "trials.csv", buf.getvalue())
     extra = {"stage": "peer", "policy": spec.policy, "regime": c.regime, "init": "scratch (lerobot-train)",
              "losses": [f"lerobot:{spec.policy}"], "n_action_steps": planner.n_action_steps,
              **{k: v for k, v in train_stats.items() if k != "command"}}
-    success_bars(summary["per_task"], ctx.out_dir / "success.png",
-                 f"peer LeRobot {spec.policy} (regime {c.regime}, {spec.steps}x{spec.batch}): "
-                 f"{summary['mean_success']:.2f} over {summary['trials']} trials")
-    write_json_atomic(ctx.out_dir / "metrics.json", {
-        **summary, "policy_stage": "peer", "policy_dir": str(policy_dir), "policy_extra": extra,
-        "suite": "target", "seeds": seeds, "horizons": horizons,
-        "videos": sorted(p.name for p in videos.glob("*.mp4")),
-    })
+    write_evaluation(ctx.out_dir, plan, f"peer LeRobot {spec.policy} (regime {c.regime}, {spec.steps}x{spec.batch})",
+                     {"policy_stage": "peer", "policy_dir": str(policy_dir), "policy_extra": extra, "suite": "target"})
 
 
 register(Rule(
