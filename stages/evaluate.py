@@ -64,6 +64,7 @@ class TrialPlan:
 
 
 def plan_trials(cfg, suite_dir: Path, demos_dir: Path, suite: dict) -> TrialPlan:
+    """Every suite task x the first eval.n_seeds held-out seeds, limited to factor x its longest expert demo."""
     rows = read_rows(suite_dir / "episodes.jsonl")
     horizons = {t: h for t, h in task_horizons(rows, cfg.evaluate.horizon_factor, cfg.sim.max_steps).items()
                 if t in suite}
