@@ -17,8 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from dreamfoca.eval.rollout import run_lockstep
 from dreamfoca.interop.lerobot_train import PeerSpec, matched_budget, parse_update_seconds, train
-from dreamfoca.interop.lockstep import run_lockstep
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.sim.tasks import TARGET_TASKS
 from stages.evaluate import plan_trials, write_evaluation
@@ -78,8 +78,8 @@ def run(ctx: StageContext) -> None:
     planner = LeRobotPlanner(policy_dir, c.sim.image_size)
     ctx.logger.info("peer evaluate %s (%s) on %d tasks x %d seeds %s..%s", spec.policy, policy_dir,
                     len(plan.horizons), len(plan.seeds), plan.seeds[0], plan.seeds[-1])
-    run_lockstep(planner, plan.trials, plan.horizons, c.sim.image_size, plan.record, envs_at_once=c.evaluate.envs,
-                 log=ctx.logger.info)
+    run_lockstep(lambda need, obs, texts: planner(obs, texts), plan.trials, plan.horizons, c.sim.image_size,
+                 plan.record, envs_at_once=c.evaluate.envs, log=ctx.logger.info, desc="peer evaluate")
     extra = {"stage": "peer", "policy": spec.policy, "regime": c.regime, "init": "scratch (lerobot-train)",
              "losses": [f"lerobot:{spec.policy}"], "n_action_steps": planner.n_action_steps,
              **{k: v for k, v in train_stats.items() if k != "command"}}

@@ -37,20 +37,40 @@ def observe(vision: FrozenVision, observations: list[dict]) -> tuple[torch.Tenso
     return grids, state
 
 
+# (trial indices, their observations, their instructions) -> (B, n, action_dim) actions, all n executed
+Planner = Callable[[list[int], list[dict], list[str]], np.ndarray]
+
+
 def run_trials(policy: VLA, vision: FrozenVision, trials: list[Trial], horizons: dict[str, int], image_size: int,
                execute: int, flow_steps: int, record: set[int], seed: int = 0, envs_at_once: int = 50,
                log: Callable[[str], None] | None = None) -> list[Trial]:
-    """Run every trial (in waves of `envs_at_once`); trials whose index is in `record` keep their frames.
-
-    Waves interleave tasks (seed-major order) and simulators are pooled per task, so each MuJoCo renderer
-    (~0.15 s to create) is built once per pool slot rather than once per trial.
-    """
+    """Our VLA through `run_lockstep`: V encodes the observations, `execute` actions of each chunk run."""
     # one noise stream per trial: a trial's actions do not depend on which others share its policy batch
     gens = [torch.Generator().manual_seed(seed * 1_000_003 + t.seed * 1009 + zlib.crc32(t.task.encode()) % 1009)
             for t in trials]
+
+    def plan(need: list[int], observations: list[dict], instructions: list[str]) -> np.ndarray:
+        grids, state = observe(vision, observations)
+        shape = (policy.cfg.chunk, policy.cfg.action_dim)
+        noise = torch.stack([torch.randn(shape, generator=gens[i]) for i in need])
+        chunks = policy.sample_actions(grids, instructions, state, steps=flow_steps, noise=noise).numpy()
+        return chunks[:, :execute]
+
+    return run_lockstep(plan, trials, horizons, image_size, record, envs_at_once, log, desc="evaluate")
+
+
+def run_lockstep(planner: Planner, trials: list[Trial], horizons: dict[str, int], image_size: int,
+                 record: set[int], envs_at_once: int = 50, log: Callable[[str], None] | None = None,
+                 desc: str = "evaluate") -> list[Trial]:
+    """Run every trial (in waves of `envs_at_once`); trials whose index is in `record` keep their frames.
+
+    Any chunking policy (ours, a LeRobot peer) runs through this one loop, so their success rates are
+    comparable cell for cell. Waves interleave tasks (seed-major order) and simulators are pooled per task,
+    so each MuJoCo renderer (~0.15 s to create) is built once per pool slot rather than once per trial.
+    """
     order = sorted(range(len(trials)), key=lambda i: (trials[i].seed, i))
     pool: dict[str, list[TabletopEnv]] = {}
-    bar = tqdm(total=len(trials), desc="evaluate")
+    bar = tqdm(total=len(trials), desc=desc)
     for lo in range(0, len(order), envs_at_once):
         wave = order[lo:lo + envs_at_once]
         envs: dict[int, TabletopEnv] = {}
@@ -70,13 +90,9 @@ def run_trials(policy: VLA, vision: FrozenVision, trials: list[Trial], horizons:
                 for i in need:
                     if obs[i] is None:
                         obs[i] = envs[i].observe()
-                grids, state = observe(vision, [obs[i] for i in need])
-                shape = (policy.cfg.chunk, policy.cfg.action_dim)
-                noise = torch.stack([torch.randn(shape, generator=gens[i]) for i in need])
-                chunks = policy.sample_actions(grids, [envs[i].task_description() for i in need], state,
-                                               steps=flow_steps, noise=noise).numpy()
+                chunks = planner(need, [obs[i] for i in need], [envs[i].task_description() for i in need])
                 for j, i in enumerate(need):
-                    plans[i] = list(chunks[j, :execute])
+                    plans[i] = list(chunks[j])
             for i in sorted(active):
                 success, truncated = envs[i].advance(plans[i].pop(0))
                 obs[i] = envs[i].observe() if i in record else None  # others render only to re-plan
@@ -92,7 +108,7 @@ def run_trials(policy: VLA, vision: FrozenVision, trials: list[Trial], horizons:
             pool[trials[i].task].append(env)
         if log:
             done = [trials[i] for i in order[: lo + len(wave)]]
-            log(f"evaluate: {len(done)}/{len(trials)} trials, success so far "
+            log(f"{desc}: {len(done)}/{len(trials)} trials, success so far "
                 f"{np.mean([t.success for t in done]):.3f}")
     for envs_of_task in pool.values():
         for env in envs_of_task:

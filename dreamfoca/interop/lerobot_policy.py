@@ -22,7 +22,7 @@ class PeerCheckpointError(UserFacingError, ValueError):
 
 
 class LeRobotPlanner:
-    """Callable `(observations, instructions) -> (B, n_action_steps, 4)` actions, for `run_lockstep`."""
+    """Callable `(observations, instructions) -> (B, n_action_steps, 4)` actions, for `eval.rollout.run_lockstep`."""
 
     def __init__(self, pretrained_dir: Path | str, image_size: int, device: str = "cpu"):
         from lerobot.configs.policies import PreTrainedConfig
