@@ -1,6 +1,8 @@
 # dreamfoca configuration. Every key a stage reads is listed in `python runner.py list=true`.
 # Profiles (configs/profiles/*.yaml) override sizes; `key=value` on the command line overrides both.
-seed: 0
+seed: 0                # data, play, V, the base models, the video model and its synthetic set
+train_seed: null       # seed of the per-run training and evaluation stages (policy, foca, phase1/2, idm, igm,
+                       # evaluate, peer); null = seed. ablate's seeds vary it, so every seed shares the upstream
 regime: 100            # percent of the per-task demo budget: 10 | 40 | 100
 
 sim:

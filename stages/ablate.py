@@ -13,6 +13,7 @@ import json
 from omegaconf import OmegaConf
 
 from dreamfoca.eval.report import bar_plots, render_report, write_atomic, write_results_csv
+from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, execute, plan, register, write_json_atomic
 
 METHODS: dict[str, tuple[str, dict]] = {
@@ -25,8 +26,9 @@ METHODS: dict[str, tuple[str, dict]] = {
 }
 # methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)
 CELL_STAGE = {"act": "peer"}
-SECTIONS = ("seed", "regime", "seeds", "sim", "demos", "play", "eval", "annotate", "vision", "worldmodel", "synth",
-            "critic", "policy", "foca", "phase1", "phase2", "evaluate", "idm", "igm", "peer", "ablate")
+SECTIONS = ("seed", "train_seed", "regime", "seeds", "sim", "demos", "play", "eval", "annotate", "vision",
+            "worldmodel", "synth", "critic", "policy", "foca", "phase1", "phase2", "evaluate", "idm", "igm", "peer",
+            "ablate")
 
 
 def run(ctx: StageContext) -> None:
@@ -36,14 +38,15 @@ def run(ctx: StageContext) -> None:
     if unknown:
         raise ValueError(f"ablate.methods has unknown {unknown}; valid: {list(METHODS)}")
     regimes = list(c.ablate.regimes) or [c.regime]
-    seeds = [c.seed + k for k in range(c.seeds)]
+    seeds = [training_seed(c) + k for k in range(c.seeds)]  # training seeds; upstream data and models are shared
     outputs = ctx.out_dir.parents[1]
     rows, cells = [], []
     base = OmegaConf.to_container(c, resolve=True)
     for g in regimes:
         for seed in seeds:
             for m in methods:
-                overrides = {**METHODS[m][1], "regime": g, "seed": seed}
+                # train_seed equal to seed is left null, so a seeds=1 grid reuses the plain stages' results
+                overrides = {**METHODS[m][1], "regime": g, "train_seed": None if seed == c.seed else seed}
                 cfg = OmegaConf.create(base)
                 for k, v in overrides.items():
                     OmegaConf.update(cfg, k, v, merge=False)

@@ -21,6 +21,7 @@ from dreamfoca.eval.plots import success_bars
 from dreamfoca.eval.report import write_atomic
 from dreamfoca.eval.rollout import Trial, run_trials
 from dreamfoca.eval.stats import wilson_interval
+from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.policy.checkpoint import load_policy
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
@@ -116,7 +117,7 @@ def run(ctx: StageContext) -> None:
     ctx.logger.info("evaluate %s (%s) on %d tasks x %d seeds %s..%s", e.policy, policy_dir, len(plan.horizons),
                     len(plan.seeds), plan.seeds[0], plan.seeds[-1])
     run_trials(policy, vision, plan.trials, plan.horizons, c.sim.image_size, c.policy.execute, c.policy.flow_steps,
-               plan.record, seed=c.seed, envs_at_once=e.envs, log=ctx.logger.info)
+               plan.record, seed=training_seed(c), envs_at_once=e.envs, log=ctx.logger.info)
     write_evaluation(ctx.out_dir, plan, f"{e.policy} ({extra.get('losses')}, regime {extra.get('regime', '-')})",
                      {"policy_stage": e.policy, "policy_dir": str(policy_dir), "policy_extra": extra,
                       "suite": e.suite})
@@ -130,7 +131,7 @@ def _needs(cfg) -> tuple[str, ...]:
 register(Rule(
     name="evaluate", run=run, needs=("pretrain", "demos"), dynamic_needs=_needs, version="2",  # 2: per-trial noise
     doc="closed-loop success of evaluate.policy on held-out initial states, per task with Wilson 95% CIs",
-    keys=("seed", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.policy", "evaluate.suite",
+    keys=("seed", "train_seed", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.policy", "evaluate.suite",
           "evaluate.horizon_factor", "evaluate.videos", "policy.execute", "policy.flow_steps"),
     runtime_keys=("evaluate.envs",),
     outputs=("metrics.json", "trials.csv", "success.png", "videos"),

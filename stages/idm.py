@@ -22,6 +22,7 @@ from dreamfoca.eval.plots import loss_curves
 from dreamfoca.idm.label import LabellingError, label_video
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
 from dreamfoca.idm.train import action_error, train_idm
+from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.policy.data import Mixture, PolicyData, concat_data, instruction_ids, load_policy_data
 from dreamfoca.policy.train import TrainSpec
@@ -58,10 +59,10 @@ def run_idm(ctx: StageContext) -> None:
     demos = load_policy_data(ctx.inputs["demos"] / "dataset", vision, vision_hash, feature_cache(ctx),
                              episodes=regime_episodes(ctx.inputs["demos"], c.regime))
     data = concat_data([play, demos])
-    torch.manual_seed(c.seed)
+    torch.manual_seed(training_seed(c))
     model = InverseDynamics(IDMConfig(channels=c.vision.channels, horizon=i.horizon, objective=i.objective))
     set_state_stats(model, data)
-    spec = TrainSpec(steps=i.steps, batch=i.batch, lr=i.lr, seed=c.seed)
+    spec = TrainSpec(steps=i.steps, batch=i.batch, lr=i.lr, seed=training_seed(c))
     losses = train_idm(model, data, spec, log=ctx.logger.info)
     model_hash = save_checkpoint(ctx.out_dir / "idm.pt", "idm", asdict(model.cfg), model.state_dict(),
                                  {"vision_hash": vision_hash, "horizon": i.horizon})
@@ -108,7 +109,7 @@ def pseudo_label(ctx: StageContext, vision, vision_hash) -> tuple[int, dict]:
 
     def episodes():
         for k, (lo, hi) in enumerate(bounds):
-            actions, states = label_video(idm, latents[k], stride, seed=c.seed * 100_003 + k)
+            actions, states = label_video(idm, latents[k], stride, seed=training_seed(c) * 100_003 + k)
             hold = np.minimum(np.arange(len(actions)) // stride, hi - lo - 1)
             magnitudes.append(float(np.linalg.norm(actions[:, :3], axis=1).mean()))
             yield Episode(task_name=rows[k]["source_task"], instruction=rows[k]["instruction"], seed=rows[k]["seed"],
@@ -128,7 +129,7 @@ def run_igm(ctx: StageContext) -> None:
                             episodes=regime_episodes(ctx.inputs["demos"], c.regime))
     frac = c.igm.synthetic_fraction
     mixture = Mixture([real, pseudo], [1.0 - frac, frac])
-    torch.manual_seed(c.seed)
+    torch.manual_seed(training_seed(c))
     model = initial_model(ctx, policy_config(c), real)
     train_and_save(ctx, model, mixture, frozenset({"fm"}), c.policy.steps,
                    {"stage": "igm", "regime": c.regime, "init": c.policy.init, "vision_hash": vision_hash,
@@ -143,15 +144,15 @@ def _igm_needs(cfg) -> tuple[str, ...]:
 register(Rule(
     name="idm", run=run_idm, needs=("pretrain", "play", "demos"), version="1",
     doc="inverse dynamics model (frames t, t+H -> a_t..a_{t+H-1}) on play + the regime's demos, held-out error",
-    keys=("seed", "regime", "vision.channels", "sim.image_size", "sim.max_steps", "idm.horizon", "idm.objective",
-          "idm.steps", "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start"),
+    keys=("seed", "train_seed", "regime", "vision.channels", "sim.image_size", "sim.max_steps", "idm.horizon",
+          "idm.objective", "idm.steps", "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start"),
     outputs=("idm.pt", "metrics.json", "loss.png")))
 register(Rule(
     name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"), version="2",
     dynamic_needs=_igm_needs,
     doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
-    keys=("seed", "regime", "vision.channels", "sim.image_size", "policy.hidden", "policy.heads", "policy.layers",
-          "policy.expert_layers", "policy.chunk", "policy.batch", "policy.lr", "policy.steps", "policy.init",
-          "igm.synthetic_fraction"),
+    keys=("seed", "train_seed", "regime", "vision.channels", "sim.image_size", "policy.hidden", "policy.heads",
+          "policy.layers", "policy.expert_layers", "policy.chunk", "policy.batch", "policy.lr", "policy.steps",
+          "policy.init", "igm.synthetic_fraction"),
     runtime_keys=("policy.checkpoint_every",), outputs=("policy.pt", "metrics.json", "loss.png", "pseudo_dataset"),
     distributed=True))

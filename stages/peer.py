@@ -19,6 +19,7 @@ import numpy as np
 
 from dreamfoca.eval.rollout import run_lockstep
 from dreamfoca.interop.lerobot_train import PeerSpec, matched_budget, parse_update_seconds, train
+from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.sim.tasks import TARGET_TASKS
 from stages.evaluate import plan_trials, write_evaluation
@@ -34,7 +35,7 @@ def peer_spec(ctx: StageContext) -> PeerSpec:
     steps, batch = matched_budget(c.policy.steps, c.policy.batch, p.steps, p.batch)
     demos = ctx.inputs["demos"]
     return PeerSpec(dataset_root=demos / "dataset", output_dir=ctx.out_dir / "lerobot_train",
-                    episodes=regime_episodes(demos, c.regime), steps=steps, batch=batch, seed=c.seed,
+                    episodes=regime_episodes(demos, c.regime), steps=steps, batch=batch, seed=training_seed(c),
                     policy=p.policy, lr=p.lr, chunk_size=p.chunk_size, n_action_steps=p.n_action_steps,
                     dim_model=p.dim_model, n_heads=p.n_heads, dim_feedforward=p.dim_feedforward,
                     n_encoder_layers=p.n_encoder_layers, n_vae_encoder_layers=p.n_vae_encoder_layers,
@@ -91,7 +92,7 @@ register(Rule(
     name="peer", run=run, needs=("demos",), version="1",
     doc="LeRobot ACT trained by lerobot-train on the regime's demos (budget matched in samples), evaluated "
         "on evaluate's held-out seeds and horizons",
-    keys=("seed", "regime", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.horizon_factor",
+    keys=("seed", "train_seed", "regime", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.horizon_factor",
           "evaluate.videos", "policy.steps", "policy.batch", *PEER_KEYS),
     runtime_keys=("evaluate.envs", "policy.checkpoint_every", "peer.num_workers", "peer.device"),
     outputs=("pretrained_model", "metrics.json", "trials.csv", "success.png", "videos", "train_log.txt",

@@ -17,6 +17,7 @@ import torch
 from dreamfoca.data.lerobot_io import DatasetError
 from dreamfoca.distributed import world
 from dreamfoca.eval.plots import loss_curves
+from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.policy.checkpoint import adapt_from, load_policy, save_policy
 from dreamfoca.policy.data import FutureSpec, PolicyData, load_policy_data
@@ -88,7 +89,8 @@ def train_and_save(ctx: StageContext, model: VLA, data: PolicyData, terms: froze
     c = ctx.cfg
     rank, size = world()
     lr = c.policy.pretrain_lr if ctx.rule.name == "pretrain_policy" else c.policy.lr
-    spec = TrainSpec(steps=steps, batch=c.policy.batch, lr=lr, seed=c.seed,
+    seed = c.seed if ctx.rule.name == "pretrain_policy" else training_seed(c)  # the base is shared by all seeds
+    spec = TrainSpec(steps=steps, batch=c.policy.batch, lr=lr, seed=seed,
                      checkpoint_every=c.policy.checkpoint_every)
     foca_on = bool(terms & {"exp", "imp"})
     future = future_spec(c) if foca_on else None
@@ -140,7 +142,7 @@ def train_on_demos(ctx: StageContext, terms: frozenset[str]) -> None:
     c = ctx.cfg
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
     data = demo_data(ctx, vision, vision_hash, terms)
-    torch.manual_seed(c.seed)
+    torch.manual_seed(training_seed(c))
     model = initial_model(ctx, policy_config(c, terms), data)
     train_and_save(ctx, model, data, terms, c.policy.steps,
                    {"stage": ctx.rule.name, "regime": c.regime, "init": c.policy.init, "vision_hash": vision_hash})
@@ -167,7 +169,7 @@ def run_phase1(ctx: StageContext) -> None:
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
     data = load_policy_data(ctx.inputs["synthesize"] / "dataset", vision, vision_hash, feature_cache(ctx),
                             need_actions=False, need_roi="exp" in terms)
-    torch.manual_seed(c.seed)
+    torch.manual_seed(training_seed(c))
     model = initial_model(ctx, policy_config(c, terms), None)
     train_and_save(ctx, model, data, terms, c.phase1.steps,
                    {"stage": "phase1", "regime": c.regime, "init": c.policy.init, "vision_hash": vision_hash})
@@ -183,7 +185,7 @@ def run_phase2(ctx: StageContext) -> None:
                               f"(it trained {extra.get('losses')}); add them to phase1.losses")
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
     data = demo_data(ctx, vision, vision_hash, terms)
-    torch.manual_seed(c.seed)
+    torch.manual_seed(training_seed(c))
     train_and_save(ctx, phase1.train(), data, terms, c.policy.steps,
                    {"stage": "phase2", "regime": c.regime, "init": "phase1", "vision_hash": vision_hash})
 
@@ -204,22 +206,24 @@ register(Rule(
     name="baseline", run=run_baseline, needs=("pretrain", "demos", "pretrain_policy"), version="2",
     dynamic_needs=_adaptation_needs("pretrain", "demos"),
     doc="the pi0-like baseline: flow matching only, on the regime's real demos",
-    keys=(*POLICY_KEYS, "vision.channels", "regime", "policy.steps", "policy.init"),
+    keys=(*POLICY_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="foca", run=run_foca, needs=("pretrain", "demos", "pretrain_policy"), version="2",
     dynamic_needs=_adaptation_needs("pretrain", "demos"),
     doc="FOCA on real demos only (foca.losses: fm+imp | fm+exp | fm+exp+imp)",
-    keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "foca.losses"),
+    keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "foca.losses",
+          "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="2",
     dynamic_needs=_adaptation_needs("pretrain", "synthesize"),
     doc="FOCA phase 1: implicit (+ explicit) future losses on synthetic videos only, no action loss",
-    keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "phase1.steps", "phase1.losses", "policy.init"),
+    keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "phase1.steps", "phase1.losses", "policy.init",
+          "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="phase2", run=run_phase2, needs=("pretrain", "demos", "phase1"), version="2",
     doc="FOCA phase 2: from phase 1, co-train on the regime's real demos (phase2.losses)",
-    keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "phase2.losses"),
+    keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "phase2.losses", "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))

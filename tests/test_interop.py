@@ -11,18 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from dreamfoca.pipeline.cli import main
+from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.sim.tasks import TARGET_TASKS
 
 PEER = ["stage=peer", "profile=smoke"]
-
-
-def planned_dir(outputs: Path, args: list[str], stage: str) -> Path:
-    from dreamfoca.pipeline.config import load_config, parse_cli
-    from dreamfoca.pipeline.dag import plan
-
-    cfg, control = load_config(parse_cli(args))
-    return next(p.out_dir for p in plan(control["stage"], cfg, outputs) if p.rule.name == stage)
 
 
 @pytest.fixture(scope="module")
@@ -30,7 +22,7 @@ def peer_dir(smoke_demos) -> Path:
     """The smoke-profile `peer` stage: a tiny ACT trained by lerobot-train for a few steps, then evaluated."""
     outputs = smoke_demos.parents[1]
     assert main([*PEER, f"outputs={outputs}"]) == 0
-    return planned_dir(outputs, PEER, "peer")
+    return stage_dir(PEER, "peer", outputs)
 
 
 def test_features_map_matches_the_demo_dataset(smoke_demos):
@@ -116,7 +108,7 @@ def test_lerobot_eval_runs_the_plugin_and_reports_pc_success(peer_dir, tmp_path)
 def test_ablate_reads_the_peer_row(peer_dir, smoke_demos):
     outputs = smoke_demos.parents[1]
     assert main(["stage=ablate", "profile=smoke", "ablate.methods=[act]", f"outputs={outputs}"]) == 0
-    ab = planned_dir(outputs, ["stage=ablate", "profile=smoke", "ablate.methods=[act]"], "ablate")
+    ab = stage_dir(["stage=ablate", "profile=smoke", "ablate.methods=[act]"], "ablate", outputs)
     with open(ab / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"act"} and len(rows) == len(TARGET_TASKS)

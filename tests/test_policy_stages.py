@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from dreamfoca.data.lerobot_io import DatasetError
-from dreamfoca.pipeline.cli import main
+from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.policy.data import FutureSpec, PolicyData, load_policy_data
 from dreamfoca.policy.losses import LossWeights
 from dreamfoca.policy.model import VLA, PolicyConfig
@@ -33,15 +33,6 @@ def _stage_dirs(outputs: Path, stage: str) -> list[Path]:
 FOCA_EVAL = ["stage=evaluate", "profile=smoke", "evaluate.policy=foca"]
 
 
-def planned_dir(outputs: Path, args: list[str], stage: str) -> Path:
-    """Where `runner.py args` puts `stage` (other tests may have run other configs in the same outputs)."""
-    from dreamfoca.pipeline.config import load_config, parse_cli
-    from dreamfoca.pipeline.dag import plan
-
-    cfg, control = load_config(parse_cli(args))
-    return next(p.out_dir for p in plan(control["stage"], cfg, outputs) if p.rule.name == stage)
-
-
 @pytest.fixture(scope="module")
 def foca_eval(smoke_demos) -> Path:
     outputs = smoke_demos.parents[1]
@@ -50,7 +41,7 @@ def foca_eval(smoke_demos) -> Path:
 
 
 def test_evaluate_reports_every_task_with_wilson_intervals_and_videos(foca_eval, smoke_demos):
-    ev = planned_dir(foca_eval, FOCA_EVAL, "evaluate")
+    ev = stage_dir(FOCA_EVAL, "evaluate", foca_eval)
     m = json.loads((ev / "metrics.json").read_text())
     assert set(m["per_task"]) == set(TARGET_TASKS)
     seeds = json.loads((smoke_demos / "eval_seeds.json").read_text())
@@ -74,8 +65,8 @@ def test_evaluate_reports_every_task_with_wilson_intervals_and_videos(foca_eval,
 
 
 def test_foca_starts_from_the_base_vla_and_adds_only_foca_parameters(foca_eval):
-    base = planned_dir(foca_eval, FOCA_EVAL, "pretrain_policy")
-    foca = planned_dir(foca_eval, FOCA_EVAL, "foca")
+    base = stage_dir(FOCA_EVAL, "pretrain_policy", foca_eval)
+    foca = stage_dir(FOCA_EVAL, "foca", foca_eval)
     mb = json.loads((base / "metrics.json").read_text())
     mf = json.loads((foca / "metrics.json").read_text())
     assert mf["losses"] == ["exp", "fm", "imp"] and mf["init"] == "pretrained"
@@ -96,10 +87,10 @@ def test_scratch_init_does_not_need_the_base(foca_eval, capsys):
 def test_phase1_on_synthetic_videos_then_phase2_on_demos(smoke_synth):
     assert main(["stage=phase2", "profile=smoke", f"outputs={smoke_synth}"]) == 0
     args = ["stage=phase2", "profile=smoke"]
-    p1 = json.loads((planned_dir(smoke_synth, args, "phase1") / "metrics.json").read_text())
-    p2 = json.loads((planned_dir(smoke_synth, args, "phase2") / "metrics.json").read_text())
+    p1 = json.loads((stage_dir(args, "phase1", smoke_synth) / "metrics.json").read_text())
+    p2 = json.loads((stage_dir(args, "phase2", smoke_synth) / "metrics.json").read_text())
     assert p1["losses"] == ["imp"] and "fm" not in p1["final_loss"]
-    synth_dir = planned_dir(smoke_synth, args, "synthesize")
+    synth_dir = stage_dir(args, "synthesize", smoke_synth)
     synth_info = json.loads((synth_dir / "dataset" / "meta" / "info.json").read_text())
     assert p1["train_frames"] == synth_info["total_frames"]
     assert p2["losses"] == ["fm", "imp"] and p2["init"] == "phase1"
@@ -216,8 +207,8 @@ def test_rollout_results_do_not_depend_on_how_many_envs_step_together(foca_eval)
     from dreamfoca.policy.checkpoint import load_policy
     from stages.policy import load_v
 
-    policy, _ = load_policy(planned_dir(foca_eval, FOCA_EVAL, "foca") / "policy.pt")
-    vision, _ = load_v(planned_dir(foca_eval, FOCA_EVAL, "pretrain"))
+    policy, _ = load_policy(stage_dir(FOCA_EVAL, "foca", foca_eval) / "policy.pt")
+    vision, _ = load_v(stage_dir(FOCA_EVAL, "pretrain", foca_eval))
     tasks = ["object_red_plate", "goal_push_blue_front"]
     horizons = dict.fromkeys(tasks, 12)
 

@@ -136,3 +136,40 @@ def test_idm_heldout_episodes_count_in_the_heldout_seed_range():
     load_config(parse_cli(["worldmodel.heldout_seed_start=999990", "idm.heldout_per_task=2"]))
     with pytest.raises(ConfigError, match="worldmodel.heldout"):
         load_config(parse_cli(["worldmodel.heldout_seed_start=999990", "idm.heldout_per_task=20"]))
+
+
+def _hashes(args: dict[str, str], target: str) -> dict[str, str]:
+    import stages  # noqa: F401  (registers the real rules)
+
+    cfg, _ = load_config({"profile": "quick", **args})
+    return {p.rule.name: p.hash for p in dag.plan(target, cfg, dag.REPO_ROOT / "unused-outputs")}
+
+
+def test_train_seed_varies_the_training_stages_and_shares_every_upstream():
+    """ablate's seeds are training seeds: data, V, the base policy and the video model are built once."""
+    null, one = _hashes({}, "evaluate"), _hashes({"train_seed": "1"}, "evaluate")
+    assert {n for n in null if null[n] != one[n]} == {"baseline", "evaluate"}
+    dg_null = _hashes({"evaluate.policy": "phase2"}, "evaluate")
+    dg_one = _hashes({"evaluate.policy": "phase2", "train_seed": "1"}, "evaluate")
+    assert {n for n in dg_null if dg_null[n] != dg_one[n]} == {"phase1", "phase2", "evaluate"}
+    igm_null, igm_one = _hashes({"evaluate.policy": "igm"}, "evaluate"), \
+        _hashes({"evaluate.policy": "igm", "train_seed": "1"}, "evaluate")
+    assert {n for n in igm_null if igm_null[n] != igm_one[n]} == {"idm", "igm", "evaluate"}
+    # the global seed still re-seeds everything, data included
+    glob = _hashes({"seed": "1"}, "evaluate")
+    assert glob["demos"] != null["demos"] and glob["pretrain"] != null["pretrain"]
+
+
+def test_a_null_key_hashes_like_an_absent_one():
+    rule = dag.Rule("r", lambda ctx: None, keys=("seed", "train_seed"))
+    without = dag.Rule("r", lambda ctx: None, keys=("seed",))
+    cfg, _ = load_config({})
+    assert cfg.train_seed is None
+    assert dag.stage_hash(rule, cfg, {}) == dag.stage_hash(without, cfg, {})
+    cfg1, _ = load_config({"train_seed": "3"})
+    assert dag.stage_hash(rule, cfg1, {}) != dag.stage_hash(without, cfg1, {})
+
+
+def test_train_seed_must_be_an_integer(capsys):
+    assert main(["stage=baseline", "train_seed=abc", "dry_run=true"]) == 2
+    assert "train_seed='abc' must be an integer" in capsys.readouterr().err

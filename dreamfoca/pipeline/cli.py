@@ -31,6 +31,17 @@ def init_distributed() -> None:
         dist.init_process_group(backend=backend, timeout=timedelta(hours=6))  # upstream stages run on rank 0
 
 
+def stage_dir(args: list[str], stage: str, outputs: Path) -> Path:
+    """Where `runner.py args` puts (or found) `stage`, an upstream of the target or the target itself."""
+    import stages  # noqa: F401  (registers the rules)
+
+    cfg, control = load_config(parse_cli(args))
+    for p in plan(control["stage"], cfg, Path(outputs)):
+        if p.rule.name == stage:
+            return p.out_dir
+    raise KeyError(f"stage {stage!r} is not in the plan of {args}")
+
+
 def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     logging.getLogger("dreamfoca").setLevel(logging.INFO)

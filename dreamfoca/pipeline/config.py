@@ -112,8 +112,15 @@ def load_config(pairs: dict[str, str], config_dir: Path = CONFIG_DIR) -> tuple[D
     return cfg, control
 
 
+def training_seed(cfg: DictConfig) -> int:
+    """The seed of a training / evaluation stage: `train_seed`, or `seed` when it is null."""
+    return cfg.seed if cfg.train_seed is None else cfg.train_seed
+
+
 def validate(cfg: DictConfig) -> None:
-    """Cross-key rules: evaluation seeds must never meet a demo or play seed."""
+    """Cross-key rules: evaluation seeds must never meet a demo or play seed; train_seed is an int or null."""
+    if cfg.train_seed is not None and (not isinstance(cfg.train_seed, int) or isinstance(cfg.train_seed, bool)):
+        raise ConfigError(f"train_seed={cfg.train_seed!r} must be an integer, or null to follow seed")
     demo_hi = cfg.demos.seed_start + cfg.demos.max_attempts_factor * cfg.demos.episodes_per_task
     play_hi = cfg.play.seed_start + 2 * (cfg.play.episodes_per_task + cfg.play.explore_episodes)
     held = cfg.worldmodel.heldout_seed_start

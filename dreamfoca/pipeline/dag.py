@@ -91,8 +91,16 @@ def file_digest(relpath: str) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
 
 
+def _drop_nulls(values: Any) -> Any:
+    if isinstance(values, dict):
+        return {k: _drop_nulls(v) for k, v in values.items() if v is not None}
+    return values
+
+
 def stage_hash(rule: Rule, cfg: DictConfig, upstream: dict[str, str]) -> str:
-    values = OmegaConf.to_container(select(cfg, list(rule.keys)), resolve=True)
+    """Of the stage's name, version, declared key values and upstream hashes. A null key hashes like an absent
+    one, so adding an optional key (default null) to a stage keeps every existing result valid."""
+    values = _drop_nulls(OmegaConf.to_container(select(cfg, list(rule.keys)), resolve=True))
     files = {f: file_digest(f) for f in rule.files}
     blob = json.dumps({"stage": rule.name, "version": rule.version, "config": values, "upstream": upstream,
                        **({"files": files} if files else {})}, sort_keys=True)
