@@ -12,7 +12,8 @@ import json
 
 from omegaconf import OmegaConf
 
-from dreamfoca.eval.report import bar_plots, render_report, write_atomic, write_results_csv
+from dreamfoca.atomic import write_text_atomic
+from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, execute, plan, register, write_json_atomic
 
@@ -67,7 +68,7 @@ def run(ctx: StageContext) -> None:
     labels = {m: METHODS[m][0] for m in methods}
     write_results_csv(rows, ctx.out_dir / "results.csv")
     bar_plots(rows, methods, labels, regimes, ctx.out_dir)
-    write_atomic(ctx.out_dir / "report.md", render_report(rows, methods, labels, regimes, cells))
+    write_text_atomic(ctx.out_dir / "report.md", render_report(rows, methods, labels, regimes, cells))
     write_json_atomic(ctx.out_dir / "cells.json", cells)
 
 

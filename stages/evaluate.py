@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
+from dreamfoca.atomic import write_text_atomic
 from dreamfoca.data.preview import write_preview_mp4
 from dreamfoca.eval.plots import success_bars
-from dreamfoca.eval.report import write_atomic
 from dreamfoca.eval.rollout import Trial, run_trials
 from dreamfoca.eval.stats import wilson_interval
 from dreamfoca.pipeline.config import training_seed
@@ -93,7 +93,7 @@ def write_evaluation(out_dir: Path, plan: TrialPlan, title: str, fields: dict) -
     writer = csv.writer(buf)
     writer.writerow(["task", "seed", "success", "steps"])
     writer.writerows([t.task, t.seed, int(t.success), t.steps] for t in trials)
-    write_atomic(out_dir / "trials.csv", buf.getvalue())
+    write_text_atomic(out_dir / "trials.csv", buf.getvalue())
     success_bars(summary["per_task"], out_dir / "success.png",
                  f"{title}: {summary['mean_success']:.2f} over {summary['trials']} trials")
     metrics = {**summary, **fields, "seeds": plan.seeds, "horizons": plan.horizons,

@@ -11,13 +11,13 @@ from __future__ import annotations
 import io
 import json
 import math
-import os
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
 from dreamfoca.annotate.caption import synthesis_prompt
+from dreamfoca.atomic import write_bytes_atomic
 from dreamfoca.data import grounder
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.data.preview import frame_grid, write_preview_mp4
@@ -56,9 +56,7 @@ def plan_jobs(rows: dict[int, dict], regime: list[int], variations: list[dict], 
 def _save_npz(path, **arrays) -> None:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(buf.getvalue())
-    os.replace(tmp, path)
+    write_bytes_atomic(path, buf.getvalue())
 
 
 def run(ctx: StageContext) -> None:

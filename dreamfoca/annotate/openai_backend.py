@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamfoca.annotate.sections import AnnotationFormatError, parse_sections
+from dreamfoca.atomic import write_text_atomic
 from dreamfoca.errors import UserFacingError
 
 
@@ -141,9 +142,8 @@ class OpenAIAnnotator:
                 problems.append(f"attempt {attempt + 1}: {type(e).__name__}: {e}")
                 continue
             path = self._cache_path(content_hash)
-            tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-            tmp.write_text(json.dumps({"reply": reply, "model": self.cfg.model, "prompt_hash": self.prompt_hash}))
-            os.replace(tmp, path)
+            write_text_atomic(path, json.dumps({"reply": reply, "model": self.cfg.model,
+                                                "prompt_hash": self.prompt_hash}))
             return sections
         raise AnnotationError(f"{episode_label}: no valid description from {self.cfg.base_url} (model "
                               f"{self.cfg.model}) after {self.cfg.max_retries + 1} attempts: " + " | ".join(problems))

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm import tqdm
 
+from dreamfoca.atomic import write_text_atomic
 from dreamfoca.data.recording import Episode, record_episode
 from dreamfoca.errors import UserFacingError
 
@@ -43,9 +43,7 @@ def _attempt(job: Job) -> tuple[str, int, bool, int]:
     if ep.success:
         ep.save(task_dir / f"{job.seed}.npz")
     else:
-        tmp = task_dir / f".{job.seed}.fail.tmp{os.getpid()}"
-        tmp.write_text(json.dumps({"seed": job.seed, "length": len(ep)}))
-        os.replace(tmp, task_dir / f"{job.seed}.fail")
+        write_text_atomic(task_dir / f"{job.seed}.fail", json.dumps({"seed": job.seed, "length": len(ep)}))
     return job.task, job.seed, ep.success, len(ep)
 
 

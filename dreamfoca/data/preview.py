@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import av
 import numpy as np
 
+from dreamfoca.atomic import atomic_path
 from dreamfoca.data.recording import Episode
 from dreamfoca.sim.env import CAMERAS
 
@@ -28,9 +28,8 @@ def first_last_montage(episodes: list[Episode], path: Path, title: str = "", sca
         for col, img in enumerate(panels):
             tile = Image.fromarray(img).resize((pw, ph), Image.NEAREST)
             sheet.paste(tile, (4 + col * (pw + 4), y + cap))
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.png")
-    sheet.save(tmp)
-    os.replace(tmp, path)
+    with atomic_path(path, keep_suffix=True) as tmp:
+        sheet.save(tmp)
 
 
 def frame_grid(frames: list[np.ndarray], cols: int) -> np.ndarray:
@@ -46,8 +45,7 @@ def frame_grid(frames: list[np.ndarray], cols: int) -> np.ndarray:
 def write_preview_mp4(frames: dict[str, np.ndarray], path, fps: int, scale: int = 3) -> None:
     """Side-by-side agentview | wrist video, upscaled for viewing (H.264)."""
     both = np.concatenate([frames[c] for c in CAMERAS], axis=2).repeat(scale, 1).repeat(scale, 2)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}.mp4")
-    with av.open(str(tmp), "w") as out:
+    with atomic_path(path, keep_suffix=True) as tmp, av.open(str(tmp), "w") as out:
         stream = out.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = both.shape[2], both.shape[1], "yuv420p"
         for f in both:
@@ -55,4 +53,3 @@ def write_preview_mp4(frames: dict[str, np.ndarray], path, fps: int, scale: int 
                 out.mux(packet)
         for packet in stream.encode():
             out.mux(packet)
-    os.replace(tmp, path)

@@ -7,12 +7,12 @@ action) is not stored, as in LeRobot's recording convention.
 from __future__ import annotations
 
 import io
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from dreamfoca.atomic import write_bytes_atomic
 from dreamfoca.sim.env import CAMERAS, TabletopEnv
 from dreamfoca.sim.experts import RandomExplorer, ScriptedExpert
 
@@ -39,9 +39,7 @@ class Episode:
         buf = io.BytesIO()
         np.savez_compressed(buf, state=self.state, action=self.action, **arrays,
                             header=np.array([self.task_name, self.instruction, str(self.seed), str(int(self.success))]))
-        tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-        tmp.write_bytes(buf.getvalue())
-        os.replace(tmp, path)
+        write_bytes_atomic(path, buf.getvalue())
 
     @staticmethod
     def load(path: Path) -> Episode:

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import csv
 import io
-import os
 from pathlib import Path
 
 import numpy as np
 
+from dreamfoca.atomic import write_text_atomic
 from dreamfoca.eval.plots import _save, plt
 from dreamfoca.eval.stats import wilson_interval
 
@@ -16,18 +16,12 @@ CSV_FIELDS = ["method", "regime", "seed", "task", "successes", "trials", "succes
               "evaluate_dir", "policy_dir"]
 
 
-def write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_results_csv(rows: list[dict], path: Path) -> None:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=CSV_FIELDS)
     w.writeheader()
     w.writerows({k: r[k] for k in CSV_FIELDS} for r in rows)
-    write_atomic(path, buf.getvalue())
+    write_text_atomic(path, buf.getvalue())
 
 
 def cell_means(rows: list[dict]) -> dict[tuple[str, int], dict[int, float]]:

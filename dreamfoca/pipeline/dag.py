@@ -10,7 +10,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
 import shutil
 import time
 from collections.abc import Callable
@@ -20,6 +19,7 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+from dreamfoca.atomic import write_json_atomic
 from dreamfoca.distributed import barrier, world
 from dreamfoca.pipeline.config import select
 
@@ -73,12 +73,6 @@ def get_rule(name: str) -> Rule:
     if name not in RULES:
         raise KeyError(f"unknown stage {name!r}; valid stages: {', '.join(sorted(RULES))}")
     return RULES[name]
-
-
-def write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=str))
-    os.replace(tmp, path)
 
 
 REPO_ROOT = Path(__file__).resolve().parents[2]

@@ -10,7 +10,6 @@
 
 from __future__ import annotations
 
-import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -21,6 +20,7 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
+from dreamfoca.atomic import atomic_path
 from dreamfoca.distributed import world
 from dreamfoca.errors import UserFacingError
 from dreamfoca.policy.data import FutureSpec, Mixture, PolicyData
@@ -45,9 +45,8 @@ class TrainSpec:
 
 
 def _save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(obj, tmp)
 
 
 def lr_lambda(spec: TrainSpec) -> Callable[[int], float]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import hashlib
 import io
-import os
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dreamfoca.atomic import write_bytes_atomic
 from dreamfoca.errors import UserFacingError
 
 
@@ -129,9 +129,7 @@ def save_checkpoint(path: Path, kind: str, config: dict, state: dict, extra: dic
     buf = io.BytesIO()
     torch.save({"kind": kind, "config": config, "state": state, "extra": extra or {}}, buf)
     data = buf.getvalue()
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_bytes(data)
-    os.replace(tmp, path)
+    write_bytes_atomic(path, data)
     return hashlib.sha256(data).hexdigest()[:16]
 
 

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +15,7 @@ import torch
 
 from dreamfoca.annotate.caption import conditioning_prompt
 from dreamfoca.annotate.grounded import GroundedAnnotator
+from dreamfoca.atomic import atomic_path
 from dreamfoca.data.frames import episode_slices, load_video_frames
 from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
 from dreamfoca.sim.env import CAMERAS
@@ -39,9 +39,8 @@ def encoded_dataset(root: Path, vision: FrozenVision, vision_hash: str, cache_di
     per_cam = [vision.encode_uint8(load_video_frames(ds, IMAGE_KEY.format(c))) for c in CAMERAS]
     latents = torch.stack(per_cam, dim=1)
     episodes = [latents[s].clone() for s in episode_slices(ds)]
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(episodes, tmp)
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        torch.save(episodes, tmp)
     return episodes
 
 
