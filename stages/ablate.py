@@ -9,13 +9,15 @@ cells whose stages are already done are reused. Optional peer row: `act` = LeRob
 from __future__ import annotations
 
 import json
+from collections.abc import Iterator
+from pathlib import Path
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 from dreamfoca.atomic import write_text_atomic
 from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
 from dreamfoca.pipeline.config import training_seed
-from dreamfoca.pipeline.dag import Rule, StageContext, execute, plan, register, write_json_atomic
+from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, execute, plan, register, write_json_atomic
 
 METHODS: dict[str, tuple[str, dict]] = {
     "baseline": ("baseline", {"evaluate.policy": "baseline"}),
@@ -32,39 +34,50 @@ SECTIONS = ("seed", "train_seed", "regime", "seeds", "sim", "demos", "play", "ev
             "ablate")
 
 
-def run(ctx: StageContext) -> None:
-    c = ctx.cfg
+def grid(c: DictConfig, outputs: Path) -> Iterator[tuple[str, int, int, dict, DictConfig, list[PlannedStage]]]:
+    """Every cell (method, regime, training seed, overrides, its config, its planned stages), in run order."""
     methods = list(c.ablate.methods)
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"ablate.methods has unknown {unknown}; valid: {list(METHODS)}")
-    regimes = list(c.ablate.regimes) or [c.regime]
-    seeds = [training_seed(c) + k for k in range(c.seeds)]  # training seeds; upstream data and models are shared
-    outputs = ctx.out_dir.parents[1]
-    rows, cells = [], []
     base = OmegaConf.to_container(c, resolve=True)
-    for g in regimes:
-        for seed in seeds:
+    for g in list(c.ablate.regimes) or [c.regime]:
+        for seed in [training_seed(c) + k for k in range(c.seeds)]:  # training seeds; upstream is shared
             for m in methods:
                 # train_seed equal to seed is left null, so a seeds=1 grid reuses the plain stages' results
                 overrides = {**METHODS[m][1], "regime": g, "train_seed": None if seed == c.seed else seed}
                 cfg = OmegaConf.create(base)
                 for k, v in overrides.items():
                     OmegaConf.update(cfg, k, v, merge=False)
-                planned = plan(CELL_STAGE.get(m, "evaluate"), cfg, outputs)
-                ctx.logger.info("cell %s regime %s seed %s: %s", m, g, seed,
-                                ", ".join(f"{p.rule.name}={p.status}" for p in planned))
-                execute(planned, cfg)
-                ev = planned[-1].out_dir
-                metrics = json.loads((ev / "metrics.json").read_text())
-                cells.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
-                              "evaluate_dir": str(ev), "policy_dir": metrics["policy_dir"],
-                              "trials": metrics["trials"], "successes": metrics["successes"]})
-                for task, r in metrics["per_task"].items():
-                    rows.append({"method": m, "regime": g, "seed": seed, "task": task,
-                                 "successes": r["successes"], "trials": r["trials"],
-                                 "success_rate": r["success_rate"], "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
-                                 "evaluate_dir": str(ev), "policy_dir": metrics["policy_dir"]})
+                yield m, g, seed, overrides, cfg, plan(CELL_STAGE.get(m, "evaluate"), cfg, outputs)
+
+
+def _statuses(planned: list[PlannedStage]) -> str:
+    return ", ".join(f"{p.rule.name}={p.status}" for p in planned)
+
+
+def dry_run_lines(c: DictConfig, outputs: Path) -> list[str]:
+    return [f"cell {m} regime {g} seed {seed}: {_statuses(planned)}" for m, g, seed, _, _, planned in grid(c, outputs)]
+
+
+def run(ctx: StageContext) -> None:
+    c = ctx.cfg
+    methods = list(c.ablate.methods)
+    regimes = list(c.ablate.regimes) or [c.regime]
+    rows, cells = [], []
+    for m, g, seed, overrides, cfg, planned in grid(c, ctx.out_dir.parents[1]):
+        ctx.logger.info("cell %s regime %s seed %s: %s", m, g, seed, _statuses(planned))
+        execute(planned, cfg)
+        ev = planned[-1].out_dir
+        metrics = json.loads((ev / "metrics.json").read_text())
+        cells.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
+                      "evaluate_dir": str(ev), "policy_dir": metrics["policy_dir"],
+                      "trials": metrics["trials"], "successes": metrics["successes"]})
+        for task, r in metrics["per_task"].items():
+            rows.append({"method": m, "regime": g, "seed": seed, "task": task,
+                         "successes": r["successes"], "trials": r["trials"],
+                         "success_rate": r["success_rate"], "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
+                         "evaluate_dir": str(ev), "policy_dir": metrics["policy_dir"]})
     labels = {m: METHODS[m][0] for m in methods}
     write_results_csv(rows, ctx.out_dir / "results.csv")
     bar_plots(rows, methods, labels, regimes, ctx.out_dir)
@@ -75,5 +88,6 @@ def run(ctx: StageContext) -> None:
 register(Rule(
     name="ablate", run=run, version="1",
     doc="methods x regimes x seeds (each cell a cached evaluate): results.csv, report.md, bar plots",
-    keys=SECTIONS, outputs=("results.csv", "report.md", "cells.json", "success_by_method.png"),
+    keys=SECTIONS, dry_run_lines=dry_run_lines,
+    outputs=("results.csv", "report.md", "cells.json", "success_by_method.png"),
 ))

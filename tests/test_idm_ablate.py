@@ -108,3 +108,19 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     cell_lines = [ln for ln in (ab / "log.txt").read_text().splitlines() if " cell " in ln]
     assert len(cell_lines) == 5
     assert all("=missing" not in ln and "=stale" not in ln and "evaluate=done" in ln for ln in cell_lines)
+
+
+def test_ablate_dry_run_lists_cells_and_seeds_share_the_upstream(smoke_synth, capfd):
+    assert main(["stage=ablate", "profile=smoke", f"outputs={smoke_synth}"]) == 0  # seed 0's grid (cached)
+    capfd.readouterr()
+    assert main(["stage=ablate", "profile=smoke", "seeds=2", "dry_run=true", f"outputs={smoke_synth}"]) == 0
+    lines = [ln for ln in capfd.readouterr().out.splitlines() if ln.startswith("cell ")]
+    assert len(lines) == 10
+    seed1 = [ln for ln in lines if " seed 1:" in ln]
+    assert len(seed1) == 5
+    for ln in seed1:
+        for shared in ("pretrain=done", "demos=done", "pretrain_policy=done"):
+            assert shared in ln, ln
+        assert "evaluate=missing" in ln
+    assert "synthesize=done" in next(ln for ln in seed1 if ln.startswith("cell foca_dg"))
+    assert "idm=missing" in next(ln for ln in seed1 if ln.startswith("cell igm"))

@@ -70,7 +70,7 @@ def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], 
               "| method | regime | seed | overrides | evaluate dir | policy dir | trials | successes |",
               "|---|---|---|---|---|---|---|---|"]
     for c in cells:
-        ov = " ".join(f"{k}={v}" for k, v in c["overrides"].items())
+        ov = " ".join(f"{k}={'null' if v is None else v}" for k, v in c["overrides"].items())
         lines.append(f"| {labels[c['method']]} | {c['regime']} | {c['seed']} | `{ov}` | `{c['evaluate_dir']}` | "
                      f"`{c['policy_dir']}` | {c['trials']} | {c['successes']} |")
     return "\n".join(lines) + "\n"

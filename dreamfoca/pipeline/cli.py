@@ -65,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
     for p in planned:
         print(f"{p.status:8s} {p.rule.name:16s} {p.out_dir}")
     if control["dry_run"]:
+        target = RULES[control["stage"]]
+        if target.dry_run_lines is not None:
+            print("\n".join(target.dry_run_lines(cfg, outputs)))
         return 0
     import torch
 

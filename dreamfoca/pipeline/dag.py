@@ -42,6 +42,8 @@ class Rule:
     distributed: bool = False
     # needs that depend on the config (evaluate's policy=..., init=scratch): cfg -> extra/replacement needs
     dynamic_needs: Callable[[DictConfig], tuple[str, ...]] | None = None
+    # what a dry run of this stage would also run, beyond its needs (ablate: its cells): (cfg, outputs) -> lines
+    dry_run_lines: Callable[[DictConfig, Path], list[str]] | None = None
 
     def needs_for(self, cfg: DictConfig) -> tuple[str, ...]:
         return self.dynamic_needs(cfg) if self.dynamic_needs is not None else self.needs
