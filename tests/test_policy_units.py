@@ -212,3 +212,15 @@ def test_wilson_interval_matches_reference_values():
     assert lo == pytest.approx(0.4902, abs=1e-3) and hi == pytest.approx(0.9433, abs=1e-3)
     lo, hi = wilson_interval(0, 20)
     assert lo == 0.0 and hi == pytest.approx(0.1611, abs=1e-3)
+
+
+def test_tokenize_hashes_words_pads_and_marks_valid_positions():
+    import zlib
+
+    from dreamfoca.policy.text import tokenize
+
+    ids, valid = tokenize(["Put the RED cube", "", "a " * 20], vocab=1024, max_len=8)
+    expected = [1 + zlib.crc32(w.encode()) % 1023 for w in ("put", "the", "red", "cube")]
+    assert ids[0].tolist() == expected + [0] * 4 and valid[0].tolist() == [True] * 4 + [False] * 4
+    assert ids[1, 0] == 1 + zlib.crc32(b"<empty>") % 1023 and valid[1].sum() == 1  # never an all-padding row
+    assert valid[2].all() and ids.shape == (3, 8)  # truncated to max_len
