@@ -64,6 +64,11 @@ def test_list_and_dry_run(tmp_path, capsys):
     assert main(["stage=demos", "dry_run=true", f"outputs={tmp_path}"]) == 0
     assert "missing  demos" in capsys.readouterr().out
     assert not (tmp_path / "demos").exists()
+    # ablate's dry run plans its cells too, so a bad method name is caught before anything runs
+    assert main(["stage=ablate", "profile=smoke", "ablate.methods=[nope]", "dry_run=true", f"outputs={tmp_path}"]) == 2
+    assert "ablate.methods has unknown ['nope']" in capsys.readouterr().err
+    assert main(["stage=ablate", "profile=smoke", "dry_run=true", f"outputs={tmp_path}"]) == 0
+    assert capsys.readouterr().out.count("\ncell ") == 5 and not (tmp_path / "ablate").exists()
 
 
 @pytest.fixture

@@ -67,7 +67,11 @@ def main(argv: list[str] | None = None) -> int:
     if control["dry_run"]:
         target = RULES[control["stage"]]
         if target.dry_run_lines is not None:
-            print("\n".join(target.dry_run_lines(cfg, outputs)))
+            try:
+                print("\n".join(target.dry_run_lines(cfg, outputs)))
+            except (ConfigError, KeyError, ValueError) as e:
+                print(f"error: {e.args[0] if e.args else e}", file=sys.stderr)
+                return 2
         return 0
     import torch
 
