@@ -113,3 +113,21 @@ def test_ablate_reads_the_peer_row(peer_dir, smoke_demos):
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"act"} and len(rows) == len(TARGET_TASKS)
     assert {r["evaluate_dir"] for r in rows} == {str(peer_dir)}
+
+
+def test_an_interrupted_lerobot_train_resumes_from_its_last_checkpoint(smoke_demos, tmp_path):
+    """Two steps with a checkpoint, then the same spec asked for four: the second call resumes at step 2."""
+    from dataclasses import replace
+
+    from dreamfoca.interop.lerobot_train import PeerSpec, last_checkpoint, train
+
+    spec = PeerSpec(dataset_root=smoke_demos / "dataset", output_dir=tmp_path / "train", episodes=[0, 1], steps=2,
+                    batch=2, dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1, n_vae_encoder_layers=1,
+                    chunk_size=4, n_action_steps=4, save_freq=2, num_workers=0)
+    _, first = train(spec, tmp_path / "log.txt")
+    assert first["resumed_from"] == 0 and last_checkpoint(spec.output_dir)[1] == 2
+    model_dir, second = train(replace(spec, steps=4), tmp_path / "log.txt")
+    assert second["resumed_from"] == 2
+    assert last_checkpoint(spec.output_dir)[1] == 4 and (model_dir / "model.safetensors").exists()
+    _, third = train(replace(spec, steps=4), tmp_path / "log.txt")  # finished: nothing reruns
+    assert third == {"resumed_from": 4, "train_seconds": 0.0}
