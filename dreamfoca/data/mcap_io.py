@@ -26,7 +26,6 @@ import argparse
 import io
 import json
 import logging
-import os
 import sys
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
@@ -36,6 +35,7 @@ from typing import Any
 import numpy as np
 from PIL import Image
 
+from dreamfoca.atomic import atomic_path
 from dreamfoca.data.lerobot_io import (
     ACTION_NAMES,
     IMAGE_KEY,
@@ -193,50 +193,44 @@ def export_episode(dataset_root: Path | str, episode_index: int, out_path: Path 
     row = _sidecar_row(dataset_root, episode_index)
 
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(f".{out_path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            writer = Writer(f)
-            schemas = {name: writer.register_msgdef(name, msgdef(name)) for name in (
-                "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray",
-                "std_msgs/msg/String")}
-            task = ""
-            for t, i in enumerate(range(start, end)):
-                item = ds[i]
-                ns = frame_time_ns(t, fps, start_ns)
-                if t == 0:
-                    task = str(item.get("task", ""))
-                    writer.write_message("/task", schemas["std_msgs/msg/String"], {"data": task},
-                                         log_time=ns, publish_time=ns, sequence=0)
-                for cam in cams:
-                    img = _to_hwc_uint8(item[IMAGE_KEY.format(cam)])
-                    msg = {"header": {"stamp": stamp(ns), "frame_id": cam}, "format": "jpeg",
-                           "data": encode_jpeg(img, jpeg_quality)}
-                    writer.write_message(CAMERA_TOPIC.format(cam), schemas["sensor_msgs/msg/CompressedImage"], msg,
-                                         log_time=ns, publish_time=ns, sequence=t)
-                if has_state:
-                    msg = {"header": {"stamp": stamp(ns), "frame_id": ""}, "name": state_names,
-                           "position": [float(v) for v in item[STATE_KEY].tolist()], "velocity": [], "effort": []}
-                    writer.write_message("/joint_states", schemas["sensor_msgs/msg/JointState"], msg,
-                                         log_time=ns, publish_time=ns, sequence=t)
-                if has_action:
-                    values = [float(v) for v in item[ACTION_KEY].tolist()]
-                    msg = {"layout": {"dim": [{"label": "action", "size": len(values), "stride": len(values)}],
-                                      "data_offset": 0}, "data": values}
-                    writer.write_message("/action", schemas["std_msgs/msg/Float64MultiArray"], msg,
-                                         log_time=ns, publish_time=ns, sequence=t)
-            writer.add_metadata("episode", {
-                "index": str(episode_index), "task": task, "fps": str(fps),
-                "seed": "" if row.get("seed") is None else str(row["seed"]),
-                "success": "" if row.get("success") is None else str(row["success"]),
-                "task_name": str(row.get("task_name", "")), "length": str(end - start),
-                "dataset": dataset_root.name,
-            })
-            writer.finish()
-        os.replace(tmp, out_path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(out_path) as tmp, open(tmp, "wb") as f:
+        writer = Writer(f)
+        schemas = {name: writer.register_msgdef(name, msgdef(name)) for name in (
+            "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/JointState", "std_msgs/msg/Float64MultiArray",
+            "std_msgs/msg/String")}
+        task = ""
+        for t, i in enumerate(range(start, end)):
+            item = ds[i]
+            ns = frame_time_ns(t, fps, start_ns)
+            if t == 0:
+                task = str(item.get("task", ""))
+                writer.write_message("/task", schemas["std_msgs/msg/String"], {"data": task},
+                                     log_time=ns, publish_time=ns, sequence=0)
+            for cam in cams:
+                img = _to_hwc_uint8(item[IMAGE_KEY.format(cam)])
+                msg = {"header": {"stamp": stamp(ns), "frame_id": cam}, "format": "jpeg",
+                       "data": encode_jpeg(img, jpeg_quality)}
+                writer.write_message(CAMERA_TOPIC.format(cam), schemas["sensor_msgs/msg/CompressedImage"], msg,
+                                     log_time=ns, publish_time=ns, sequence=t)
+            if has_state:
+                msg = {"header": {"stamp": stamp(ns), "frame_id": ""}, "name": state_names,
+                       "position": [float(v) for v in item[STATE_KEY].tolist()], "velocity": [], "effort": []}
+                writer.write_message("/joint_states", schemas["sensor_msgs/msg/JointState"], msg,
+                                     log_time=ns, publish_time=ns, sequence=t)
+            if has_action:
+                values = [float(v) for v in item[ACTION_KEY].tolist()]
+                msg = {"layout": {"dim": [{"label": "action", "size": len(values), "stride": len(values)}],
+                                  "data_offset": 0}, "data": values}
+                writer.write_message("/action", schemas["std_msgs/msg/Float64MultiArray"], msg,
+                                     log_time=ns, publish_time=ns, sequence=t)
+        writer.add_metadata("episode", {
+            "index": str(episode_index), "task": task, "fps": str(fps),
+            "seed": "" if row.get("seed") is None else str(row["seed"]),
+            "success": "" if row.get("success") is None else str(row["success"]),
+            "task_name": str(row.get("task_name", "")), "length": str(end - start),
+            "dataset": dataset_root.name,
+        })
+        writer.finish()
     return out_path
 
 
