@@ -40,3 +40,8 @@ def write_text_atomic(path: Path, text: str) -> None:
 
 def write_json_atomic(path: Path, obj: Any) -> None:
     write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True, default=str))
+
+
+def write_jsonl_atomic(path: Path, rows: list[dict]) -> None:
+    """One JSON object per line (annotations, rollout and episode manifests)."""
+    write_text_atomic(path, "".join(json.dumps(r) + "\n" for r in rows))

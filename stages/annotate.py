@@ -7,7 +7,7 @@ import json
 from dreamfoca.annotate.annotate_dataset import annotate_dataset, read_jsonl, system_prompt, variation_prompts
 from dreamfoca.annotate.grounded import GroundedAnnotator
 from dreamfoca.annotate.openai_backend import OpenAIAnnotator, OpenAIConfig
-from dreamfoca.data.suite_dataset import write_jsonl_atomic
+from dreamfoca.atomic import write_jsonl_atomic
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 
 

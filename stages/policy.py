@@ -84,12 +84,14 @@ def regime_episodes(demos_dir: Path, regime: int) -> list[int]:
 
 
 def train_and_save(ctx: StageContext, model: VLA, data: PolicyData, terms: frozenset[str], steps: int,
-                   extra: dict) -> None:
-    """The shared tail of every policy stage: train (resumable), then policy.pt, loss.png, metrics.json."""
+                   extra: dict, lr: float | None = None, seed: int | None = None) -> None:
+    """The shared tail of every policy stage: train (resumable), then policy.pt, loss.png, metrics.json.
+
+    lr / seed default to the adaptation ones (policy.lr, train_seed) that every compared method shares."""
     c = ctx.cfg
     rank, size = world()
-    lr = c.policy.pretrain_lr if ctx.rule.name == "pretrain_policy" else c.policy.lr
-    seed = c.seed if ctx.rule.name == "pretrain_policy" else training_seed(c)  # the base is shared by all seeds
+    lr = c.policy.lr if lr is None else lr
+    seed = training_seed(c) if seed is None else seed
     spec = TrainSpec(steps=steps, batch=c.policy.batch, lr=lr, seed=seed,
                      checkpoint_every=c.policy.checkpoint_every)
     foca_on = bool(terms & {"exp", "imp"})
@@ -134,7 +136,8 @@ def run_pretrain_policy(ctx: StageContext) -> None:
     model = VLA(policy_config(c))
     set_state_stats(model, data)
     train_and_save(ctx, model, data, frozenset({"fm"}), c.policy.pretrain_steps,
-                   {"stage": "pretrain_policy", "init": "scratch", "vision_hash": vision_hash})
+                   {"stage": "pretrain_policy", "init": "scratch", "vision_hash": vision_hash},
+                   lr=c.policy.pretrain_lr, seed=c.seed)  # the base follows `seed`: every training seed shares it
 
 
 def train_on_demos(ctx: StageContext, terms: frozenset[str]) -> None:

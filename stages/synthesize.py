@@ -17,12 +17,11 @@ import torch
 from tqdm import tqdm
 
 from dreamfoca.annotate.caption import synthesis_prompt
-from dreamfoca.atomic import write_bytes_atomic
+from dreamfoca.atomic import write_bytes_atomic, write_jsonl_atomic
 from dreamfoca.data import grounder
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.data.preview import frame_grid, write_preview_mp4
 from dreamfoca.data.recording import Episode
-from dreamfoca.data.suite_dataset import write_jsonl_atomic
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.instructions import parse_instruction

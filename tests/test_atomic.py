@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
-from dreamfoca.atomic import atomic_path, write_json_atomic, write_text_atomic
+from dreamfoca.atomic import atomic_path, write_json_atomic, write_jsonl_atomic, write_text_atomic
 
 
 def test_a_failed_write_keeps_the_old_file_and_no_temp(tmp_path):
@@ -27,3 +29,10 @@ def test_a_finished_write_replaces_and_temp_names_dodge_globs(tmp_path):
         tmp.write_bytes(b"png")
     write_text_atomic(tmp_path / "r.md", "done")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["7.npz", "plot.png", "r.md"]
+
+
+def test_jsonl_rows_round_trip_one_object_per_line(tmp_path):
+    rows = [{"episode": 0, "prompt": "put the red cube on the plate"}, {"episode": 1, "kept": False}]
+    write_jsonl_atomic(tmp_path / "episodes.jsonl", rows)
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert [json.loads(line) for line in lines] == rows

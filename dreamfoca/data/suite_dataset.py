@@ -7,19 +7,12 @@ Shared by the `demos` (target tasks) and `play` (pretraining skills) stages. Out
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
-from dreamfoca.atomic import write_text_atomic
+from dreamfoca.atomic import write_jsonl_atomic
 from dreamfoca.data.generate import attempt_stats, generate_episodes, load_episode
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.data.preview import first_last_montage
 from dreamfoca.pipeline.dag import StageContext, write_json_atomic
 from dreamfoca.sim.tasks import Task
-
-
-def write_jsonl_atomic(path: Path, rows: list[dict]) -> None:
-    write_text_atomic(path, "".join(json.dumps(r) + "\n" for r in rows))
 
 
 def build_suite_dataset(ctx: StageContext, tasks: list[Task], n_per_task: dict[str, int], seed_start: int,
