@@ -172,8 +172,10 @@ def run_phase1(ctx: StageContext) -> None:
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
     data = load_policy_data(ctx.inputs["synthesize"] / "dataset", vision, vision_hash, feature_cache(ctx),
                             need_actions=False, need_roi="exp" in terms)
+    # from scratch, proprio statistics come from the real demos phase 2 will train on (videos carry no state)
+    stats_from = demo_data(ctx, vision, vision_hash, frozenset({"fm"})) if c.policy.init == "scratch" else None
     torch.manual_seed(training_seed(c))
-    model = initial_model(ctx, policy_config(c, terms), None)
+    model = initial_model(ctx, policy_config(c, terms), stats_from)
     train_and_save(ctx, model, data, terms, c.phase1.steps,
                    {"stage": "phase1", "regime": c.regime, "init": c.policy.init, "vision_hash": vision_hash})
 
@@ -193,9 +195,10 @@ def run_phase2(ctx: StageContext) -> None:
                    {"stage": "phase2", "regime": c.regime, "init": "phase1", "vision_hash": vision_hash})
 
 
-def _adaptation_needs(*base: str):
+def _adaptation_needs(*base: str, scratch_extra: tuple[str, ...] = ()):
+    """The base VLA when adapting from it; from scratch, whatever else the stage then needs instead."""
     def needs(cfg) -> tuple[str, ...]:
-        return (*base, "pretrain_policy") if cfg.policy.init == "pretrained" else base
+        return (*base, "pretrain_policy") if cfg.policy.init == "pretrained" else (*base, *scratch_extra)
     return needs
 
 
@@ -220,7 +223,7 @@ register(Rule(
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="2",
-    dynamic_needs=_adaptation_needs("pretrain", "synthesize"),
+    dynamic_needs=_adaptation_needs("pretrain", "synthesize", scratch_extra=("demos",)),
     doc="FOCA phase 1: implicit (+ explicit) future losses on synthetic videos only, no action loss",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "phase1.steps", "phase1.losses", "policy.init",
           "train_seed"),

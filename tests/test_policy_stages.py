@@ -97,6 +97,30 @@ def test_phase1_on_synthetic_videos_then_phase2_on_demos(smoke_synth):
     assert p2["parameters"] == p1["parameters"]
 
 
+def test_phase1_from_scratch_takes_its_state_statistics_from_the_regimes_demos(smoke_synth):
+    """Synthetic videos carry no proprio state: a from-scratch phase 1 normalises state like the real demos that
+    phase 2 trains on, and needs no base VLA."""
+    import pyarrow.parquet as pq
+
+    from dreamfoca.policy.checkpoint import load_policy
+
+    args = ["stage=phase1", "profile=smoke", f"outputs={smoke_synth}", "policy.init=scratch"]
+    assert main(args) == 0
+    p1 = stage_dir(args, "phase1", smoke_synth)
+    upstream = json.loads((p1 / "done.json").read_text())["upstream"]
+    assert "pretrain_policy" not in upstream and "demos" in upstream
+    demos = Path(upstream["demos"])
+    episodes = json.loads((demos / "regimes.json").read_text())["regimes"]["100"]
+    files = [str(f) for f in sorted((demos / "dataset" / "data").rglob("*.parquet"))]
+    table = pq.read_table(files, columns=["episode_index", "observation.state"]).to_pydict()
+    rows = zip(table["episode_index"], table["observation.state"], strict=True)
+    states = torch.tensor([state for episode, state in rows if episode in episodes])
+    model, extra = load_policy(p1 / "policy.pt")
+    assert extra["init"] == "scratch"
+    torch.testing.assert_close(model.state_mean, states.mean(0))
+    torch.testing.assert_close(model.state_std, states.std(0).clamp_min(1e-3))
+
+
 def test_phase1_refuses_an_action_loss(smoke_synth, capsys):
     assert main(["stage=phase1", "profile=smoke", f"outputs={smoke_synth}", "phase1.losses=imp+fm"]) == 2
     assert "no actions" in capsys.readouterr().err

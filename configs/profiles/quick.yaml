@@ -18,6 +18,8 @@ synth:
 policy:
   pretrain_steps: 4500
   steps: 2000
+  init: scratch          # measured: the play-pretrained base costs the baseline 10-15 points (regime 10: 21 vs 31 %,
+                         # regime 100: 57.5 vs 72.5 %), so every quick method starts from random init
 phase1:
   steps: 1000
 idm:
