@@ -1,10 +1,16 @@
-"""Training throughput: baseline vs FOCA (fm+exp+imp) step time, measured in one run, interleaved.
+"""Training throughput: baseline vs FOCA(Imp) (fm+imp) vs FOCA (fm+exp+imp) step time, in one run, interleaved.
 
     python bench/train_speed.py [--steps 60] [--batch 64] [--repeats 3]
 
 Uses the default policy sizes and V's feature shape with random features (step time does not depend on
-their values). Rounds alternate baseline / FOCA so machine noise hits both alike; the ratio of medians is
-the figure of merit (target: FOCA <= 1.15x the baseline, the paper's overhead is ~1.17x).
+their values), and the training loop's step (losses, backward, gradient clipping, AdamW). Rounds alternate
+the methods so machine noise hits them alike; the ratio of medians is the figure of merit (target: FOCA <=
+1.15x the baseline, the paper's overhead is ~1.17x).
+
+Why FOCA costs what it does here: F is compute-bound and its cost is linear in its tokens. The baseline's F
+sees text_len + image tokens (50); FOCA adds n_exp + one r_imp per view (10 more, +20 %), plus the P_exp
+decoder and the loss targets. The report prints these token counts beside the ratios. (In the paper's pi0
+the prefix is ~800 tokens, so the same 10 tokens are ~1 %.)
 """
 
 from __future__ import annotations
@@ -34,6 +40,11 @@ def synthetic_data(frames: int = 4000, length: int = 50, channels: int = 32) -> 
                       task_ids=np.arange(len(starts)) % 10)
 
 
+def f_tokens(cfg) -> int:
+    """Tokens in F's sequence: text + image prefix, then r_exp and one r_imp per view."""
+    return cfg.text_len + cfg.image_tokens + cfg.n_exp + (cfg.views if cfg.implicit else 0)
+
+
 def time_steps(model: VLA, data: PolicyData, terms, weights: LossWeights, future, batch: int, steps: int) -> float:
     from dreamfoca.policy.losses import policy_losses
 
@@ -46,6 +57,7 @@ def time_steps(model: VLA, data: PolicyData, terms, weights: LossWeights, future
         loss = policy_losses(model, b, terms, weights)["total"]
         opt.zero_grad(set_to_none=True)
         loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
     return (time.perf_counter() - start) / steps
 
@@ -61,10 +73,11 @@ def main() -> None:
     cfg, _ = load_config({})
     batch = args.batch or cfg.policy.batch
     data = synthetic_data(channels=cfg.vision.channels)
-    foca_terms = frozenset({"fm", "exp", "imp"})
+    future = FutureSpec(cfg.foca.gamma, cfg.foca.k_max, cfg.foca.future_frames)
+    imp_terms, foca_terms = frozenset({"fm", "imp"}), frozenset({"fm", "exp", "imp"})
     runs = {"baseline": (policy_config(cfg), frozenset({"fm"}), None),
-            "foca": (policy_config(cfg, foca_terms), foca_terms,
-                     FutureSpec(cfg.foca.gamma, cfg.foca.k_max, cfg.foca.future_frames))}
+            "foca_imp": (policy_config(cfg, imp_terms), imp_terms, future),
+            "foca": (policy_config(cfg, foca_terms), foca_terms, future)}
     times: dict[str, list[float]] = {k: [] for k in runs}
     for _ in range(args.repeats):
         for name, (pcfg, terms, future) in runs.items():
@@ -74,6 +87,8 @@ def main() -> None:
     report = {"batch": batch, "steps_per_round": args.steps, "threads": args.threads,
               "step_seconds": {k: [round(x, 4) for x in v] for k, v in times.items()},
               "samples_per_second": {k: round(batch / v, 1) for k, v in med.items()},
+              "f_tokens": {k: f_tokens(pcfg) for k, (pcfg, _, _) in runs.items()},
+              "foca_imp_over_baseline": round(med["foca_imp"] / med["baseline"], 3),
               "foca_over_baseline": round(med["foca"] / med["baseline"], 3)}
     print(json.dumps(report, indent=2))
 

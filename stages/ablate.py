@@ -60,6 +60,13 @@ def dry_run_lines(c: DictConfig, outputs: Path) -> list[str]:
     return [f"cell {m} regime {g} seed {seed}: {_statuses(planned)}" for m, g, seed, _, _, planned in grid(c, outputs)]
 
 
+def _stage_time(p: PlannedStage) -> dict:
+    """A cell's stage with the wall seconds its done.json recorded (whenever and wherever it was built)."""
+    done = json.loads((p.out_dir / "done.json").read_text())
+    return {"stage": p.rule.name, "dir": str(p.out_dir), "seconds": float(done.get("seconds", 0.0)),
+            "finished": done.get("finished")}
+
+
 def run(ctx: StageContext) -> None:
     c = ctx.cfg
     methods = list(c.ablate.methods)
@@ -72,7 +79,8 @@ def run(ctx: StageContext) -> None:
         metrics = json.loads((ev / "metrics.json").read_text())
         cells.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
                       "evaluate_dir": str(ev), "policy_dir": metrics["policy_dir"],
-                      "trials": metrics["trials"], "successes": metrics["successes"]})
+                      "trials": metrics["trials"], "successes": metrics["successes"],
+                      "stages": [_stage_time(p) for p in planned]})
         for task, r in metrics["per_task"].items():
             rows.append({"method": m, "regime": g, "seed": seed, "task": task,
                          "successes": r["successes"], "trials": r["trials"],

@@ -97,6 +97,15 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
         assert f"| {label} |" in report
     for c in cells:
         assert c["evaluate_dir"] in report
+    # compute: each cell lists the stages it planned with the seconds their done.json recorded; the total counts
+    # every distinct stage dir once (shared upstream stages are not double-counted)
+    for c in cells:
+        assert c["stages"][-1]["dir"] == c["evaluate_dir"] and c["stages"][-1]["stage"] == "evaluate"
+        for st in c["stages"]:
+            assert st["seconds"] == json.loads((Path(st["dir"]) / "done.json").read_text())["seconds"] > 0
+    distinct = {st["dir"]: st["seconds"] for c in cells for st in c["stages"]}
+    assert len(distinct) < sum(len(c["stages"]) for c in cells)
+    assert f"total from nothing: {sum(distinct.values()) / 60:.1f} min." in report
     assert (ab / "success_by_method.png").stat().st_size > 0 and (ab / "per_task_regime100.png").exists()
     igm = json.loads((Path([c for c in cells if c["method"] == "igm"][0]["policy_dir"]) / "metrics.json").read_text())
     assert igm["pseudo_episodes"] > 0 and igm["synthetic_fraction"] == 0.5
