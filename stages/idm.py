@@ -32,6 +32,7 @@ from dreamfoca.vision.encoder import load_module, save_checkpoint, to_tensor, to
 from dreamfoca.worldmodel.data import encoded_dataset, read_rows
 from stages.finetune_video import heldout_episodes
 from stages.policy import (
+    adaptation_needs,
     feature_cache,
     initial_model,
     load_v,
@@ -136,11 +137,6 @@ def run_igm(ctx: StageContext) -> None:
                     "pseudo_episodes": n, "synthetic_fraction": frac, **label_info})
 
 
-def _igm_needs(cfg) -> tuple[str, ...]:
-    base = ("pretrain", "demos", "synthesize", "idm")
-    return (*base, "pretrain_policy") if cfg.policy.init == "pretrained" else base
-
-
 register(Rule(
     name="idm", run=run_idm, needs=("pretrain", "play", "demos"), version="1",
     doc="inverse dynamics model (frames t, t+H -> a_t..a_{t+H-1}) on play + the regime's demos, held-out error",
@@ -149,7 +145,7 @@ register(Rule(
     outputs=("idm.pt", "metrics.json", "loss.png")))
 register(Rule(
     name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"), version="2",
-    dynamic_needs=_igm_needs,
+    dynamic_needs=adaptation_needs("pretrain", "demos", "synthesize", "idm"),
     doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
     keys=("seed", "train_seed", "regime", "vision.channels", "sim.image_size", "policy.hidden", "policy.heads",
           "policy.layers", "policy.expert_layers", "policy.chunk", "policy.batch", "policy.lr", "policy.steps",

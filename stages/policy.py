@@ -195,7 +195,7 @@ def run_phase2(ctx: StageContext) -> None:
                    {"stage": "phase2", "regime": c.regime, "init": "phase1", "vision_hash": vision_hash})
 
 
-def _adaptation_needs(*base: str, scratch_extra: tuple[str, ...] = ()):
+def adaptation_needs(*base: str, scratch_extra: tuple[str, ...] = ()):
     """The base VLA when adapting from it; from scratch, whatever else the stage then needs instead."""
     def needs(cfg) -> tuple[str, ...]:
         return (*base, "pretrain_policy") if cfg.policy.init == "pretrained" else (*base, *scratch_extra)
@@ -210,20 +210,20 @@ register(Rule(
     outputs=OUTPUTS))
 register(Rule(
     name="baseline", run=run_baseline, needs=("pretrain", "demos", "pretrain_policy"), version="2",
-    dynamic_needs=_adaptation_needs("pretrain", "demos"),
+    dynamic_needs=adaptation_needs("pretrain", "demos"),
     doc="the pi0-like baseline: flow matching only, on the regime's real demos",
     keys=(*POLICY_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="foca", run=run_foca, needs=("pretrain", "demos", "pretrain_policy"), version="2",
-    dynamic_needs=_adaptation_needs("pretrain", "demos"),
+    dynamic_needs=adaptation_needs("pretrain", "demos"),
     doc="FOCA on real demos only (foca.losses: fm+imp | fm+exp | fm+exp+imp)",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "foca.losses",
           "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
     name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="2",
-    dynamic_needs=_adaptation_needs("pretrain", "synthesize", scratch_extra=("demos",)),
+    dynamic_needs=adaptation_needs("pretrain", "synthesize", scratch_extra=("demos",)),
     doc="FOCA phase 1: implicit (+ explicit) future losses on synthetic videos only, no action loss",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "phase1.steps", "phase1.losses", "policy.init",
           "train_seed"),
