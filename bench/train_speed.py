@@ -40,11 +40,6 @@ def synthetic_data(frames: int = 4000, length: int = 50, channels: int = 32) -> 
                       task_ids=np.arange(len(starts)) % 10)
 
 
-def f_tokens(cfg) -> int:
-    """Tokens in F's sequence: text + image prefix, then r_exp and one r_imp per view."""
-    return cfg.text_len + cfg.image_tokens + cfg.n_exp + (cfg.views if cfg.implicit else 0)
-
-
 def time_steps(model: VLA, data: PolicyData, terms, weights: LossWeights, future, batch: int, steps: int) -> float:
     from dreamfoca.policy.losses import policy_losses
 
@@ -87,7 +82,7 @@ def main() -> None:
     report = {"batch": batch, "steps_per_round": args.steps, "threads": args.threads,
               "step_seconds": {k: [round(x, 4) for x in v] for k, v in times.items()},
               "samples_per_second": {k: round(batch / v, 1) for k, v in med.items()},
-              "f_tokens": {k: f_tokens(pcfg) for k, (pcfg, _, _) in runs.items()},
+              "f_tokens": {k: pcfg.sequence_length for k, (pcfg, _, _) in runs.items()},
               "foca_imp_over_baseline": round(med["foca_imp"] / med["baseline"], 3),
               "foca_over_baseline": round(med["foca"] / med["baseline"], 3)}
     print(json.dumps(report, indent=2))

@@ -81,23 +81,21 @@ def compute_section(cells: list[dict], labels: dict[str, str]) -> list[str]:
     """What the grid costs, from each stage's done.json: a stage used by one cell counts for that cell; one used
     by several (play, V, demos, the video model, ...) is listed once as shared. The total over distinct stage
     dirs is the grid's cost from nothing; cached stages count with the wall time they took when built."""
-    if not any("stages" in c for c in cells):
-        return []
     users: dict[str, int] = {}
     for c in cells:
-        for st in c.get("stages", []):
+        for st in c["stages"]:
             users[st["dir"]] = users.get(st["dir"], 0) + 1
     lines = ["", "## Compute (wall seconds from each stage's done.json)", "",
              "| method | regime | seed | own stages | seconds |", "|---|---|---|---|---|"]
     own_total, per_seed = 0.0, {}
     for c in cells:
-        own = [st for st in c.get("stages", []) if users[st["dir"]] == 1]
+        own = [st for st in c["stages"] if users[st["dir"]] == 1]
         sec = sum(st["seconds"] for st in own)
         own_total += sec
         per_seed[c["seed"]] = per_seed.get(c["seed"], 0.0) + sec
         desc = ", ".join(f"{st['stage']} {st['seconds']:.0f}" for st in own)
         lines.append(f"| {labels[c['method']]} | {c['regime']} | {c['seed']} | {desc} | {sec:.0f} |")
-    shared = {st["dir"]: st for c in cells for st in c.get("stages", []) if users[st["dir"]] > 1}
+    shared = {st["dir"]: st for c in cells for st in c["stages"] if users[st["dir"]] > 1}
     shared_total = sum(st["seconds"] for st in shared.values())
     lines += ["", "| shared stage | dir | seconds |", "|---|---|---|"]
     lines += [f"| {st['stage']} | `{d}` | {st['seconds']:.0f} |" for d, st in shared.items()]

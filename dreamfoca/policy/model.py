@@ -45,6 +45,11 @@ class PolicyConfig:
     def image_tokens(self) -> int:
         return self.views * ((self.grid // 2) ** 2 + (1 if self.keypoints else 0))
 
+    @property
+    def sequence_length(self) -> int:
+        """F's tokens: text + image prefix, then r_exp, then one r_imp per view."""
+        return self.text_len + self.image_tokens + self.n_exp + (self.views if self.implicit else 0)
+
 
 class Attention(nn.Module):
     def __init__(self, dim: int, heads: int):
@@ -156,8 +161,7 @@ class VLA(nn.Module):
         cfg = self.cfg
         b = text_valid.shape[0]
         n_prefix = cfg.text_len + cfg.image_tokens
-        n_exp, n_imp = cfg.n_exp, cfg.views if cfg.implicit else 0
-        s = n_prefix + n_exp + n_imp
+        n_exp, s = cfg.n_exp, cfg.sequence_length
         group = torch.zeros(s, dtype=torch.long)       # 0 prefix, 1 r_exp, 2 r_imp
         group[n_prefix:n_prefix + n_exp] = 1
         group[n_prefix + n_exp:] = 2
