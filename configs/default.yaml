@@ -62,6 +62,7 @@ worldmodel:            # the video model, in V's latent space
   pretrain_lr: 0.001
   variant: full        # fine-tuning: full | lora
   lora_rank: 8
+  grounding: true      # fine-tuning adds instruction grounding maps (the named objects' boxes in the first frame)
   finetune_steps: 3000
   finetune_lr: 0.0005
   sample_steps: 8      # Euler steps per chunk

@@ -25,9 +25,10 @@ from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, to_tensor, to_uint8
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.critic import Critic
-from dreamfoca.worldmodel.data import encoded_dataset, latent_episodes, read_rows
+from dreamfoca.worldmodel.data import encoded_dataset, first_frames, latent_episodes, read_rows
+from dreamfoca.worldmodel.grounding import CHANNELS, instruction_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
-from dreamfoca.worldmodel.model import VideoModel
+from dreamfoca.worldmodel.model import VideoModel, with_grounding
 from dreamfoca.worldmodel.train import rollout, train_video_model, validation_loss
 
 
@@ -39,6 +40,12 @@ def load_pretrained(pretrain_dir) -> tuple[FrozenVision, str, VideoModel]:
         raise CheckpointError(f"video_base.pt in {pretrain_dir} was trained on another V ({extra.get('vision_hash')} "
                               f"vs {vision_hash}); rerun stage=pretrain force=true")
     return vision, vision_hash, base
+
+
+def episode_maps(ep, instruction: str, grid: int) -> torch.Tensor:
+    """Grounding maps of a recorded episode's first frame for `instruction` (its own or another)."""
+    return instruction_maps({c: ep.images[c][0] for c in CAMERAS}, instruction,
+                            SCENES[TARGET_TASKS[ep.task_name].scene], grid)
 
 
 def heldout_episodes(task_names: list[str], n: int, seed_start: int, image_size: int, max_steps: int):
@@ -67,8 +74,10 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         real = torch.stack([to_tensor(ep.images[c][idx]) for c in CAMERAS], dim=1)  # (K+1, 2, 3, H, W)
         z0 = torch.stack([vision.encode(real[:1, v]) for v in range(2)], dim=1)  # (1, 2, C, h, w)
         preds = {"copy_first_frame": real[:1].expand(k + 1, -1, -1, -1, -1)}
+        maps = episode_maps(ep, ep.instruction, z0.shape[-1])[None]
         for name, model in models.items():
-            lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i)[0]
+            lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i,
+                          grounding=maps)[0]
             decoded = torch.stack([vision.decode(lat[v]) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
@@ -110,8 +119,11 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
         real0 = torch.stack([to_tensor(ep.images[c][:1]) for c in CAMERAS], dim=1)
         z0 = torch.stack([vision.encode(real0[:, v]) for v in range(2)], dim=1)
         videos = {}
-        for name, text in (("own", prompt), ("alt", conditioning_prompt(alt, sections))):
-            lat = rollout(model, z0, [text], keyframes=horizon, steps=steps, guidance=guidance, seed=seed + i)[0]
+        for name, instruction in (("own", ep.instruction), ("alt", alt)):
+            text = prompt if name == "own" else conditioning_prompt(alt, sections)
+            maps = episode_maps(ep, instruction, z0.shape[-1])[None]
+            lat = rollout(model, z0, [text], keyframes=horizon, steps=steps, guidance=guidance, seed=seed + i,
+                          grounding=maps)[0]
             videos[name] = to_uint8(vision.decode(lat[0]))
         own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
         alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))
@@ -133,9 +145,15 @@ def run(ctx: StageContext) -> None:
     rows = {r["episode_index"]: r for r in read_rows(annotate / "annotations.jsonl")}
     latents = encoded_dataset(demos / "dataset", vision, vision_hash, ctx.out_dir.parents[1] / "_cache" / "features")
     prompts = [training_prompt(rows[i]) for i in range(len(latents))]
-    train_eps = latent_episodes(latents, prompts, regime)
+    grid = latents[0].shape[-1]
+    maps = None
+    if w.grounding:
+        firsts = first_frames(demos / "dataset", regime)
+        maps = {i: instruction_maps(firsts[i], rows[i]["task"], SCENES[TARGET_TASKS[rows[i]["task_name"]].scene],
+                                    grid) for i in regime}
+    train_eps = latent_episodes(latents, prompts, regime, maps)
 
-    model = copy.deepcopy(base)
+    model = with_grounding(base, CHANNELS) if w.grounding else copy.deepcopy(base)
     if w.variant == "lora":
         model.add_lora(w.lora_rank)
         model.cfg = replace(model.cfg, lora_rank=w.lora_rank)
@@ -149,7 +167,7 @@ def run(ctx: StageContext) -> None:
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
     held_latent = [latent_episodes([torch.stack([vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)],
-                                   [p])[0] for ep, p, _ in held]
+                                   [p], None, {0: episode_maps(ep, ep.instruction, grid)})[0] for ep, p, _ in held]
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
                                          w.stride, w.sample_steps, w.guidance, c.seed)
     critic = Critic(Critic.calibrate([latents[i] for i in regime], w.stride))
@@ -165,7 +183,7 @@ def run(ctx: StageContext) -> None:
         ctx.out_dir / "heldout_preview.png")
     write_json_atomic(ctx.out_dir / "metrics.json", {
         "regime": c.regime, "variant": w.variant, "train_episodes": len(regime), "trainable_params": trainable,
-        "model_hash": model_hash, "vision_hash": vision_hash,
+        "model_hash": model_hash, "vision_hash": vision_hash, "grounding": bool(w.grounding),
         "train_loss_before": before, "train_loss_after": validation_loss(model, train_eps),
         "heldout_val_loss": {"finetuned": validation_loss(model, held_latent),
                              "base": validation_loss(base, held_latent)},
@@ -178,6 +196,7 @@ register(Rule(
     name="finetune_video", run=run, needs=("pretrain", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
+          "worldmodel.grounding",
           "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch", "worldmodel.stride",
           "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.heldout_per_task",
           "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),

@@ -29,7 +29,8 @@ from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import CheckpointError, load_vision, to_uint8
 from dreamfoca.worldmodel.checkpoint import load_video_model
 from dreamfoca.worldmodel.critic import Critic
-from dreamfoca.worldmodel.data import encoded_dataset, read_rows
+from dreamfoca.worldmodel.data import encoded_dataset, first_frames, read_rows
+from dreamfoca.worldmodel.grounding import instruction_maps
 from dreamfoca.worldmodel.train import rollout
 
 
@@ -84,6 +85,16 @@ def run(ctx: StageContext) -> None:
         length = len(latents[j["source_episode"]])
         return max(1, min(s.max_keyframes, math.ceil((length - 1) / stride)))
 
+    firsts = first_frames(demos / "dataset", sorted({j["source_episode"] for j in todo})) \
+        if model.cfg.grounding_channels and todo else {}
+
+    def grounding(batch: list[dict]) -> torch.Tensor | None:
+        if not model.cfg.grounding_channels:
+            return None
+        return torch.stack([instruction_maps(firsts[j["source_episode"]], j["instruction"],
+                                             SCENES[TARGET_TASKS[j["source_task"]].scene], model.cfg.grid)
+                            for j in batch])
+
     groups: dict[int, list[dict]] = {}
     for j in todo:
         groups.setdefault(horizon(j), []).append(j)
@@ -93,7 +104,7 @@ def run(ctx: StageContext) -> None:
             batch = group[i:i + s.batch]
             z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
             lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, steps=w.sample_steps,
-                          guidance=w.guidance, seed=batch[0]["seed"])
+                          guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch))
             for j, lj in zip(batch, lat, strict=True):
                 frames = {cam: to_uint8(vision.decode(lj[v])) for v, cam in enumerate(CAMERAS)}
                 scene = SCENES[TARGET_TASKS[j["source_task"]].scene]

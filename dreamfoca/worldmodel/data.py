@@ -66,6 +66,16 @@ def state_action_columns(root: Path) -> tuple[list[np.ndarray], list[np.ndarray]
     return [states[s] for s in slices], [actions[s] for s in slices]
 
 
-def latent_episodes(latents: list[torch.Tensor], prompts: list[str], indices: list[int] | None = None):
+def latent_episodes(latents: list[torch.Tensor], prompts: list[str], indices: list[int] | None = None,
+                    grounding: dict[int, torch.Tensor] | None = None):
+    """LatentEpisodes for `indices` (default all); `grounding` maps an episode index to its first-frame maps."""
     idx = range(len(latents)) if indices is None else indices
-    return [LatentEpisode(latents[i], prompts[i]) for i in idx]
+    return [LatentEpisode(latents[i], prompts[i], None if grounding is None else grounding[i]) for i in idx]
+
+
+def first_frames(root: Path, episodes: list[int]) -> dict[int, dict[str, np.ndarray]]:
+    """Each listed episode's first RGB frame per camera (decoded from the dataset's videos, not from V)."""
+    ds = open_dataset(root, required=[IMAGE_KEY.format(c) for c in CAMERAS], check_videos=False)
+    slices = episode_slices(ds)
+    frames = {c: load_video_frames(ds, IMAGE_KEY.format(c)) for c in CAMERAS}
+    return {e: {c: frames[c][slices[e].start] for c in CAMERAS} for e in episodes}

@@ -5,12 +5,14 @@ chunk's residual from the first frame (z_{t+k*stride} - z_t), and predicts r its
 FiLM: flow time, the text embedding (dropped for classifier-free guidance), which view, and the noise level
 added to the conditioning frame (chunk chaining conditions on generated frames, so training corrupts it).
 Both views are processed as one batch with shared weights; each view also sees the other view's first frame.
+With `grounding_channels` > 0 each view also sees both views' instruction grounding maps (where the objects
+the instruction names are, see `grounding.py`); they are dropped together with the text for guidance.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import torch
 from torch import nn
@@ -30,6 +32,7 @@ class VideoModelConfig:
     text_encoder: str = "hashed_bag"
     cond_dim: int = 128
     lora_rank: int = 0         # > 0: LoRA adapters on every conv (fine-tuning variant)
+    grounding_channels: int = 0  # > 0: per-view instruction grounding maps as extra input channels
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -83,7 +86,7 @@ class VideoModel(nn.Module):
         self.view_emb = nn.Embedding(2, cfg.cond_dim)
         self.cond = nn.Sequential(nn.Linear(2 * 64 + cfg.text_dim, cfg.cond_dim), nn.SiLU(),
                                   nn.Linear(cfg.cond_dim, cfg.cond_dim))
-        self.stem = nn.Conv2d(2 * c + k * c, hdim, 3, padding=1)
+        self.stem = nn.Conv2d(2 * c + k * c + 2 * cfg.grounding_channels, hdim, 3, padding=1)
         self.blocks = nn.ModuleList([FiLMBlock(hdim, cfg.cond_dim) for _ in range(cfg.blocks)])
         self.head = nn.Sequential(nn.GroupNorm(8, hdim), nn.SiLU(), nn.Conv2d(hdim, k * c, 3, padding=1))
         if cfg.lora_rank > 0:
@@ -103,12 +106,23 @@ class VideoModel(nn.Module):
             return self.null_text[None].expand(batch, -1)
         return self.text.encode(prompts)
 
+    def grounding_input(self, grounding: torch.Tensor | None, b: int, h: int, w: int) -> list[torch.Tensor]:
+        """[own view's maps, other view's maps] (B, 2, G, h, w) each, zeros when none; [] without grounding."""
+        g = self.cfg.grounding_channels
+        if g == 0:
+            return []
+        if grounding is None:
+            grounding = torch.zeros(b, 2, g, h, w)
+        return [grounding, grounding.flip(1)]
+
     def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, z0: torch.Tensor, text: torch.Tensor,
-                cond_sigma: torch.Tensor) -> torch.Tensor:
-        """x_tau (B, 2, K, C, h, w), tau (B,), z0 (B, 2, C, h, w), text (B, D), cond_sigma (B,) -> residual."""
+                cond_sigma: torch.Tensor, grounding: torch.Tensor | None = None) -> torch.Tensor:
+        """x_tau (B, 2, K, C, h, w), tau (B,), z0 (B, 2, C, h, w), text (B, D), cond_sigma (B,),
+        grounding (B, 2, G, h, w) or None (ignored by a model without grounding channels) -> residual."""
         b, views, k, c, h, w = x_tau.shape
         other = z0.flip(1)
-        inp = torch.cat([z0, other, x_tau.reshape(b, views, k * c, h, w)], dim=2).reshape(b * views, -1, h, w)
+        parts = [z0, other, *self.grounding_input(grounding, b, h, w), x_tau.reshape(b, views, k * c, h, w)]
+        inp = torch.cat(parts, dim=2).reshape(b * views, -1, h, w)
         base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
         cond = self.cond(base).repeat_interleave(views, dim=0)
         cond = cond + self.view_emb(torch.arange(views).repeat(b))
@@ -119,7 +133,7 @@ class VideoModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, z0: torch.Tensor, prompts: list[str], steps: int = 8, guidance: float = 1.0,
-               generator: torch.Generator | None = None) -> torch.Tensor:
+               generator: torch.Generator | None = None, grounding: torch.Tensor | None = None) -> torch.Tensor:
         """Euler integration of the flow from noise to a residual chunk; returns absolute latents (B,2,K,C,h,w)."""
         b = z0.shape[0]
         cfg = self.cfg
@@ -130,10 +144,30 @@ class VideoModel(nn.Module):
         taus = torch.linspace(0.0, 1.0, steps + 1)
         for i in range(steps):
             tau = taus[i].expand(b)
-            pred = self(x, tau, z0, text, sigma)
+            pred = self(x, tau, z0, text, sigma, grounding)
             if guidance != 1.0:
-                uncond = self(x, tau, z0, null, sigma)
+                uncond = self(x, tau, z0, null, sigma, None)
                 pred = uncond + guidance * (pred - uncond)
             velocity = (pred - x) / (1.0 - taus[i]).clamp_min(0.05)
             x = x + (taus[i + 1] - taus[i]) * velocity
         return z0[:, :, None] + x
+
+
+def with_grounding(base: VideoModel, channels: int) -> VideoModel:
+    """A copy of `base` that also reads `channels` grounding maps per view; the new stem weights start at zero,
+    so before any training it predicts exactly what `base` does (fine-tuning adds grounding to a base model
+    pretrained without it)."""
+    if base.cfg.lora_rank or isinstance(base.stem, LoRAConv2d):
+        raise ValueError("add grounding before LoRA adapters (with_grounding, then add_lora)")
+    if base.cfg.grounding_channels:
+        raise ValueError(f"the model already reads {base.cfg.grounding_channels} grounding channels")
+    model = VideoModel(replace(base.cfg, grounding_channels=channels))
+    state = base.state_dict()
+    c = base.cfg.latent_channels
+    old = state["stem.weight"]
+    new = torch.zeros(old.shape[0], old.shape[1] + 2 * channels, *old.shape[2:])
+    new[:, : 2 * c] = old[:, : 2 * c]                   # z0, other view's z0
+    new[:, 2 * c + 2 * channels:] = old[:, 2 * c:]     # the noisy chunk, after the grounding maps
+    state["stem.weight"] = new
+    model.load_state_dict(state)
+    return model

@@ -15,10 +15,12 @@ from dreamfoca.worldmodel.model import VideoModel
 
 @dataclass
 class LatentEpisode:
-    """Standardised V features of one episode: (T, 2, C, h, w) for (agentview, wrist), and its prompt."""
+    """Standardised V features of one episode: (T, 2, C, h, w) for (agentview, wrist), its prompt, and the
+    instruction grounding maps of its first frame (2, G, h, w), or None for a model without grounding."""
 
     latents: torch.Tensor
     prompt: str
+    grounding: torch.Tensor | None = None
 
 
 def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.ndarray:
@@ -28,20 +30,29 @@ def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.nd
 
 def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng: np.random.Generator,
                text_dropout: float = 0.1, cond_noise: float = 0.3):
+    """(z0, residual targets, prompts, conditioning noise, grounding maps or None); a dropped prompt (None)
+    drops its grounding maps too (zeros), so the unconditional branch of guidance knows no instruction."""
     cfg = model.cfg
-    z0s, targets, prompts, sigmas = [], [], [], []
+    g = cfg.grounding_channels
+    if g and any(ep.grounding is None for ep in episodes):
+        raise ValueError("the video model reads grounding maps but some episodes have none; "
+                         "build them with grounding.instruction_maps")
+    z0s, targets, prompts, sigmas, maps = [], [], [], [], []
     for e in rng.integers(0, len(episodes), batch):
         ep = episodes[e]
         t = int(rng.integers(0, len(ep.latents)))
         idx = chunk_targets(len(ep.latents), t, cfg.keyframes, cfg.stride)
         z0s.append(ep.latents[t])
         targets.append(ep.latents[idx].transpose(0, 1) - ep.latents[t][:, None])
-        prompts.append(ep.prompt if rng.random() >= text_dropout else None)
+        keep_text = rng.random() >= text_dropout
+        prompts.append(ep.prompt if keep_text else None)
         sigmas.append(rng.uniform(0, cond_noise) if rng.random() < 0.5 else 0.0)
+        if g:
+            maps.append(ep.grounding if keep_text else torch.zeros_like(ep.grounding))
     z0 = torch.stack(z0s)
     sigma = torch.tensor(sigmas, dtype=torch.float32)
     z0 = z0 + sigma[:, None, None, None, None] * torch.randn_like(z0)
-    return z0, torch.stack(targets), prompts, sigma
+    return z0, torch.stack(targets), prompts, sigma, (torch.stack(maps) if g else None)
 
 
 def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor:
@@ -57,13 +68,14 @@ def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor
     return torch.stack(out)
 
 
-def flow_loss(model: VideoModel, z0, residual, prompts, sigma, gen: torch.Generator | None = None) -> torch.Tensor:
+def flow_loss(model: VideoModel, z0, residual, prompts, sigma, grounding=None,
+              gen: torch.Generator | None = None) -> torch.Tensor:
     b = z0.shape[0]
     tau = torch.rand(b, generator=gen)
     eps = torch.randn(residual.shape, generator=gen)
     t = tau[:, None, None, None, None, None]
     x_tau = t * residual + (1 - t) * eps
-    pred = model(x_tau, tau, z0, encode_prompts(model, prompts), sigma)
+    pred = model(x_tau, tau, z0, encode_prompts(model, prompts), sigma, grounding)
     return torch.nn.functional.mse_loss(pred, residual)
 
 
@@ -105,13 +117,17 @@ def validation_loss(model: VideoModel, episodes: list[LatentEpisode], batches: i
 
 @torch.no_grad()
 def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: int, steps: int = 8,
-            guidance: float = 1.0, seed: int = 0) -> torch.Tensor:
-    """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first."""
+            guidance: float = 1.0, seed: int = 0, grounding: torch.Tensor | None = None) -> torch.Tensor:
+    """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first.
+
+    `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk."""
+    if model.cfg.grounding_channels and grounding is None:
+        raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
     gen = torch.Generator().manual_seed(seed)
     frames = [z0[:, :, None]]
     current, have = z0, 0
     while have < keyframes:
-        chunk = model.sample(current, prompts, steps=steps, guidance=guidance, generator=gen)
+        chunk = model.sample(current, prompts, steps=steps, guidance=guidance, generator=gen, grounding=grounding)
         frames.append(chunk)
         have += chunk.shape[2]
         current = chunk[:, :, -1]

@@ -1,0 +1,111 @@
+"""Instruction grounding maps for the video model: where they point, and that the model can act on them."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from dreamfoca.sim.env import CAMERAS, TabletopEnv
+from dreamfoca.sim.instructions import InstructionError
+from dreamfoca.sim.regions import project_points
+from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
+from dreamfoca.worldmodel.grounding import CHANNELS, box_coverage, instruction_maps
+from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig, with_grounding
+from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, train_video_model
+
+TINY = VideoModelConfig(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+
+
+def test_box_coverage_hand_computed():
+    cover = box_coverage(np.array([0.125, 0.0, 0.3125, 0.25]), 4)  # cells are 0.25 wide
+    expected = np.zeros((4, 4), np.float32)
+    expected[0, 0], expected[0, 1] = 0.5, 0.25
+    np.testing.assert_allclose(cover, expected, atol=1e-6)
+    assert box_coverage(np.zeros(4), 8).sum() == 0  # the grounder's "not visible" box
+
+
+def _first_frames(task: str, seed: int):
+    env = TabletopEnv(task)
+    env.reset(seed=seed)
+    frames = {c: env.render_camera(c) for c in CAMERAS}
+    return env, frames
+
+
+def _cell_of(env: TabletopEnv, body: str, grid: int) -> tuple[int, int]:
+    uv, _ = project_points(env.model, env.data, "agentview", env.body_pos(body)[None], 64, 64)
+    return int(uv[0, 1] * grid), int(uv[0, 0] * grid)
+
+
+def test_maps_mark_the_instructions_object_and_target_in_the_first_frame():
+    task = TARGET_TASKS["object_red_plate"]
+    env, frames = _first_frames(task.name, seed=7)
+    scene = SCENES[task.scene]
+    maps = instruction_maps(frames, task.instruction, scene, grid=8)
+    assert maps.shape == (2, CHANNELS, 8, 8)
+    agent = maps[0].numpy()
+    # the object channel peaks where the simulator puts the red cube, the target channel at the plate
+    assert np.unravel_index(agent[0].argmax(), (8, 8)) == _cell_of(env, "red_cube", 8)
+    assert agent[1][_cell_of(env, "plate", 8)] > 0.5
+    assert agent[2:].sum() == 0  # one sub-goal: the second pair is empty
+    green = instruction_maps(frames, "put the green cube on the plate", scene, grid=8)[0].numpy()
+    assert np.unravel_index(green[0].argmax(), (8, 8)) == _cell_of(env, "green_cube", 8)
+    np.testing.assert_allclose(green[1], agent[1])  # same target, other object
+    with pytest.raises(InstructionError, match="no purple cube"):
+        instruction_maps(frames, "put the purple cube on the plate", scene, grid=8)
+    env.close()
+
+
+def test_with_grounding_starts_exactly_at_the_base_model():
+    torch.manual_seed(0)
+    base = VideoModel(TINY)
+    for block in base.blocks:  # non-zero residual branches, so the comparison means something
+        torch.nn.init.normal_(block.conv2.weight, std=0.1)
+    grounded = with_grounding(base, CHANNELS)
+    x, z0 = torch.randn(3, 2, 2, 4, 8, 8), torch.randn(3, 2, 4, 8, 8)
+    tau, sigma, text = torch.rand(3), torch.zeros(3), torch.randn(3, 16)
+    maps = torch.rand(3, 2, CHANNELS, 8, 8)
+    torch.testing.assert_close(grounded(x, tau, z0, text, sigma, maps), base(x, tau, z0, text, sigma))
+    with pytest.raises(ValueError, match="already reads"):
+        with_grounding(grounded, CHANNELS)
+    with pytest.raises(ValueError, match="pass rollout"):
+        rollout(grounded, z0[:1], ["go"], keyframes=2, steps=2)
+
+
+def test_make_batch_drops_grounding_with_the_text():
+    model = VideoModel(replace(TINY, grounding_channels=CHANNELS))
+    ep = LatentEpisode(torch.randn(5, 2, 4, 8, 8), "go", torch.ones(2, CHANNELS, 8, 8))
+    rng = np.random.default_rng(0)
+    *_, prompts, _, maps = make_batch([ep], model, 64, rng, text_dropout=0.5)
+    dropped = torch.tensor([p is None for p in prompts])
+    assert 0 < dropped.sum() < 64
+    assert (maps[dropped] == 0).all() and (maps[~dropped] == 1).all()
+    with pytest.raises(ValueError, match="some episodes have none"):
+        make_batch([LatentEpisode(ep.latents, "go")], model, 4, rng)
+
+
+def test_fine_tuning_learns_to_follow_the_grounding_maps():
+    """Same first frame, same prompt, two marked objects: only the maps say which one moves."""
+    torch.manual_seed(0)
+    base = VideoModel(TINY)
+    train_video_model(base, [LatentEpisode(torch.zeros(3, 2, 4, 8, 8), "move it")], steps=20, batch=8, seed=0,
+                      desc="base")
+    model = with_grounding(base, CHANNELS)
+    z0 = torch.zeros(2, 4, 8, 8)
+    episodes, futures = [], {}
+    for name, (row, col) in {"top_left": (1, 1), "bottom_right": (6, 6)}.items():
+        maps = torch.zeros(2, CHANNELS, 8, 8)
+        maps[:, 0, row, col] = 1.0
+        step = torch.zeros(2, 4, 8, 8)
+        step[:, :, row, col] = 1.0  # the marked cell changes, nothing else
+        futures[name] = (maps, step)
+        episodes.append(LatentEpisode(torch.stack([z0, z0 + step, z0 + 2 * step]), "move it", maps))
+    train_video_model(model, episodes, steps=400, batch=16, lr=3e-3, seed=0, desc="grounded")
+    for name, (maps, step) in futures.items():
+        out = rollout(model, z0[None], ["move it"], keyframes=1, steps=10, seed=1, grounding=maps[None])[0]
+        other = [s for k, (_, s) in futures.items() if k != name][0]
+        err = (out[:, 1] - step).abs().sum()
+        assert err < 0.25 * step.abs().sum(), (name, float(err))
+        assert (out[:, 1] - other).abs().sum() > 4 * err  # the maps, not the text, decide which cell moves
