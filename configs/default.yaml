@@ -66,7 +66,8 @@ worldmodel:            # the video model, in V's latent space
   finetune_steps: 3000
   finetune_lr: 0.0005
   sample_steps: 8      # Euler steps per chunk
-  guidance: 1.5        # classifier-free guidance weight (1 = off)
+  guidance: 8.0        # classifier-free guidance weight (1 = off); measured on the quick regime-10 synthesize plan
+                       # (grounded model): kept 21 / 38 / 52 / 47 / 43 of 150 at 1.5 / 4 / 8 / 12 / 16
   heldout_per_task: 3  # fresh expert episodes per task for video metrics
   heldout_seed_start: 2000000
   eval_keyframes: 16   # horizon of the held-out metrics, in keyframes

@@ -108,8 +108,11 @@ def swap_alternative(task_name: str) -> str | None:
 @torch.no_grad()
 def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic, keyframes: int, stride: int,
               steps: int, guidance: float, seed: int) -> dict:
-    """Same real first frame, own vs another instruction: do the videos differ and follow their own text?"""
-    own_scores, alt_scores, cross_scores, diffs = [], [], [], []
+    """Same real first frame, own vs another instruction: do the videos differ and follow their own text?
+
+    Each video is judged on both instructions; `instruction_margin` is the mean, over both videos of every
+    pair, of (score on the instruction it was given - score on the other one): > 0 when the text decides."""
+    own_scores, alt_scores, cross_scores, alt_cross_scores, diffs = [], [], [], [], []
     for i, (ep, prompt, sections) in enumerate(episodes):
         alt = swap_alternative(ep.task_name)
         if alt is None:
@@ -128,11 +131,17 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
         own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
         alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))
         cross_scores.append(critic.instruction_score(videos["own"], alt, scene))
+        alt_cross_scores.append(critic.instruction_score(videos["alt"], ep.instruction, scene))
         diffs.append(float(np.abs(videos["own"][-1].astype(float) - videos["alt"][-1].astype(float)).mean()))
-    return {"pairs": len(own_scores), "own_instruction_score": float(np.mean(own_scores)) if own_scores else None,
-            "swapped_instruction_score": float(np.mean(alt_scores)) if alt_scores else None,
-            "own_video_on_swapped_instruction": float(np.mean(cross_scores)) if cross_scores else None,
-            "final_frame_mean_abs_diff": float(np.mean(diffs)) if diffs else None}
+    def mean(values: list[float]) -> float | None:
+        return float(np.mean(values)) if values else None
+
+    margins = [o - c for o, c in zip(own_scores, cross_scores, strict=True)] + \
+              [a - c for a, c in zip(alt_scores, alt_cross_scores, strict=True)]
+    return {"pairs": len(own_scores), "own_instruction_score": mean(own_scores),
+            "swapped_instruction_score": mean(alt_scores), "own_video_on_swapped_instruction": mean(cross_scores),
+            "swapped_video_on_own_instruction": mean(alt_cross_scores), "instruction_margin": mean(margins),
+            "final_frame_mean_abs_diff": mean(diffs)}
 
 
 def run(ctx: StageContext) -> None:
