@@ -12,6 +12,7 @@ from dreamfoca.sim.env import CAMERAS, TabletopEnv
 from dreamfoca.sim.instructions import InstructionError
 from dreamfoca.sim.regions import project_points
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
+from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.grounding import CHANNELS, box_coverage, instruction_maps
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig, with_grounding
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, train_video_model
@@ -58,7 +59,7 @@ def test_maps_mark_the_instructions_object_and_target_in_the_first_frame():
     env.close()
 
 
-def test_with_grounding_starts_exactly_at_the_base_model():
+def test_with_grounding_starts_exactly_at_the_base_model(tmp_path):
     torch.manual_seed(0)
     base = VideoModel(TINY)
     for block in base.blocks:  # non-zero residual branches, so the comparison means something
@@ -68,6 +69,13 @@ def test_with_grounding_starts_exactly_at_the_base_model():
     tau, sigma, text = torch.rand(3), torch.zeros(3), torch.randn(3, 16)
     maps = torch.rand(3, 2, CHANNELS, 8, 8)
     torch.testing.assert_close(grounded(x, tau, z0, text, sigma, maps), base(x, tau, z0, text, sigma))
+    lora = with_grounding(base, CHANNELS)  # the LoRA fine-tuning variant: grounding first, then adapters
+    lora.add_lora(2)
+    lora.cfg = replace(lora.cfg, lora_rank=2)
+    save_video_model(tmp_path / "video.pt", lora)
+    loaded, _ = load_video_model(tmp_path / "video.pt")
+    torch.testing.assert_close(loaded(x, tau, z0, text, sigma, maps), base(x, tau, z0, text, sigma))
+    assert loaded.cfg.grounding_channels == CHANNELS and loaded.cfg.lora_rank == 2
     with pytest.raises(ValueError, match="already reads"):
         with_grounding(grounded, CHANNELS)
     with pytest.raises(ValueError, match="pass rollout"):
