@@ -144,7 +144,8 @@ register(Rule(
           "idm.objective", "idm.steps", "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start"),
     outputs=("idm.pt", "metrics.json", "loss.png")))
 register(Rule(
-    name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"), version="2",
+    name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"),
+    version="3",  # 3: fused AdamW
     dynamic_needs=adaptation_needs("pretrain", "demos", "synthesize", "idm"),
     doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
     keys=("seed", "train_seed", "regime", "vision.channels", "sim.image_size", "policy.hidden", "policy.heads",

@@ -39,12 +39,16 @@ def test_isolation_mask_blocks_exp_imp_gradients_both_ways():
     model.imp_from_v.register_forward_hook(grab("imp_in"))
     model.exp_from_v.register_forward_hook(grab("exp_in"))
     ctx = model.context(grids, texts)
-    ctx.exp.sum().backward(retain_graph=True)
+    # random read-outs: a plain sum of LayerNorm outputs has an (analytically) zero gradient everywhere
+    g = torch.Generator().manual_seed(1)
+    probe_exp = torch.randn(ctx.exp.shape, generator=g)
+    probe_imp = torch.randn(ctx.imp.shape, generator=g)
+    (ctx.exp * probe_exp).sum().backward(retain_graph=True)
     assert captured["imp_in"].grad is None or torch.count_nonzero(captured["imp_in"].grad) == 0
     assert torch.count_nonzero(captured["exp_in"].grad) > 0  # r_exp does depend on its own input
     captured["exp_in"].grad = None
     captured["imp_in"].grad = None
-    ctx.imp.sum().backward()
+    (ctx.imp * probe_imp).sum().backward()
     assert captured["exp_in"].grad is None or torch.count_nonzero(captured["exp_in"].grad) == 0
     assert torch.count_nonzero(captured["imp_in"].grad) > 0
 

@@ -38,7 +38,7 @@ class PolicyConfig:
     exp_init: str = "adaptive"  # adaptive: e_j + W_exp(Pool(V(I_t^i))) | random: learnable e_j only
     roi_grid: int = 3       # N_p = roi_grid² future patch features predicted per view
     exp_blocks: int = 2     # P_exp depth
-    exp_width: int = 64     # P_exp width (a narrow decoder keeps FOCA's step-time overhead small)
+    exp_width: int = 32     # P_exp width (a narrow decoder keeps FOCA's step-time overhead small)
     keypoints: int = 16     # spatial-softmax keypoints per view (0 = none): explicit image coordinates
 
     @property

@@ -49,6 +49,13 @@ def _save_atomic(obj: dict, path: Path) -> None:
         torch.save(obj, tmp)
 
 
+def make_optimizer(params: list[nn.Parameter], spec: TrainSpec) -> torch.optim.AdamW:
+    """AdamW with the fused kernel where every parameter lives on the CPU or a GPU: the same update rule, one
+    kernel instead of ~10 small ops per tensor, which was 4 % of a quick-profile policy step on 2 cores."""
+    fused = all(p.device.type in ("cpu", "cuda") and p.is_floating_point() for p in params)
+    return torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay, fused=fused)
+
+
 def lr_lambda(spec: TrainSpec) -> Callable[[int], float]:
     warm = max(1, int(spec.warmup * spec.steps))
 
@@ -66,7 +73,7 @@ def train_policy(model: VLA, data: PolicyData | Mixture, spec: TrainSpec, terms:
     """Train every parameter of `model` in place; returns per-step loss curves (per term)."""
     rank, size = world()
     params = list(model.parameters())
-    opt = torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay)
+    opt = make_optimizer(params, spec)
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(spec))
     torch.manual_seed(spec.seed * 1000 + rank)
     rng = np.random.default_rng([spec.seed, rank])
