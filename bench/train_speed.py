@@ -1,21 +1,23 @@
 """Training throughput: baseline vs FOCA(Imp) (fm+imp) vs FOCA (fm+exp+imp) step time, in one run, interleaved.
 
-    python bench/train_speed.py [--steps 60] [--batch 64] [--repeats 3]
+    python bench/train_speed.py [--rounds 12] [--steps 8] [--batch 64]
 
 Uses the default policy sizes and V's feature shape with random features (step time does not depend on
-their values), and the training loop's step (losses, backward, gradient clipping, AdamW). Rounds alternate
-the methods so machine noise hits them alike; the ratio of medians is the figure of merit (target: FOCA <=
-1.15x the baseline, the paper's overhead is ~1.17x).
+their values), and the training loop's step (losses, backward, gradient clipping, the loop's fused AdamW).
+Each round runs every method for `--steps` steps, so machine noise (this 2-core machine varies ±15 % from
+minute to minute) hits them alike; the figure of merit is the median over rounds of each round's
+FOCA / baseline ratio (target: FOCA <= 1.15x the baseline; the paper's overhead is 21 h vs 18 h ~ 1.17x).
+Wall and process (CPU) time are both reported.
 
 Why FOCA costs what it does here: F is compute-bound and its cost is linear in its tokens. The baseline's F
-sees text_len + image tokens (50); FOCA adds n_exp + one r_imp per view (10 more, +20 %), plus the P_exp
-decoder and the loss targets. The report prints these token counts beside the ratios. (In the paper's pi0
-the prefix is ~800 tokens, so the same 10 tokens are ~1 %.)
+sees text_len + image tokens (50); FOCA adds n_exp + one r_imp per view, plus the P_exp decoder and the loss
+targets. `foca_paper_ne8` is the paper's 4 explicit tokens per view with a 64-wide P_exp, for reference.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import time
@@ -25,9 +27,12 @@ import torch
 
 from dreamfoca.pipeline.config import load_config
 from dreamfoca.policy.data import FutureSpec, PolicyData, sample_batch
-from dreamfoca.policy.losses import LossWeights
-from dreamfoca.policy.model import VLA
+from dreamfoca.policy.losses import LossWeights, policy_losses
+from dreamfoca.policy.model import VLA, PolicyConfig
+from dreamfoca.policy.train import TrainSpec, make_optimizer
 from stages.policy import loss_weights, policy_config
+
+GATE = 1.15
 
 
 def synthetic_data(frames: int = 4000, length: int = 50, channels: int = 32) -> PolicyData:
@@ -40,28 +45,35 @@ def synthetic_data(frames: int = 4000, length: int = 50, channels: int = 32) -> 
                       task_ids=np.arange(len(starts)) % 10)
 
 
-def time_steps(model: VLA, data: PolicyData, terms, weights: LossWeights, future, batch: int, steps: int) -> float:
-    from dreamfoca.policy.losses import policy_losses
+class Trainer:
+    """One method's model, optimiser and sampler, stepped a few steps at a time between the others."""
 
-    opt = torch.optim.AdamW(model.parameters(), lr=3e-4)
-    rng = np.random.default_rng(0)
-    for i in range(steps + 5):
-        if i == 5:
-            start = time.perf_counter()
-        b = sample_batch(data, batch, rng, model.cfg.chunk, future)
-        loss = policy_losses(model, b, terms, weights)["total"]
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-    return (time.perf_counter() - start) / steps
+    def __init__(self, pcfg: PolicyConfig, terms: frozenset[str], future: FutureSpec | None, weights: LossWeights,
+                 batch: int):
+        torch.manual_seed(0)
+        self.model = VLA(pcfg)
+        self.opt = make_optimizer(list(self.model.parameters()), TrainSpec(steps=1, lr=3e-4))
+        self.rng = np.random.default_rng(0)
+        self.terms, self.future, self.weights, self.batch = terms, future, weights, batch
+
+    def run(self, data: PolicyData, steps: int) -> tuple[float, float]:
+        """(wall, CPU) seconds per step over `steps` steps."""
+        wall, cpu = time.perf_counter(), time.process_time()
+        for _ in range(steps):
+            b = sample_batch(data, self.batch, self.rng, self.model.cfg.chunk, self.future)
+            loss = policy_losses(self.model, b, self.terms, self.weights)["total"]
+            self.opt.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
+            self.opt.step()
+        return (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--steps", type=int, default=60)
+    ap.add_argument("--rounds", type=int, default=12)
+    ap.add_argument("--steps", type=int, default=8, help="steps per method per round")
     ap.add_argument("--batch", type=int, default=0, help="default: policy.batch")
-    ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -70,21 +82,35 @@ def main() -> None:
     data = synthetic_data(channels=cfg.vision.channels)
     future = FutureSpec(cfg.foca.gamma, cfg.foca.k_max, cfg.foca.future_frames)
     imp_terms, foca_terms = frozenset({"fm", "imp"}), frozenset({"fm", "exp", "imp"})
-    runs = {"baseline": (policy_config(cfg), frozenset({"fm"}), None),
-            "foca_imp": (policy_config(cfg, imp_terms), imp_terms, future),
-            "foca": (policy_config(cfg, foca_terms), foca_terms, future)}
-    times: dict[str, list[float]] = {k: [] for k in runs}
-    for _ in range(args.repeats):
-        for name, (pcfg, terms, future) in runs.items():
-            torch.manual_seed(0)
-            times[name].append(time_steps(VLA(pcfg), data, terms, loss_weights(cfg), future, batch, args.steps))
-    med = {k: statistics.median(v) for k, v in times.items()}
-    report = {"batch": batch, "steps_per_round": args.steps, "threads": args.threads,
-              "step_seconds": {k: [round(x, 4) for x in v] for k, v in times.items()},
+    configs = {"baseline": (policy_config(cfg), frozenset({"fm"}), None),
+               "foca_imp": (policy_config(cfg, imp_terms), imp_terms, future),
+               "foca": (policy_config(cfg, foca_terms), foca_terms, future),
+               "foca_paper_ne8": (dataclasses.replace(policy_config(cfg, foca_terms), n_exp=8, exp_width=64),
+                                  foca_terms, future)}
+    trainers = {k: Trainer(p, t, f, loss_weights(cfg), batch) for k, (p, t, f) in configs.items()}
+    for t in trainers.values():
+        t.run(data, 3)  # warm-up: allocator, kernels
+    wall: dict[str, list[float]] = {k: [] for k in trainers}
+    cpu: dict[str, list[float]] = {k: [] for k in trainers}
+    for _ in range(args.rounds):
+        for name, t in trainers.items():
+            w, c = t.run(data, args.steps)
+            wall[name].append(w)
+            cpu[name].append(c)
+
+    def ratio(times: dict[str, list[float]], name: str) -> float:
+        return round(statistics.median(a / b for a, b in zip(times[name], times["baseline"], strict=True)), 3)
+
+    med = {k: statistics.median(v) for k, v in wall.items()}
+    report = {"batch": batch, "rounds": args.rounds, "steps_per_round": args.steps, "threads": args.threads,
+              "median_step_seconds": {k: round(v, 4) for k, v in med.items()},
               "samples_per_second": {k: round(batch / v, 1) for k, v in med.items()},
-              "f_tokens": {k: pcfg.sequence_length for k, (pcfg, _, _) in runs.items()},
-              "foca_imp_over_baseline": round(med["foca_imp"] / med["baseline"], 3),
-              "foca_over_baseline": round(med["foca"] / med["baseline"], 3)}
+              "f_tokens": {k: p.sequence_length for k, (p, _, _) in configs.items()},
+              "n_exp": {k: p.n_exp for k, (p, _, _) in configs.items()},
+              "over_baseline_wall": {k: ratio(wall, k) for k in trainers if k != "baseline"},
+              "over_baseline_cpu": {k: ratio(cpu, k) for k in trainers if k != "baseline"},
+              "gate": GATE}
+    report["foca_meets_gate"] = report["over_baseline_wall"]["foca"] <= GATE
     print(json.dumps(report, indent=2))
 
 

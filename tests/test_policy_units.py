@@ -228,3 +228,41 @@ def test_tokenize_hashes_words_pads_and_marks_valid_positions():
     assert ids[0].tolist() == expected + [0] * 4 and valid[0].tolist() == [True] * 4 + [False] * 4
     assert ids[1, 0] == 1 + zlib.crc32(b"<empty>") % 1023 and valid[1].sum() == 1  # never an all-padding row
     assert valid[2].all() and ids.shape == (3, 8)  # truncated to max_len
+
+
+def test_training_optimizer_is_fused_adamw_with_the_reference_update():
+    """The loop's fused AdamW must take the same steps as the textbook per-tensor AdamW it replaced."""
+    from dreamfoca.policy.train import TrainSpec, make_optimizer
+
+    torch.manual_seed(0)
+    model, reference = VLA(TINY), VLA(TINY)
+    reference.load_state_dict(model.state_dict())
+    start = [p.detach().clone() for p in model.parameters()]
+    spec = TrainSpec(steps=3, lr=1e-2, weight_decay=0.1)
+    fused = make_optimizer(list(model.parameters()), spec)
+    plain = torch.optim.AdamW(reference.parameters(), lr=spec.lr, weight_decay=spec.weight_decay, foreach=False)
+    assert fused.defaults["fused"] is True
+    g = torch.Generator().manual_seed(2)
+    for _ in range(3):
+        grads = [torch.randn(p.shape, generator=g) for p in model.parameters()]
+        for opt, net in ((fused, model), (plain, reference)):
+            for p, grad in zip(net.parameters(), grads, strict=True):
+                p.grad = grad.clone()
+            opt.step()
+    moved = max((p - p0).abs().max().item() for p, p0 in zip(model.parameters(), start, strict=True))
+    diff = max((a - b).abs().max().item() for a, b in zip(model.parameters(), reference.parameters(), strict=True))
+    assert moved > 1e-2  # three steps of lr 1e-2 moved the weights
+    assert diff < 1e-6   # and fused and per-tensor AdamW moved them identically
+
+
+def test_policy_config_takes_foca_sizes_from_the_config_and_only_for_enabled_terms():
+    from dreamfoca.pipeline.config import load_config, parse_cli
+    from stages.policy import policy_config
+
+    cfg, _ = load_config(parse_cli(["foca.n_exp=4", "foca.exp_width=48"]))
+    full = policy_config(cfg, frozenset({"fm", "exp", "imp"}))
+    assert (full.n_exp, full.exp_width, full.implicit) == (4, 48, True)
+    assert full.sequence_length == policy_config(cfg).sequence_length + 4 + 2  # + r_exp + one r_imp per view
+    imp_only = policy_config(cfg, frozenset({"fm", "imp"}))
+    assert (imp_only.n_exp, imp_only.implicit) == (0, True)
+    assert policy_config(cfg).n_exp == 0 and not policy_config(cfg).implicit
