@@ -4,8 +4,8 @@
 
 Uses the default policy sizes and V's feature shape with random features (step time does not depend on
 their values), and the training loop's step (losses, backward, gradient clipping, the loop's fused AdamW).
-Each round runs every method for `--steps` steps, so machine noise (this 2-core machine varies ±15 % from
-minute to minute) hits them alike; the figure of merit is the median over rounds of each round's
+Each round runs every method for `--steps` steps, so machine noise (this 2-core machine drifts by up to ±30 %
+over minutes) hits them alike; the figure of merit is the median over rounds of each round's
 FOCA / baseline ratio (target: FOCA <= 1.15x the baseline; the paper's overhead is 21 h vs 18 h ~ 1.17x).
 Wall and process (CPU) time are both reported.
 
@@ -29,7 +29,7 @@ from dreamfoca.pipeline.config import load_config
 from dreamfoca.policy.data import FutureSpec, PolicyData, sample_batch
 from dreamfoca.policy.losses import LossWeights, policy_losses
 from dreamfoca.policy.model import VLA, PolicyConfig
-from dreamfoca.policy.train import TrainSpec, make_optimizer
+from dreamfoca.policy.train import TrainSpec, gradient_step, make_optimizer
 from stages.policy import loss_weights, policy_config
 
 GATE = 1.15
@@ -52,7 +52,8 @@ class Trainer:
                  batch: int):
         torch.manual_seed(0)
         self.model = VLA(pcfg)
-        self.opt = make_optimizer(list(self.model.parameters()), TrainSpec(steps=1, lr=3e-4))
+        self.params = list(self.model.parameters())
+        self.opt = make_optimizer(self.params, TrainSpec(steps=1, lr=3e-4))
         self.rng = np.random.default_rng(0)
         self.terms, self.future, self.weights, self.batch = terms, future, weights, batch
 
@@ -61,11 +62,7 @@ class Trainer:
         wall, cpu = time.perf_counter(), time.process_time()
         for _ in range(steps):
             b = sample_batch(data, self.batch, self.rng, self.model.cfg.chunk, self.future)
-            loss = policy_losses(self.model, b, self.terms, self.weights)["total"]
-            self.opt.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 1.0)
-            self.opt.step()
+            gradient_step(policy_losses(self.model, b, self.terms, self.weights)["total"], self.params, self.opt)
         return (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
 
 

@@ -56,6 +56,14 @@ def make_optimizer(params: list[nn.Parameter], spec: TrainSpec) -> torch.optim.A
     return torch.optim.AdamW(params, lr=spec.lr, weight_decay=spec.weight_decay, fused=fused)
 
 
+def gradient_step(loss: torch.Tensor, params: list[nn.Parameter], opt: torch.optim.Optimizer) -> None:
+    """Backward, clip the global gradient norm to 1, update: the step every policy stage (and the bench) takes."""
+    opt.zero_grad(set_to_none=True)
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(params, 1.0)
+    opt.step()
+
+
 def lr_lambda(spec: TrainSpec) -> Callable[[int], float]:
     warm = max(1, int(spec.warmup * spec.steps))
 
@@ -102,10 +110,7 @@ def train_policy(model: VLA, data: PolicyData | Mixture, spec: TrainSpec, terms:
                 state_path.exists() else "no checkpoint was written yet"
             raise TrainingDiverged(f"{desc}: loss became {losses['total'].item()} at step {step}; {kept}. "
                                    f"Lower the learning rate (policy.lr) or check the dataset for NaN values")
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
+        gradient_step(losses["total"], params, opt)
         sched.step()
         for k, v in losses.items():
             history.setdefault(k, []).append(float(v.detach()))
