@@ -111,7 +111,8 @@ foca:
   gamma: 0.9           # future offset k ~ truncated Geometric(1 - gamma) on 1..k_max
   k_max: 20
   future_frames: 1     # 1: single future frame; 3: t+k, t+2k, t+3k (multi-frame variant)
-  roi_grid: 3          # N_p = roi_grid^2 future patch features per view
+  roi_grid: 2          # N_p = roi_grid^2 future patch features per view: 4, the paper's decoder "query length 4
+                       # for each observation" (its implementation details); P_exp decodes them from PE(box) queries
 
 phase1:                # FOCA pre-training on synthetic videos only (no actions, no L_fm)
   losses: imp          # implicit-only (DESIGN: "implicit-only pretrained FOCA policy"); imp+exp adds explicit

@@ -36,7 +36,7 @@ class PolicyConfig:
     n_exp: int = 0          # explicit tokens in total (0 = none); n_exp / views per view
     implicit: bool = False  # one r_imp token per view
     exp_init: str = "adaptive"  # adaptive: e_j + W_exp(Pool(V(I_t^i))) | random: learnable e_j only
-    roi_grid: int = 3       # N_p = roi_grid² future patch features predicted per view
+    roi_grid: int = 2       # N_p = roi_grid² future patch features predicted per view
     exp_blocks: int = 2     # P_exp depth
     exp_width: int = 32     # P_exp width (a narrow decoder keeps FOCA's step-time overhead small)
     keypoints: int = 16     # spatial-softmax keypoints per view (0 = none): explicit image coordinates
