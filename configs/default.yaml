@@ -102,7 +102,7 @@ foca:
   losses: fm+exp+imp   # stage foca: '+'-joined terms of fm, exp, imp
   n_exp: 2             # explicit tokens in total, n_exp / 2 per view. The paper's 4 per view sit next to ~256
                        # image tokens per view in pi0 (1.6 %); here a view has 17, so 4 per view were 24 % of its
-                       # tokens and cost FOCA 1.32x the baseline's step (bench/train_speed.py). 1 per view is 6 %
+                       # tokens and cost FOCA 1.28-1.30x the baseline's step (bench/train_speed.py). 1 per view: 1.13x
   exp_width: 32        # P_exp's width (its 2 blocks decode N_p box queries from the view's r_exp outputs)
   exp_init: adaptive   # adaptive (from V's pooled features) | random
   exp_weight: 0.1
