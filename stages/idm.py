@@ -117,7 +117,8 @@ def pseudo_label(ctx: StageContext, vision, vision_hash) -> tuple[int, dict]:
                           success=True, images={cam: frames[cam][lo:hi][hold] for cam in CAMERAS}, state=states,
                           action=actions, roi={cam: rois[cam][lo:hi][hold] for cam in CAMERAS},
                           meta={"source_synthetic_episode": k})
-    n = write_dataset(episodes(), ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo")
+    n = write_dataset(episodes(), ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
+                      overwrite=True)
     return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "mean_pseudo_speed": float(np.mean(magnitudes))}
 
 

@@ -137,7 +137,7 @@ def run(ctx: StageContext) -> None:
 
     if kept:
         write_dataset(episodes(), ctx.out_dir / "dataset", c.sim.image_size, repo_id="dreamfoca/synthetic", fps=fps,
-                      with_action=False, with_roi=True, with_state=False)
+                      with_action=False, with_roi=True, with_state=False, overwrite=True)
     else:
         ctx.logger.warning("the critic kept no rollout; the synthetic dataset is empty")
         (ctx.out_dir / "dataset").mkdir(exist_ok=True)

@@ -19,7 +19,7 @@ from dreamfoca.data.lerobot_io import ACTION_NAMES, IMAGE_KEY, ROI_KEY, STATE_NA
 from dreamfoca.data.mcap_io import (
     CAMERA_TOPIC,
     export_episode,
-    import_mcap,
+    import_recordings,
     main,
     msgdef,
     resolve_topic_map,
@@ -138,7 +138,7 @@ def test_export_values_match_the_dataset(source, exported):
 
 
 def test_round_trip_import_gives_the_same_episodes(source, exported, tmp_path):
-    assert import_mcap(exported, tmp_path / "imported") == 2
+    assert import_recordings(exported, tmp_path / "imported") == 2
     ds = open_dataset(tmp_path / "imported", required=["observation.state", "action"])
     assert ds.meta.fps == 10 and ds.meta.total_episodes == 2
     assert not any(k.startswith("observation.roi.") for k in ds.meta.features)  # imported recordings have no ROI
@@ -215,7 +215,7 @@ def test_missing_camera_topic_is_a_clear_error(tmp_path):
             w.write_message("/joint_states", js, {"name": STATE_NAMES, "position": [0.0] * 4}, log_time=k * NS // 10)
         w.finish()
     with pytest.raises(DatasetError, match=r"/camera/agentview/image_raw/compressed.*'/joint_states'"):
-        import_mcap([path], tmp_path / "ds")
+        import_recordings([path], tmp_path / "ds")
     assert not (tmp_path / "ds").exists()
     assert main(["import", "--out", str(tmp_path / "ds"), str(path)]) == 2
 
@@ -226,3 +226,141 @@ def test_topic_map_rejects_unknown_keys_and_keeps_defaults_for_the_rest():
     merged = resolve_topic_map({"/my_cam/compressed": IMAGE_KEY.format("agentview")})
     assert merged["/my_cam/compressed"] == IMAGE_KEY.format("agentview")
     assert CAMERA_TOPIC.format("agentview") not in merged and merged["/joint_states"] == "observation.state"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Recordings the project did not write: rosbag2 (SQLite) folders and ROS 1 bags written with `rosbags`, damaged
+# files, and output folders that hold someone else's files.
+# ---------------------------------------------------------------------------------------------------------------
+
+
+def _write_bag(frames: dict, path: Path, kind: str, start_ns: int = START_NS) -> Path:
+    """One dataset episode as a rosbag2 SQLite folder (`kind="rosbag2"`) or a ROS 1 bag, the default topics."""
+    from rosbags.typesys import Stores, get_typestore
+
+    ros1 = kind == "ros1"
+    ts = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    T = ts.types
+    msg_types = {**{CAMERA_TOPIC.format(c): "sensor_msgs/msg/CompressedImage" for c in CAMERAS},
+                 "/joint_states": "sensor_msgs/msg/JointState", "/action": "std_msgs/msg/Float64MultiArray",
+                 "/task": "std_msgs/msg/String"}
+
+    def header(ns: int, frame_id: str = ""):
+        stamp_ = T["builtin_interfaces/msg/Time"](sec=ns // NS, nanosec=ns % NS)
+        if ros1:
+            return T["std_msgs/msg/Header"](seq=0, stamp=stamp_, frame_id=frame_id)
+        return T["std_msgs/msg/Header"](stamp=stamp_, frame_id=frame_id)
+
+    def messages():
+        n = len(frames["observation.state"])
+        yield "/task", start_ns, T["std_msgs/msg/String"](data=frames["task"])
+        for t in range(n):
+            ns = start_ns + t * NS // 10
+            for cam in CAMERAS:
+                buf = io.BytesIO()
+                Image.fromarray(frames[IMAGE_KEY.format(cam)][t]).save(buf, format="PNG")
+                yield CAMERA_TOPIC.format(cam), ns, T["sensor_msgs/msg/CompressedImage"](
+                    header=header(ns, cam), format="png", data=np.frombuffer(buf.getvalue(), np.uint8))
+            yield "/joint_states", ns, T["sensor_msgs/msg/JointState"](
+                header=header(ns), name=STATE_NAMES, position=frames["observation.state"][t].astype(np.float64),
+                velocity=np.zeros(0), effort=np.zeros(0))
+            layout = T["std_msgs/msg/MultiArrayLayout"](
+                dim=[T["std_msgs/msg/MultiArrayDimension"](label="action", size=4, stride=4)], data_offset=0)
+            yield "/action", ns, T["std_msgs/msg/Float64MultiArray"](
+                layout=layout, data=frames["action"][t].astype(np.float64))
+
+    if ros1:
+        from rosbags.rosbag1 import Writer as Ros1Writer
+
+        writer, serialize = Ros1Writer(path), ts.serialize_ros1
+    else:
+        from rosbags.rosbag2 import StoragePlugin
+        from rosbags.rosbag2 import Writer as Ros2Writer
+
+        writer, serialize = Ros2Writer(path, version=8, storage_plugin=StoragePlugin.SQLITE3), ts.serialize_cdr
+    with writer:
+        conns = {topic: writer.add_connection(topic, mt, typestore=ts) for topic, mt in msg_types.items()}
+        for topic, ns, msg in messages():
+            writer.write(conns[topic], ns, serialize(msg, msg_types[topic]))
+    return path
+
+
+@pytest.mark.parametrize("kind", ["rosbag2", "db3", "ros1"])
+def test_rosbag2_folder_db3_file_and_ros1_bag_import_like_mcap(source, tmp_path, kind):
+    """Recordings written by `rosbags` (not by this project) import to the same episode the dataset holds."""
+    ref = source["frames"][0]
+    if kind == "ros1":
+        rec = _write_bag(ref, tmp_path / "ep0.bag", "ros1")
+    else:
+        folder = _write_bag(ref, tmp_path / "ep0_bag", "rosbag2")
+        assert (folder / "metadata.yaml").is_file()
+        rec = folder if kind == "rosbag2" else next(folder.glob("*.db3"))
+    out = tmp_path / "ds"
+    assert main(["import", "--out", str(out), str(rec)]) == 0
+    ds = open_dataset(out, required=["observation.state", "action"])
+    assert ds.meta.fps == 10 and ds.meta.total_episodes == 1
+    got = _frames(ds, 0)
+    assert got["task"] == source["episodes"][0].instruction
+    np.testing.assert_allclose(got["observation.state"], ref["observation.state"], atol=1e-6)
+    np.testing.assert_allclose(got["action"], ref["action"], atol=1e-6)
+    for cam in CAMERAS:  # PNG in the bag: only the dataset's video codec separates the two
+        key = IMAGE_KEY.format(cam)
+        assert got[key].shape == ref[key].shape and np.abs(got[key].astype(int) - ref[key].astype(int)).mean() < 6
+
+
+def test_import_never_deletes_what_it_did_not_create(exported, tmp_path, capsys):
+    out = tmp_path / "mine"
+    out.mkdir()
+    (out / "notes.txt").write_text("field notes")
+    assert main(["import", "--out", str(out), str(exported[0])]) == 2
+    assert "not empty" in capsys.readouterr().err
+    assert main(["import", "--overwrite", "--out", str(out), str(exported[0])]) == 2
+    assert "not a LeRobot dataset" in capsys.readouterr().err
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"] and (out / "notes.txt").read_text() == "field notes"
+    assert not (tmp_path / "mine.partial").exists()
+    # a LeRobot dataset there: refused without --overwrite, replaced with it
+    ds_root = tmp_path / "ds"
+    assert import_recordings([exported[0]], ds_root) == 1
+    with pytest.raises(DatasetError, match="--overwrite"):
+        import_recordings([exported[1]], ds_root)
+    assert open_dataset(ds_root).meta.total_episodes == 1
+    assert import_recordings(exported, ds_root, overwrite=True) == 2
+    assert open_dataset(ds_root).meta.total_episodes == 2
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds", "mine"]  # no .partial, no old copy left
+    # a foreign folder sitting where the build would go is not removed either
+    (tmp_path / "new.partial").mkdir()
+    (tmp_path / "new.partial" / "keep.txt").write_text("x")
+    with pytest.raises(DatasetError, match="new.partial"):
+        import_recordings([exported[0]], tmp_path / "new")
+    assert (tmp_path / "new.partial" / "keep.txt").exists() and not (tmp_path / "new").exists()
+
+
+def test_failed_multi_file_import_cleans_up_its_partial(exported, tmp_path):
+    bad = tmp_path / "bad.mcap"
+    data = exported[1].read_bytes()
+    bad.write_bytes(data[:8] + b"\x00" * 64 + data[-8:])  # intact magics around a corrupt body
+    with pytest.raises(DatasetError, match="bad.mcap"):
+        import_recordings([exported[0], bad], tmp_path / "ds")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.mcap"]  # neither ds nor ds.partial
+
+
+def test_damaged_and_foreign_files_are_one_line_errors(exported, tmp_path, capsys):
+    data = exported[0].read_bytes()
+    cases = {
+        "truncated.mcap": (data[: len(data) // 2], r"truncated MCAP.*mcap recover"),
+        "empty.mcap": (b"", r"is empty \(0 bytes\)"),
+        "random.mcap": (bytes(np.random.default_rng(0).integers(0, 256, 4096, dtype=np.uint8)), "not a recording"),
+        "notes.txt": (b"hello", "not a recording"),
+    }
+    for name, (content, pattern) in cases.items():
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(DatasetError, match=pattern):
+            import_recordings([tmp_path / name], tmp_path / "ds")
+        assert main(["import", "--out", str(tmp_path / "ds"), str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: ") and name in err and "\n" not in err, err
+    (tmp_path / "folder").mkdir()
+    (tmp_path / "folder" / "a.mcap").write_bytes(data)
+    with pytest.raises(DatasetError, match="without metadata.yaml.*a.mcap"):
+        import_recordings([tmp_path / "folder"], tmp_path / "ds")
+    assert not (tmp_path / "ds").exists() and not (tmp_path / "ds.partial").exists()

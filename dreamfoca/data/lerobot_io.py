@@ -1,11 +1,14 @@
 """Datasets as LeRobot v3 (`lerobot.datasets.LeRobotDataset`): the feature schema, writing, opening.
 
 A dataset is built in `<root>.partial` and renamed to `<root>` only after `finalize()`, so a reader
-never sees a half-written dataset and a rerun after a crash starts the build cleanly.
+never sees a half-written dataset and a rerun after a crash starts the build cleanly. Writing never deletes
+what it did not create: an existing non-empty root is refused unless `overwrite` is set, and even then only a
+LeRobot dataset is replaced; a `.partial` left by a crashed build is removed only when it is one.
 """
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import json
 import logging
@@ -45,16 +48,54 @@ def features(image_size: int, with_action: bool = True, with_roi: bool = True, w
     return feats
 
 
+def is_lerobot_dataset(root: Path) -> bool:
+    """A LeRobot dataset root (finished or a build in progress): it holds `meta/info.json`."""
+    return (root / "meta" / "info.json").is_file()
+
+
+def _is_empty_dir(path: Path) -> bool:
+    return path.is_dir() and next(path.iterdir(), None) is None
+
+
+def check_dataset_target(root: Path, overwrite: bool = False) -> None:
+    """Raise DatasetError unless `write_dataset(root)` may write there without destroying anything it did not make.
+
+    Called before any input is read, so a refused target costs nothing.
+    """
+    root = Path(root)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root} is a file, not a folder; choose another output folder for the dataset")
+    if root.exists() and not _is_empty_dir(root):
+        if not overwrite:
+            raise DatasetError(f"{root} already exists and is not empty; choose a new output folder, or pass "
+                               f"--overwrite to replace the LeRobot dataset there")
+        if not is_lerobot_dataset(root):
+            raise DatasetError(f"{root} is not a LeRobot dataset (no meta/info.json), so it is not replaced even "
+                               f"with --overwrite; choose another output folder")
+    partial = _partial(root)
+    if partial.exists() and not (_is_empty_dir(partial) or is_lerobot_dataset(partial)):
+        raise DatasetError(f"{partial} exists and is not a dataset build left by dreamfoca; move it away or choose "
+                           f"another output folder")
+
+
+def _partial(root: Path) -> Path:
+    return root.with_name(root.name + ".partial")
+
+
 def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo_id: str = "dreamfoca/demos",
                   fps: int = CONTROL_HZ, with_action: bool | None = None, with_roi: bool | None = None,
-                  with_state: bool | None = None) -> int:
+                  with_state: bool | None = None, overwrite: bool = False) -> int:
     """Write episodes (in order) as a LeRobot dataset at `root`, atomically. Returns the episode count.
 
     `with_action` / `with_roi` default to what the first episode carries: a recording imported from elsewhere
-    (MCAP) has no interaction boxes (`roi` empty) and may have no actions (`action` None).
+    (MCAP) has no interaction boxes (`roi` empty) and may have no actions (`action` None). `overwrite` lets a
+    finished LeRobot dataset at `root` be replaced (stages rebuilding their own output pass it); the old one is
+    removed only after the new one is in place. A build that raises removes its `.partial`.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
+    root = Path(root)
+    check_dataset_target(root, overwrite)
     it = iter(episodes)
     first = next(it, None)
     if with_action is None:
@@ -63,14 +104,38 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
         with_roi = first is None or bool(first.roi)
     if with_state is None:
         with_state = first is None or first.state is not None
-    partial = root.with_name(root.name + ".partial")
+    partial = _partial(root)
     if partial.exists():
-        shutil.rmtree(partial)
+        shutil.rmtree(partial)  # checked above: empty, or a LeRobot build a crashed run left
     feats = features(image_size, with_action, with_roi, with_state)
     ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=feats, root=partial,
                                robot_type="dreamfoca_tabletop", use_videos=True)
+    try:
+        count = _write_episodes(ds, first, it, with_action, with_roi, with_state)
+    except BaseException:
+        with contextlib.suppress(Exception):
+            ds.finalize()  # closes LeRobot's parquet writers, which would otherwise write into the removed folder
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
+    images_dir = partial / "images"
+    if images_dir.exists():
+        shutil.rmtree(images_dir)  # temporary PNGs LeRobot leaves behind after encoding
+    if root.exists():
+        # swap, then drop the old dataset: at every instant one complete dataset sits at `root` or beside it
+        old = root.with_name(f".{root.name}.old{os.getpid()}")
+        os.replace(root, old)
+        os.replace(partial, root)
+        shutil.rmtree(old)
+    else:
+        os.replace(partial, root)
+    return count
+
+
+def _write_episodes(ds, first: Episode | None, rest: Iterable[Episode], with_action: bool, with_roi: bool,
+                    with_state: bool) -> int:
+    """Add every episode's frames to an open LeRobotDataset and finalize it; returns the episode count."""
     count = 0
-    for ep in itertools.chain([] if first is None else [first], it):
+    for ep in itertools.chain([] if first is None else [first], rest):
         lacks = [k for k, miss in (("action", with_action and ep.action is None), ("roi", with_roi and not ep.roi))
                  if miss]
         if lacks:
@@ -89,12 +154,6 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
         ds.save_episode()
         count += 1
     ds.finalize()
-    images_dir = partial / "images"
-    if images_dir.exists():
-        shutil.rmtree(images_dir)  # temporary PNGs LeRobot leaves behind after encoding
-    if root.exists():
-        shutil.rmtree(root)
-    os.replace(partial, root)
     return count
 
 

@@ -11,13 +11,14 @@ One file per episode, zstd-compressed, CDR messages with `ros2msg` schemas writt
                                         `episodes.jsonl` sidecar next to the dataset dir, empty if unknown)
 
 Frame t is stamped `start_ns + t / fps` seconds in integer nanoseconds, and log_time == publish_time == header
-stamp. Import reads one episode per file, takes the camera (agentview) messages as the frame clock and gives
-each frame the latest message of every other topic logged at or before that camera message (by log_time,
-which every MCAP message has, unlike header stamps).
+stamp. Import reads one episode per recording (an MCAP file, a rosbag2 folder or .db3, a ROS 1 bag; through
+`rosbags`, see `rosbag_io`), takes the camera (agentview) messages as the frame clock and gives each frame the
+latest message of every other topic logged at or before that camera message (by log time, which every
+recorded message has, unlike header stamps). Import never deletes what it did not create.
 
 CLI:
     python -m dreamfoca.data.mcap_io export --dataset ROOT --episode N --out FILE.mcap
-    python -m dreamfoca.data.mcap_io import --out ROOT FILE.mcap [FILE2.mcap ...] [--topic-map JSON]
+    python -m dreamfoca.data.mcap_io import --out ROOT FILE [FILE2 ...] [--topic-map JSON] [--overwrite]
 """
 
 from __future__ import annotations
@@ -28,7 +29,6 @@ import json
 import logging
 import sys
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -41,10 +41,12 @@ from dreamfoca.data.lerobot_io import (
     IMAGE_KEY,
     STATE_NAMES,
     DatasetError,
+    check_dataset_target,
     open_dataset,
     write_dataset,
 )
 from dreamfoca.data.recording import Episode
+from dreamfoca.data.rosbag_io import RECORDING_KINDS, Stream, check_recording, read_streams
 from dreamfoca.sim.env import CAMERAS
 
 log = logging.getLogger(__name__)
@@ -239,17 +241,6 @@ def export_episode(dataset_root: Path | str, episode_index: int, out_path: Path 
 # ---------------------------------------------------------------------------------------------------------------
 
 
-@dataclass
-class _Stream:
-    topic: str
-    times: list[int] = field(default_factory=list)
-    msgs: list[Any] = field(default_factory=list)
-
-    def latest_at(self, t: int) -> int:
-        """Index of the latest message logged at or before t, or -1."""
-        return int(np.searchsorted(np.asarray(self.times, dtype=np.int64), t, side="right")) - 1
-
-
 def resolve_topic_map(topic_map: dict[str, str] | None) -> dict[str, str]:
     """User entries (topic -> key) win; keys they leave unmapped keep the default topic."""
     user = dict(topic_map or {})
@@ -312,103 +303,82 @@ def _resize(img: np.ndarray, size: int) -> np.ndarray:
     return np.asarray(Image.fromarray(img).resize((size, size), Image.Resampling.BILINEAR))
 
 
-def _read_mcap(path: Path, topic_map: dict[str, str], user_keys: set[str]) -> tuple[dict[str, _Stream], dict]:
-    """Messages of the mapped topics (decoded, in log-time order) and the `episode` metadata of one file."""
-    from mcap.reader import make_reader
-    from mcap_ros2.decoder import DecoderFactory
-
-    if not path.exists():
-        raise DatasetError(f"MCAP file {path} does not exist")
-    streams: dict[str, _Stream] = {}
-    with open(path, "rb") as f:
-        reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        summary = reader.get_summary()
-        if summary is not None:
-            available = sorted({c.topic for c in summary.channels.values()})
-        else:
-            available = sorted({ch.topic for _, ch, _ in reader.iter_messages()})
-            f.seek(0)
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-        by_key = {k: t for t, k in topic_map.items()}
-        for key in IMPORT_KEYS:
-            topic = by_key.get(key)
-            if topic is None or topic in available:
-                continue
-            if key in REQUIRED_KEYS or key in user_keys:
-                raise DatasetError(f"{path}: topic {topic!r} (for {key}) is not in the file; it has {available}. "
-                                   f"Pass a topic map, e.g. --topic-map '{{\"/your/topic\": \"{key}\"}}'")
-        wanted = [t for t in topic_map if t in available]
-        for _, channel, message, decoded in reader.iter_decoded_messages(topics=wanted, log_time_order=True):
-            s = streams.setdefault(topic_map[channel.topic], _Stream(channel.topic))
-            s.times.append(message.log_time)
-            s.msgs.append(decoded)
-        meta = {}
-        for m in reader.iter_metadata():
-            if m.name == "episode":
-                meta = dict(m.metadata)
+def _read_recording(path: Path, topic_map: dict[str, str], user_keys: set[str]) -> tuple[dict[str, Stream], dict]:
+    """Streams of the mapped topics keyed by dataset key (raw, in log-time order) and the `episode` metadata."""
+    rec = read_streams(path, list(topic_map))
+    by_key = {k: t for t, k in topic_map.items()}
+    for key in IMPORT_KEYS:
+        topic = by_key.get(key)
+        if topic is None or topic in rec.topics:
+            continue
+        if key in REQUIRED_KEYS or key in user_keys:
+            raise DatasetError(f"{path}: topic {topic!r} (for {key}) is not in the recording; it has {rec.topics}. "
+                               f"Pass a topic map, e.g. --topic-map '{{\"/your/topic\": \"{key}\"}}'")
+    streams = {topic_map[t]: s for t, s in rec.streams.items()}
     for key in REQUIRED_KEYS:
         if key not in streams:
             raise DatasetError(f"{path}: topic {by_key[key]!r} (for {key}) has no messages")
-    return streams, meta
+    return streams, rec.metadata.get("episode", {})
 
 
-def _estimate_fps(times: list[int]) -> int:
+def _estimate_fps(times: np.ndarray) -> int:
     if len(times) < 2:
         raise DatasetError("cannot infer fps from a single camera frame; pass fps")
     return max(1, round(NS_PER_S / float(np.median(np.diff(times)))))
 
 
-def mcap_to_episode(path: Path | str, topic_map: dict[str, str] | None = None, image_size: int | None = None,
-                    default_task: str = "unspecified task") -> tuple[Episode, int | None]:
-    """One MCAP file as an Episode (no ROI) aligned on the camera clock; also returns the fps its metadata states.
+def recording_to_episode(path: Path | str, topic_map: dict[str, str] | None = None, image_size: int | None = None,
+                         default_task: str = "unspecified task") -> tuple[Episode, int | None]:
+    """One recording (MCAP, rosbag2 folder or .db3, ROS 1 bag) as an Episode (no ROI) aligned on the camera
+    clock; also returns the fps its metadata states.
 
-    Leading camera frames logged before the first message of another required topic are dropped (a recording
-    usually starts its streams a little apart); the task is the first /task message, else the metadata's.
+    Each camera frame gets the latest message of every other topic logged at or before it. Leading camera
+    frames logged before the first message of another required topic are dropped (a recording usually starts
+    its streams a little apart); the task is the first /task message, else the metadata's.
     """
     path = Path(path)
     user_keys = set((topic_map or {}).values())
-    streams, meta = _read_mcap(path, resolve_topic_map(topic_map), user_keys)
+    streams, meta = _read_recording(path, resolve_topic_map(topic_map), user_keys)
     clock = streams[CLOCK_KEY]
     others = {k: s for k, s in streams.items() if k not in (CLOCK_KEY, TASK_KEY)}
-    frames: list[dict[str, int]] = []  # per kept frame: key -> message index in that key's stream
-    for ci, t in enumerate(clock.times):
-        picks = {k: s.latest_at(t) for k, s in others.items()}
-        if min(picks.values(), default=0) >= 0:
-            frames.append({CLOCK_KEY: ci} | picks)
-    if not frames:
+    picks = {k: s.latest_at(clock.times) for k, s in others.items()}
+    keep = np.ones(len(clock.times), bool)
+    for idx in picks.values():
+        keep &= idx >= 0
+    frames = np.flatnonzero(keep)
+    if not len(frames):
         raise DatasetError(f"{path}: no {clock.topic} frame has a message of every other topic at or before it "
                            f"({ {k: s.topic for k, s in others.items()} })")
     if len(frames) < len(clock.times):
         log.warning("%s: dropped %d leading frames logged before every topic had a message", path,
                     len(clock.times) - len(frames))
+    index = {CLOCK_KEY: frames} | {k: idx[frames] for k, idx in picks.items()}
 
     size = image_size
     images: dict[str, list[np.ndarray]] = {c: [] for c in CAMERAS}
-    for fr in frames:
-        for c in CAMERAS:
-            key = IMAGE_KEY.format(c)
-            img = decode_image(streams[key].msgs[fr[key]])
+    for c in CAMERAS:
+        key = IMAGE_KEY.format(c)
+        for i in index[key]:
+            img = decode_image(streams[key].message(int(i)))
             if size is None:
                 if img.shape[0] != img.shape[1]:
                     raise DatasetError(f"{path}: {streams[key].topic} images are {img.shape[1]}x{img.shape[0]}; "
                                        f"the dataset stores square images, pass image_size to resize")
                 size = img.shape[0]
             images[c].append(_resize(img, size))
-    state = np.stack([_vector(streams[STATE_KEY].msgs[fr[STATE_KEY]], streams[STATE_KEY].topic, STATE_KEY,
-                              STATE_NAMES) for fr in frames])
-    action = None
-    if ACTION_KEY in streams:
-        action = np.stack([_vector(streams[ACTION_KEY].msgs[fr[ACTION_KEY]], streams[ACTION_KEY].topic, ACTION_KEY,
-                                   ACTION_NAMES) for fr in frames])
-    if TASK_KEY in streams:
-        task = str(streams[TASK_KEY].msgs[0].data)
-    else:
-        task = meta.get("task") or default_task
+
+    def vectors(key: str, names: list[str]) -> np.ndarray:
+        s = streams[key]
+        return np.stack([_vector(s.message(int(i)), s.topic, key, names) for i in index[key]])
+
+    state = vectors(STATE_KEY, STATE_NAMES)
+    action = vectors(ACTION_KEY, ACTION_NAMES) if ACTION_KEY in streams else None
+    task = str(streams[TASK_KEY].message(0).data) if TASK_KEY in streams else meta.get("task") or default_task
     seed = meta.get("seed", "")
     ep = Episode(task_name=meta.get("task_name") or path.stem, instruction=task,
                  seed=int(seed) if seed.lstrip("-").isdigit() else -1, success=meta.get("success") == "True",
                  images={c: np.stack(v) for c, v in images.items()}, state=state, action=action, roi={},
-                 meta={"source": str(path), "camera_times_ns": [clock.times[fr[CLOCK_KEY]] for fr in frames]})
+                 meta={"source": str(path), "camera_times_ns": clock.times[frames].tolist()})
     fps = None
     if meta.get("fps"):
         fps = round(float(meta["fps"]))
@@ -417,22 +387,29 @@ def mcap_to_episode(path: Path | str, topic_map: dict[str, str] | None = None, i
     return ep, fps
 
 
-def import_mcap(paths: Iterable[Path | str] | Path | str, out_root: Path | str, topic_map: dict[str, str] | None = None,
-                fps: int | None = None, image_size: int | None = None, default_task: str = "unspecified task",
-                repo_id: str = "dreamfoca/imported") -> int:
-    """Write MCAP recordings (one episode per file, in the given order) as a LeRobot dataset; returns the count.
+def import_recordings(paths: Iterable[Path | str] | Path | str, out_root: Path | str,
+                      topic_map: dict[str, str] | None = None, fps: int | None = None, image_size: int | None = None,
+                      default_task: str = "unspecified task", repo_id: str = "dreamfoca/imported",
+                      overwrite: bool = False) -> int:
+    """Write recordings (one episode each, in the given order) as a LeRobot dataset; returns the count.
 
     `topic_map` maps topic -> dataset key and overrides the defaults only for the keys it names. The cameras and
     the state are required; actions are optional (if absent in every file, the dataset has no `action`) unless the
     map names an action topic. fps: argument, else the first file's `episode` metadata, else the camera rate.
     Images are resized (not cropped) to `image_size` if given, else all follow the first file's square size.
+    An existing non-empty `out_root` is refused unless `overwrite`, and then only a LeRobot dataset is replaced;
+    every input file is checked before the first one is read.
     """
     if isinstance(paths, (str, Path)):
         paths = [paths]
     paths = [Path(p) for p in paths]
     if not paths:
-        raise DatasetError("no MCAP files given")
-    first, first_fps = mcap_to_episode(paths[0], topic_map, image_size, default_task)
+        raise DatasetError("no recordings given")
+    out_root = Path(out_root)
+    check_dataset_target(out_root, overwrite)
+    for p in paths:
+        check_recording(p)
+    first, first_fps = recording_to_episode(paths[0], topic_map, image_size, default_task)
     size = int(first.images[CAMERAS[0]].shape[1])
     rate = fps or first_fps
     if rate is None:
@@ -442,7 +419,7 @@ def import_mcap(paths: Iterable[Path | str] | Path | str, out_root: Path | str, 
     def episodes() -> Iterator[Episode]:
         yield first
         for p in paths[1:]:
-            ep, ep_fps = mcap_to_episode(p, topic_map, size, default_task)
+            ep, ep_fps = recording_to_episode(p, topic_map, size, default_task)
             if (ep.action is not None) != with_action:
                 raise DatasetError(f"{p} {'lacks' if with_action else 'has'} an action topic but {paths[0]} "
                                    f"{'has' if with_action else 'lacks'} one; all files must carry the same topics")
@@ -450,8 +427,8 @@ def import_mcap(paths: Iterable[Path | str] | Path | str, out_root: Path | str, 
                 log.warning("%s runs at %s fps but the dataset uses %s (from %s)", p, ep_fps, rate, paths[0])
             yield ep
 
-    return write_dataset(episodes(), Path(out_root), size, repo_id=repo_id, fps=int(rate), with_action=with_action,
-                         with_roi=False)
+    return write_dataset(episodes(), out_root, size, repo_id=repo_id, fps=int(rate), with_action=with_action,
+                         with_roi=False, overwrite=overwrite)
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -483,8 +460,10 @@ def main(argv: list[str] | None = None) -> int:
     ex.add_argument("--out", required=True, type=Path)
     ex.add_argument("--jpeg-quality", type=int, default=90)
     ex.add_argument("--start-ns", type=int, default=0, help="timestamp of frame 0, integer ns")
-    im = sub.add_parser("import", help="MCAP files (one episode each) -> a LeRobot dataset")
-    im.add_argument("--out", required=True, type=Path, help="dataset root to write")
+    im = sub.add_parser("import", help="recordings (one episode each) -> a LeRobot dataset",
+                        description=f"Each FILE is {RECORDING_KINDS}.")
+    im.add_argument("--out", required=True, type=Path, help="dataset root to write (new or empty)")
+    im.add_argument("--overwrite", action="store_true", help="replace the LeRobot dataset at --out (nothing else)")
     im.add_argument("files", nargs="+", type=Path)
     im.add_argument("--topic-map", default=None, help="JSON object topic -> key (inline or a file path)")
     im.add_argument("--fps", type=int, default=None)
@@ -496,8 +475,8 @@ def main(argv: list[str] | None = None) -> int:
             out = export_episode(args.dataset, args.episode, args.out, args.jpeg_quality, args.start_ns)
             print(f"wrote {out}")
         else:
-            n = import_mcap(args.files, args.out, _parse_topic_map(args.topic_map), args.fps, args.image_size,
-                            default_task=args.task)
+            n = import_recordings(args.files, args.out, _parse_topic_map(args.topic_map), args.fps, args.image_size,
+                                  default_task=args.task, overwrite=args.overwrite)
             print(f"wrote {n} episodes to {args.out}")
     except DatasetError as e:
         print(f"error: {e}", file=sys.stderr)
