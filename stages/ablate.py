@@ -16,7 +16,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from dreamfoca.atomic import write_text_atomic
 from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
-from dreamfoca.pipeline.config import training_seed
+from dreamfoca.pipeline.config import ConfigError, closest, training_seed
 from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, execute, plan, register, write_json_atomic
 
 METHODS: dict[str, tuple[str, dict]] = {
@@ -34,12 +34,19 @@ SECTIONS = ("seed", "train_seed", "regime", "seeds", "sim", "demos", "play", "ev
             "ablate")
 
 
+def check_methods(c: DictConfig) -> None:
+    """ablate.methods must name one or more rows of METHODS."""
+    unknown = [m for m in c.ablate.methods if m not in METHODS]
+    if unknown or not c.ablate.methods:
+        hint = closest(unknown[0], list(METHODS)) if unknown else ""
+        raise ConfigError(f"ablate.methods={list(c.ablate.methods)} has unknown {unknown}{hint}; "
+                          f"name one or more of {list(METHODS)}")
+
+
 def grid(c: DictConfig, outputs: Path) -> Iterator[tuple[str, int, int, dict, DictConfig, list[PlannedStage]]]:
     """Every cell (method, regime, training seed, overrides, its config, its planned stages), in run order."""
     methods = list(c.ablate.methods)
-    unknown = [m for m in methods if m not in METHODS]
-    if unknown:
-        raise ValueError(f"ablate.methods has unknown {unknown}; valid: {list(METHODS)}")
+    check_methods(c)
     base = OmegaConf.to_container(c, resolve=True)
     for g in list(c.ablate.regimes) or [c.regime]:
         for seed in [training_seed(c) + k for k in range(c.seeds)]:  # training seeds; upstream is shared
@@ -96,6 +103,6 @@ def run(ctx: StageContext) -> None:
 register(Rule(
     name="ablate", run=run, version="1",
     doc="methods x regimes x seeds (each cell a cached evaluate): results.csv, report.md, bar plots",
-    keys=SECTIONS, dry_run_lines=dry_run_lines,
+    keys=SECTIONS, dry_run_lines=dry_run_lines, check=check_methods,
     outputs=("results.csv", "report.md", "cells.json", "success_by_method.png"),
 ))

@@ -12,10 +12,66 @@ from dreamfoca.pipeline.cli import main
 from dreamfoca.pipeline.config import ConfigError, load_config, parse_cli, select
 
 
-def test_unknown_key_lists_valid_keys(capsys):
+def test_unknown_key_names_the_closest_keys(capsys):
     assert main(["stage=demos", "demos.episodes_per_tsk=3"]) == 2
     err = capsys.readouterr().err
-    assert "unknown config key 'demos.episodes_per_tsk'" in err and "demos.episodes_per_task" in err
+    assert "unknown config key 'demos.episodes_per_tsk'" in err and "did you mean demos.episodes_per_task" in err
+    assert len(err) < 300  # the closest keys, not every valid key
+    assert main(["stage=demos", "demo.tasks=all"]) == 2  # a misspelt section: the same leaf elsewhere
+    assert "did you mean demos.tasks" in capsys.readouterr().err
+    assert main(["stage=demos", "dry_rn=true"]) == 2  # runner flags are suggested too
+    assert "did you mean dry_run" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("arg,message", [
+    ("demos.tasks=objekt", "demos.tasks='objekt' names unknown tasks ['objekt']; did you mean object?"),
+    ("demos.episodes_per_task=-1", "demos.episodes_per_task=-1 must be a number >= 1"),
+    ("sim.image_size=-4", "sim.image_size=-4 must be a multiple of 16, at least 32"),
+    ("play.tasks=[play_reach_red, play_lift_purple]", "names unknown tasks ['play_lift_purple']"),
+    ("critic.threshold=1.5", "critic.threshold=1.5 must be between 0 and 1"),
+    ("foca.losses=fm+xp", "foca.losses='fm+xp' names unknown terms ['xp']"),
+    ("foca.gamma=1.0", "foca.gamma=1.0 must be strictly between 0 and 1"),
+    ("policy.execute=9", "policy.execute=9 must be at most policy.chunk=8"),
+    ("foca.n_exp=3", "foca.n_exp=3 must be a multiple of the 2 camera views"),
+    ("regime=30", "regime=30 must be one of demos.regimes [10, 40, 100]"),
+    ("ablate.regimes=[10,50]", "ablate.regimes=[10, 50] must be a subset of demos.regimes"),
+    ("peer.device=gpu", "peer.device='gpu' must be cpu, cuda, cuda:N or mps"),
+    ("ablate.methods=[baseline,fcoa_imp]", "has unknown ['fcoa_imp'] (did you mean foca_imp?)"),
+    ("annotate.prompt_variations=[{source: nope, instruction: x}]", "('nope' is not one"),
+])
+def test_bad_values_fail_at_load_before_anything_is_written(tmp_path, capsys, arg, message):
+    """Each bad value is a one-line error (exit 2) from the config alone: not even the dry run's plan runs."""
+    assert main(["stage=demos", "profile=smoke", arg, f"outputs={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_every_numeric_key_has_a_value_check():
+    from dreamfoca.pipeline.checks import VALUE_CHECKS
+    from dreamfoca.pipeline.config import CONFIG_DIR, flatten
+
+    flat = flatten(OmegaConf.load(CONFIG_DIR / "default.yaml"))
+    unchecked = [k for k, v in flat.items() if isinstance(v, (int, float)) and not isinstance(v, bool)
+                 and k not in VALUE_CHECKS]
+    assert unchecked == []
+    assert set(VALUE_CHECKS) <= set(flat)  # no check for a key that does not exist
+
+
+def test_duplicate_key_help_and_print_config(tmp_path, capsys):
+    assert main(["stage=demos", "demos.tasks=all", "demos.tasks=object"]) == 2
+    assert "'demos.tasks' is given twice" in capsys.readouterr().err
+    for flag in ("--help", "-h"):
+        assert main([flag]) == 0
+        out = capsys.readouterr().out
+        assert out.startswith("usage: python runner.py stage=NAME") and "print_config=true" in out
+        assert "\n  finetune_video " in out and "profiles: paper, quick, smoke" in out
+    assert main(["stage=demos", "profile=smoke", "demos.episodes_per_task=4", "print_config=true",
+                 f"outputs={tmp_path}"]) == 0
+    out = capsys.readouterr().out
+    printed = OmegaConf.create(out.split("\n", 1)[1])
+    assert printed.demos.episodes_per_task == 4 and printed.eval.n_seeds == 5 and "policy" not in printed
+    assert out.startswith(f"# stage demos: {tmp_path}/demos/") and not (tmp_path / "demos").exists()
 
 
 def test_wrong_type_names_expected_type(capsys):
@@ -66,7 +122,7 @@ def test_list_and_dry_run(tmp_path, capsys):
     assert not (tmp_path / "demos").exists()
     # ablate's dry run plans its cells too, so a bad method name is caught before anything runs
     assert main(["stage=ablate", "profile=smoke", "ablate.methods=[nope]", "dry_run=true", f"outputs={tmp_path}"]) == 2
-    assert "ablate.methods has unknown ['nope']" in capsys.readouterr().err
+    assert "ablate.methods=['nope'] has unknown ['nope']" in capsys.readouterr().err
     assert main(["stage=ablate", "profile=smoke", "dry_run=true", f"outputs={tmp_path}"]) == 0
     assert capsys.readouterr().out.count("\ncell ") == 5 and not (tmp_path / "ablate").exists()
 
@@ -177,4 +233,4 @@ def test_a_null_key_hashes_like_an_absent_one():
 
 def test_train_seed_must_be_an_integer(capsys):
     assert main(["stage=baseline", "train_seed=abc", "dry_run=true"]) == 2
-    assert "train_seed='abc' must be an integer" in capsys.readouterr().err
+    assert "train_seed='abc' must be a non-negative integer, or null" in capsys.readouterr().err

@@ -1,27 +1,25 @@
 """Configuration: `configs/default.yaml` + `configs/profiles/<profile>.yaml` + `key=value` overrides.
 
-Every override is checked against the default: an unknown key or a value of the wrong type is an error
-that names the key and lists what is valid, so a typo never silently runs the wrong experiment.
+Every override is checked against the default: an unknown key (answered with the closest valid keys), a key
+given twice, a value of the wrong type or outside its range (`checks.VALUE_CHECKS`) is an error that names the
+key and what is valid, raised before anything runs, so a typo never silently runs the wrong experiment.
 """
 
 from __future__ import annotations
 
+import difflib
 from pathlib import Path
 from typing import Any
 
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
+from dreamfoca.pipeline.checks import value_errors
+
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
-CHOICES: dict[str, tuple] = {"regime": (10, 40, 100), "annotate.annotator": ("grounded", "openai"),
-                             "worldmodel.variant": ("full", "lora"), "policy.init": ("pretrained", "scratch"),
-                             "foca.exp_init": ("adaptive", "random"),
-                             "evaluate.policy": ("pretrain_policy", "baseline", "foca", "phase1", "phase2", "igm"),
-                             "idm.objective": ("regression", "flow"),
-                             "evaluate.suite": ("target", "play")}
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {
-    "stage": None, "profile": "", "force": False, "dry_run": False, "list": False,
+    "stage": None, "profile": "", "force": False, "dry_run": False, "list": False, "print_config": False,
     "outputs": "outputs", "workers": 2,
 }
 
@@ -69,8 +67,6 @@ def coerce(key: str, raw: Any, default: Any) -> Any:
     if not ok:
         raise ConfigError(f"config key {key!r} expects {_type_name(default)} (default {default!r}), got {raw!r}; "
                           f"example: {key}={default if not isinstance(default, list) else default}")
-    if key in CHOICES and value not in CHOICES[key]:
-        raise ConfigError(f"config key {key!r} must be one of {list(CHOICES[key])}, got {value!r}")
     return value
 
 
@@ -78,17 +74,31 @@ def parse_cli(argv: list[str]) -> dict[str, str]:
     pairs: dict[str, str] = {}
     for arg in argv:
         if "=" not in arg:
-            raise ConfigError(f"argument {arg!r} is not key=value; usage: python runner.py stage=NAME key=value ...")
+            raise ConfigError(f"argument {arg!r} is not key=value; usage: python runner.py stage=NAME key=value ... "
+                              f"(python runner.py --help)")
         k, v = arg.split("=", 1)
-        pairs[k.strip()] = v
+        k = k.strip()
+        if k in pairs:
+            raise ConfigError(f"config key {k!r} is given twice ({k}={pairs[k]} and {k}={v}); keep one")
+        pairs[k] = v
     return pairs
+
+
+def closest(name: str, valid: list[str]) -> str:
+    """' (did you mean a, b?)' for the valid names closest to a misspelt one, else ''."""
+    close = difflib.get_close_matches(name, valid, n=3, cutoff=0.6)
+    if not close and "." in name:  # a misspelt section with a good leaf: compare the leaves
+        leaf = name.rsplit(".", 1)[1]
+        close = [k for k in valid if k.rsplit(".", 1)[-1] == leaf][:3]
+    return f" (did you mean {', '.join(close)}?)" if close else ""
 
 
 def _apply(cfg: DictConfig, defaults: dict[str, Any], pairs: dict[str, Any], source: str) -> None:
     for key, raw in pairs.items():
         if key not in defaults:
-            valid = ", ".join(sorted(defaults))
-            raise ConfigError(f"unknown config key {key!r} (from {source}); valid keys: {valid}")
+            hint = closest(key, [*defaults, *CONTROL_KEYS])
+            raise ConfigError(f"unknown config key {key!r} (from {source}){hint}; "
+                              f"`python runner.py list=true` shows every stage's keys")
         OmegaConf.update(cfg, key, coerce(key, raw, defaults[key]), merge=False)
 
 
@@ -104,12 +114,17 @@ def load_config(pairs: dict[str, str], config_dir: Path = CONFIG_DIR) -> tuple[D
     if control["profile"]:  # no profile: default.yaml as written
         profile_path = config_dir / "profiles" / f"{control['profile']}.yaml"
         if not profile_path.exists():
-            names = sorted(p.stem for p in (config_dir / "profiles").glob("*.yaml"))
-            raise ConfigError(f"unknown profile {control['profile']!r}; valid profiles: {', '.join(names)}")
+            names = profiles(config_dir)
+            raise ConfigError(f"unknown profile {control['profile']!r}{closest(control['profile'], names)}; "
+                              f"valid profiles: {', '.join(names)}")
         _apply(cfg, defaults, flatten(OmegaConf.load(profile_path)), f"profile {profile_path.name}")
     _apply(cfg, defaults, pairs, "the command line")
     validate(cfg)
     return cfg, control
+
+
+def profiles(config_dir: Path = CONFIG_DIR) -> list[str]:
+    return sorted(p.stem for p in (config_dir / "profiles").glob("*.yaml"))
 
 
 def training_seed(cfg: DictConfig) -> int:
@@ -118,9 +133,10 @@ def training_seed(cfg: DictConfig) -> int:
 
 
 def validate(cfg: DictConfig) -> None:
-    """Cross-key rules: evaluation seeds must never meet a demo or play seed; train_seed is an int or null."""
-    if cfg.train_seed is not None and (not isinstance(cfg.train_seed, int) or isinstance(cfg.train_seed, bool)):
-        raise ConfigError(f"train_seed={cfg.train_seed!r} must be an integer, or null to follow seed")
+    """Every value in its range (`checks`), then: evaluation seeds must never meet a demo or play seed."""
+    errors = value_errors(flatten(cfg), cfg)
+    if errors:
+        raise ConfigError("; ".join(errors))
     demo_hi = cfg.demos.seed_start + cfg.demos.max_attempts_factor * cfg.demos.episodes_per_task
     play_hi = cfg.play.seed_start + 2 * (cfg.play.episodes_per_task + cfg.play.explore_episodes)
     held = cfg.worldmodel.heldout_seed_start

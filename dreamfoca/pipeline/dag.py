@@ -44,6 +44,8 @@ class Rule:
     dynamic_needs: Callable[[DictConfig], tuple[str, ...]] | None = None
     # what a dry run of this stage would also run, beyond its needs (ablate: its cells): (cfg, outputs) -> lines
     dry_run_lines: Callable[[DictConfig, Path], list[str]] | None = None
+    # checks of the stage's own values (ablate: its method names), run on the whole config when it loads
+    check: Callable[[DictConfig], None] | None = None
 
     def needs_for(self, cfg: DictConfig) -> tuple[str, ...]:
         return self.dynamic_needs(cfg) if self.dynamic_needs is not None else self.needs
@@ -62,6 +64,13 @@ class StageContext:
 
 
 RULES: dict[str, Rule] = {}
+
+
+def check_rules(cfg: DictConfig) -> None:
+    """Every registered stage's own config check, so a bad value fails before any stage is planned."""
+    for rule in RULES.values():
+        if rule.check is not None:
+            rule.check(cfg)
 
 
 def register(rule: Rule) -> Rule:

@@ -7,6 +7,7 @@ cannot disagree about what the task means.
 
 from __future__ import annotations
 
+import difflib
 from dataclasses import dataclass, field
 
 from dreamfoca.sim.scene import SceneObject
@@ -156,5 +157,8 @@ def resolve_tasks(spec: str | list[str], suite: dict[str, Task]) -> list[Task]:
     unknown = [n for n in spec if n not in suite]
     if unknown:
         families = sorted({t.family for t in suite.values()})
-        raise ValueError(f"unknown tasks {unknown}; use 'all', a family {families} or names from: {', '.join(suite)}")
+        close = sorted({m for n in unknown for m in difflib.get_close_matches(str(n), [*families, *suite], 3, 0.6)})
+        hint = f"did you mean {', '.join(close)}? " if close else ""
+        raise ValueError(f"unknown tasks {unknown}; {hint}use 'all', a family {families} or names from: "
+                         f"{', '.join(suite)}")
     return [suite[n] for n in spec]

@@ -1,0 +1,187 @@
+"""Value checks for every config key, run when the config loads, before anything is planned or written.
+
+`VALUE_CHECKS` maps a key to a check that returns None for a good value or a short phrase saying what is wrong
+("must be positive"); `CROSS_CHECKS` relate keys (a policy's width divisible by its heads, the regime among the demo
+regimes). Stages add checks of their own through `Rule.check` (ablate: method names), run by `check_config`.
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Callable
+from typing import Any
+
+from omegaconf import DictConfig
+
+Check = Callable[[Any], str | None]
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def at_least(lo: float) -> Check:
+    return lambda v: None if _number(v) and v >= lo else f"must be a number >= {lo}"
+
+
+def positive(v: Any) -> str | None:
+    return None if _number(v) and v > 0 else "must be positive"
+
+
+def fraction(v: Any) -> str | None:
+    return None if _number(v) and 0 <= v <= 1 else "must be between 0 and 1"
+
+
+def multiple_of(k: int, lo: int) -> Check:
+    msg = f"must be a multiple of {k}, at least {lo}"
+    return lambda v: None if isinstance(v, int) and v >= lo and v % k == 0 else msg
+
+
+def one_of(*choices: Any) -> Check:
+    return lambda v: None if v in choices else f"must be one of {list(choices)}"
+
+
+def open_unit(v: Any) -> str | None:
+    return None if _number(v) and 0 < v < 1 else "must be strictly between 0 and 1"
+
+
+def _losses(v: Any) -> str | None:
+    from dreamfoca.policy.losses import LossSpecError, parse_losses
+
+    try:
+        parse_losses(v)
+    except LossSpecError as e:
+        return "names " + str(e).split(": ", 1)[1]
+    return None
+
+
+def _tasks(suite_name: str) -> Check:
+    def check(v: Any) -> str | None:
+        from dreamfoca.sim.tasks import PLAY_TASKS, TARGET_TASKS, resolve_tasks
+
+        try:
+            suite = TARGET_TASKS if suite_name == "target" else PLAY_TASKS
+            resolve_tasks(v if isinstance(v, str) else list(v), suite)
+        except ValueError as e:
+            return f"names {e}"
+        return None
+    return check
+
+
+def _percent(v: Any) -> str | None:
+    return None if isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 100 else "must be a percentage in 1..100"
+
+
+def _regimes(v: Any) -> str | None:
+    ok = isinstance(v, list) and v and all(_percent(g) is None for g in v)
+    return None if ok else "must be a non-empty list of percentages in 1..100"
+
+
+def _prompt_variations(v: Any) -> str | None:
+    from dreamfoca.sim.tasks import TARGET_TASKS
+
+    for item in v:
+        if not (isinstance(item, dict) and set(item) == {"source", "instruction"}):
+            return "must be a list of {source: TASK, instruction: TEXT} entries"
+        if item["source"] not in TARGET_TASKS:
+            return (f"must name sources among the target tasks ({item['source']!r} is not one: "
+                    f"{', '.join(TARGET_TASKS)})")
+        if not str(item["instruction"]).strip():
+            return "must give every entry a non-empty instruction"
+    return None
+
+
+def _device(v: Any) -> str | None:
+    return None if re.fullmatch(r"cpu|mps|cuda(:\d+)?", str(v)) else "must be cpu, cuda, cuda:N or mps"
+
+
+def _seed(v: Any) -> str | None:
+    return None if isinstance(v, int) and not isinstance(v, bool) and v >= 0 else "must be a non-negative integer"
+
+
+def _train_seed(v: Any) -> str | None:
+    return None if v is None or _seed(v) is None else "must be a non-negative integer, or null to follow seed"
+
+
+NONNEG, POS = at_least(0), at_least(1)
+VALUE_CHECKS: dict[str, Check] = {
+    "seed": _seed, "train_seed": _train_seed, "regime": _percent,
+    "sim.image_size": multiple_of(16, 32), "sim.max_steps": POS,
+    "demos.tasks": _tasks("target"), "demos.episodes_per_task": POS, "demos.seed_start": NONNEG,
+    "demos.max_attempts_factor": POS, "demos.regimes": _regimes,
+    "play.tasks": _tasks("play"), "play.episodes_per_task": POS, "play.explore_episodes": NONNEG,
+    "play.seed_start": NONNEG,
+    "eval.seed_start": NONNEG, "eval.n_seeds": POS,
+    "annotate.annotator": one_of("grounded", "openai"), "annotate.openai.frames": POS,
+    "annotate.openai.timeout_s": positive, "annotate.openai.max_retries": NONNEG, "annotate.openai.backoff_s": NONNEG,
+    "annotate.openai.concurrency": POS, "annotate.prompt_variations": _prompt_variations,
+    "vision.channels": POS, "vision.width": multiple_of(8, 8), "vision.steps": POS, "vision.batch": POS,
+    "vision.lr": positive,
+    "worldmodel.keyframes": POS, "worldmodel.stride": POS, "worldmodel.hidden": multiple_of(8, 8),
+    "worldmodel.blocks": POS, "worldmodel.batch": POS, "worldmodel.pretrain_steps": POS,
+    "worldmodel.pretrain_lr": positive, "worldmodel.variant": one_of("full", "lora"), "worldmodel.lora_rank": POS,
+    "worldmodel.finetune_steps": POS, "worldmodel.finetune_lr": positive, "worldmodel.sample_steps": POS,
+    "worldmodel.guidance": NONNEG, "worldmodel.heldout_per_task": POS, "worldmodel.heldout_seed_start": NONNEG,
+    "worldmodel.eval_keyframes": POS,
+    "synth.rollouts_per_episode": POS, "synth.max_keyframes": POS, "synth.batch": POS, "synth.previews": NONNEG,
+    "critic.threshold": fraction,
+    "policy.hidden": POS, "policy.heads": POS, "policy.layers": POS, "policy.expert_layers": POS, "policy.chunk": POS,
+    "policy.execute": POS, "policy.flow_steps": POS, "policy.batch": POS, "policy.lr": positive,
+    "policy.pretrain_lr": positive, "policy.steps": POS, "policy.pretrain_steps": POS,
+    "policy.init": one_of("pretrained", "scratch"), "policy.checkpoint_every": POS,
+    "foca.losses": _losses, "foca.n_exp": NONNEG, "foca.exp_width": POS, "foca.exp_init": one_of("adaptive", "random"),
+    "foca.exp_weight": NONNEG, "foca.imp_weight": NONNEG, "foca.temperature": positive, "foca.gamma": open_unit,
+    "foca.k_max": POS, "foca.future_frames": one_of(1, 3), "foca.roi_grid": POS,
+    "phase1.losses": _losses, "phase1.steps": POS, "phase2.losses": _losses,
+    "evaluate.policy": one_of("pretrain_policy", "baseline", "foca", "phase1", "phase2", "igm"),
+    "evaluate.suite": one_of("target", "play"), "evaluate.horizon_factor": positive, "evaluate.videos": NONNEG,
+    "evaluate.envs": POS,
+    "idm.horizon": POS, "idm.objective": one_of("regression", "flow"), "idm.steps": POS, "idm.batch": POS,
+    "idm.lr": positive, "idm.heldout_per_task": POS,
+    "igm.synthetic_fraction": fraction,
+    "seeds": POS,
+    "ablate.regimes": lambda v: None if v == [] else _regimes(v),
+    "peer.steps": NONNEG, "peer.batch": NONNEG, "peer.lr": positive, "peer.chunk_size": POS,
+    "peer.n_action_steps": POS, "peer.dim_model": POS, "peer.n_heads": POS, "peer.dim_feedforward": POS,
+    "peer.n_encoder_layers": POS, "peer.n_vae_encoder_layers": POS, "peer.num_workers": NONNEG,
+    "peer.device": _device,
+}
+
+
+def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
+    """(key, what its value must be) for every rule relating two or more keys that the config breaks."""
+    from dreamfoca.sim.env import CAMERAS
+
+    bad = []
+    regimes = list(cfg.demos.regimes)
+    if cfg.regime not in regimes:
+        bad.append(("regime", f"one of demos.regimes {regimes}"))
+    for g in cfg.ablate.regimes:
+        if g not in regimes:
+            bad.append(("ablate.regimes", f"a subset of demos.regimes {regimes} ({g} is not in it)"))
+    if cfg.policy.hidden % cfg.policy.heads:
+        bad.append(("policy.hidden", f"divisible by policy.heads={cfg.policy.heads}"))
+    if cfg.foca.exp_width % cfg.policy.heads:
+        bad.append(("foca.exp_width", f"divisible by policy.heads={cfg.policy.heads}"))
+    if cfg.foca.n_exp % len(CAMERAS):
+        bad.append(("foca.n_exp", f"a multiple of the {len(CAMERAS)} camera views"))
+    if cfg.policy.execute > cfg.policy.chunk:
+        bad.append(("policy.execute", f"at most policy.chunk={cfg.policy.chunk} (actions executed per chunk)"))
+    if cfg.idm.horizon % cfg.worldmodel.stride:
+        bad.append(("idm.horizon", f"a multiple of worldmodel.stride={cfg.worldmodel.stride}"))
+    if cfg.peer.n_action_steps > cfg.peer.chunk_size:
+        bad.append(("peer.n_action_steps", f"at most peer.chunk_size={cfg.peer.chunk_size}"))
+    if cfg.peer.dim_model % cfg.peer.n_heads:
+        bad.append(("peer.dim_model", f"divisible by peer.n_heads={cfg.peer.n_heads}"))
+    return bad
+
+
+def value_errors(flat: dict[str, Any], cfg: DictConfig) -> list[str]:
+    """One message per bad value: its key, the value, what it must be."""
+    errors = []
+    for key, check in VALUE_CHECKS.items():
+        if key in flat and (why := check(flat[key])) is not None:
+            errors.append(f"{key}={flat[key]!r} {why}")
+    if not errors:  # cross rules assume every single value is sane
+        errors = [f"{key}={flat[key]!r} must be {why}" for key, why in _cross(cfg)]
+    return errors
