@@ -159,3 +159,9 @@ peer:                  # stage peer: LeRobot's ACT trained by lerobot-train on t
   extra_args: []       # more lerobot-train flags, e.g. ["--policy.kl_weight=20"]
   num_workers: 1       # dataloader workers (runtime: speed only)
   device: cpu          # lerobot-train's --policy.device, e.g. cuda (runtime); evaluation runs on the CPU
+
+tracking:              # experiment logger for every training stage: runtime keys of the runner, never hashed (logging
+                       # cannot change a result); logs go to <outputs>/tracking/<stage>/<hash>/
+  backend: none        # none | tensorboard | wandb (the peer's lerobot-train gets --wandb.* for wandb)
+  project: dreamfoca   # wandb project
+  wandb_mode: offline  # offline (no network; `wandb sync DIR` uploads later) | online

@@ -169,7 +169,8 @@ def run(ctx: StageContext) -> None:
     trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
     before = validation_loss(model, train_eps)
     losses = train_video_model(model, train_eps, steps=w.finetune_steps, batch=w.batch, lr=w.finetune_lr,
-                               seed=c.seed, log=ctx.logger.info, desc=f"finetune video ({w.variant})")
+                               seed=c.seed, log=ctx.logger.info, desc=f"finetune video ({w.variant})",
+                               track=ctx.tracker.writer("video_finetune"))
     model_hash = save_video_model(ctx.out_dir / "video.pt", model,
                                   extra={"vision_hash": vision_hash, "regime": c.regime, "variant": w.variant})
 

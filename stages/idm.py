@@ -64,7 +64,7 @@ def run_idm(ctx: StageContext) -> None:
     model = InverseDynamics(IDMConfig(channels=c.vision.channels, horizon=i.horizon, objective=i.objective))
     set_state_stats(model, data)
     spec = TrainSpec(steps=i.steps, batch=i.batch, lr=i.lr, seed=training_seed(c))
-    losses = train_idm(model, data, spec, log=ctx.logger.info)
+    losses = train_idm(model, data, spec, log=ctx.logger.info, track=ctx.tracker.writer("idm"))
     model_hash = save_checkpoint(ctx.out_dir / "idm.pt", "idm", asdict(model.cfg), model.state_dict(),
                                  {"vision_hash": vision_hash, "horizon": i.horizon})
     held = heldout_episodes(list(TARGET_TASKS), i.heldout_per_task, c.worldmodel.heldout_seed_start,
@@ -118,7 +118,7 @@ def pseudo_label(ctx: StageContext, vision, vision_hash) -> tuple[int, dict]:
                           action=actions, roi={cam: rois[cam][lo:hi][hold] for cam in CAMERAS},
                           meta={"source_synthetic_episode": k})
     n = write_dataset(episodes(), ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
-                      overwrite=True)
+                      overwrite=True, total=len(bounds), desc="pseudo-labelled dataset")
     return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "mean_pseudo_speed": float(np.mean(magnitudes))}
 
 

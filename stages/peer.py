@@ -40,7 +40,10 @@ def peer_spec(ctx: StageContext) -> PeerSpec:
                     dim_model=p.dim_model, n_heads=p.n_heads, dim_feedforward=p.dim_feedforward,
                     n_encoder_layers=p.n_encoder_layers, n_vae_encoder_layers=p.n_vae_encoder_layers,
                     save_freq=c.policy.checkpoint_every, num_workers=p.num_workers, device=p.device,
-                    extra_args=[str(a) for a in p.extra_args])
+                    extra_args=[str(a) for a in p.extra_args],
+                    # W&B: lerobot-train logs itself; TensorBoard: its logged lines are forwarded (train_peer)
+                    wandb_project=ctx.tracker.project if ctx.tracker.backend == "wandb" else "",
+                    wandb_mode=ctx.tracker.wandb_mode)
 
 
 def train_peer(ctx: StageContext, spec: PeerSpec) -> tuple[Path, dict]:
@@ -52,7 +55,8 @@ def train_peer(ctx: StageContext, spec: PeerSpec) -> tuple[Path, dict]:
     log_path = ctx.out_dir / "train_log.txt"
     ctx.logger.info("peer: lerobot-train %s, %d steps x batch %d on %d episodes (log %s)", spec.policy,
                     spec.steps, spec.batch, len(spec.episodes), log_path)
-    model_dir, timing = train(spec, log_path)
+    forward = ctx.tracker.writer("peer") if ctx.tracker.backend == "tensorboard" else None
+    model_dir, timing = train(spec, log_path, track=forward)
     updates = [u + d for _, u, d in parse_update_seconds(log_path.read_text(errors="replace"))]
     updates = updates[1:] or updates  # the first interval holds the warm-up steps
     stats = {**timing, "steps": spec.steps, "batch": spec.batch, "samples": spec.steps * spec.batch,

@@ -101,7 +101,7 @@ def train_and_save(ctx: StageContext, model: VLA, data: PolicyData, terms: froze
     total = sum(p.numel() for p in model.parameters())
     start = time.time()
     history = train_policy(model, data, spec, terms, weights, future, state_path, log=ctx.logger.info,
-                           desc=f"{ctx.rule.name} ({'+'.join(sorted(terms))})")
+                           desc=f"{ctx.rule.name} ({'+'.join(sorted(terms))})", track=ctx.tracker.writer("policy"))
     seconds = time.time() - start
     sync = parameter_sync_error(model)
     if rank != 0:

@@ -137,7 +137,8 @@ def run(ctx: StageContext) -> None:
 
     if kept:
         write_dataset(episodes(), ctx.out_dir / "dataset", c.sim.image_size, repo_id="dreamfoca/synthetic", fps=fps,
-                      with_action=False, with_roi=True, with_state=False, overwrite=True)
+                      with_action=False, with_roi=True, with_state=False, overwrite=True,
+                      total=len(kept), desc="synthetic dataset")
     else:
         ctx.logger.warning("the critic kept no rollout; the synthetic dataset is empty")
         (ctx.out_dir / "dataset").mkdir(exist_ok=True)

@@ -153,9 +153,9 @@ class FakeVLM:
         self.server.server_close()
 
 
-def _openai_args(url: str, tmp_outputs: Path) -> list[str]:
+def _openai_args(url: str, tmp_outputs: Path, max_retries: int = 2) -> list[str]:
     return ["annotate.annotator=openai", f"annotate.openai.base_url={url}", "annotate.openai.model=test-vlm",
-            "annotate.openai.frames=4", "annotate.openai.backoff_s=0.01", "annotate.openai.max_retries=2",
+            "annotate.openai.frames=4", "annotate.openai.backoff_s=0.01", f"annotate.openai.max_retries={max_retries}",
             "annotate.openai.concurrency=3", "annotate.openai.api_key_env=DREAMFOCA_TEST_KEY"]
 
 
@@ -215,7 +215,7 @@ def test_openai_persistent_failure_is_a_clear_error_and_leaves_nothing_partial(s
 def test_openai_server_down_is_a_clear_error(smoke_demos, tmp_path, capsys):
     outputs = tmp_path / "outputs"
     _link_demos(smoke_demos, outputs)
-    args = _openai_args("http://127.0.0.1:9/v1", outputs) + ["annotate.openai.max_retries=1"]
+    args = _openai_args("http://127.0.0.1:9/v1", outputs, max_retries=1)
     assert _annotate(outputs, *args) == 2
     assert re.search("no valid description from http://127.0.0.1:9/v1.*URLError", capsys.readouterr().err)
 

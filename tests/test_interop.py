@@ -89,6 +89,11 @@ def test_peer_stage_trains_act_and_evaluates_on_evaluates_seeds(peer_dir, smoke_
     assert stats["steps"] * stats["batch"] == 4 * 8 and "--policy.pretrained_backbone_weights=null" in stats["command"]
     cfg = json.loads((peer_dir / "pretrained_model" / "config.json").read_text())
     assert cfg["type"] == "act" and cfg["n_action_steps"] == 4 and cfg["pretrained_backbone_weights"] is None
+    # the dataset's observation.roi.* boxes are training-time annotations: never a policy input
+    assert set(cfg["input_features"]) == {"observation.images.agentview", "observation.images.wrist",
+                                          "observation.state"}
+    assert cfg["input_features"]["observation.images.wrist"] == {"type": "VISUAL", "shape": [3, 64, 64]}
+    assert "observation.roi.agentview" in json.loads((smoke_demos / "dataset/meta/info.json").read_text())["features"]
     assert not (peer_dir / "lerobot_train" / "checkpoints").exists()  # optimiser states are not kept
 
 

@@ -14,14 +14,19 @@ import json
 import logging
 import os
 import shutil
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
+
+from tqdm import tqdm
 
 from dreamfoca.data.recording import Episode
 from dreamfoca.errors import UserFacingError
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
+# SVT-AV1 (LeRobot's video encoder, in-process through PyAV) prints ~10 info lines per encoded video; keep its
+# errors only. A user who wants the encoder's log sets SVT_LOG (0 fatal .. 4 debug) before starting.
+os.environ.setdefault("SVT_LOG", "1")
 
 IMAGE_KEY = "observation.images.{}"
 ROI_KEY = "observation.roi.{}"
@@ -84,13 +89,15 @@ def _partial(root: Path) -> Path:
 
 def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo_id: str = "dreamfoca/demos",
                   fps: int = CONTROL_HZ, with_action: bool | None = None, with_roi: bool | None = None,
-                  with_state: bool | None = None, overwrite: bool = False) -> int:
+                  with_state: bool | None = None, overwrite: bool = False, total: int | None = None,
+                  desc: str = "write dataset") -> int:
     """Write episodes (in order) as a LeRobot dataset at `root`, atomically. Returns the episode count.
 
     `with_action` / `with_roi` default to what the first episode carries: a recording imported from elsewhere
     (MCAP) has no interaction boxes (`roi` empty) and may have no actions (`action` None). `overwrite` lets a
     finished LeRobot dataset at `root` be replaced (stages rebuilding their own output pass it); the old one is
-    removed only after the new one is in place. A build that raises removes its `.partial`.
+    removed only after the new one is in place. A build that raises removes its `.partial`. A console bar
+    counts the episodes written (`total` of them, when the caller knows), each encoded as it is saved.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -111,7 +118,10 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
     ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=feats, root=partial,
                                robot_type="dreamfoca_tabletop", use_videos=True)
     try:
-        count = _write_episodes(ds, first, it, with_action, with_roi, with_state)
+        with _quiet_datasets():
+            episodes_ = itertools.chain([] if first is None else [first], it)
+            count = _write_episodes(ds, tqdm(episodes_, total=total, desc=desc, unit="ep"), with_action, with_roi,
+                                    with_state)
     except BaseException:
         with contextlib.suppress(Exception):
             ds.finalize()  # closes LeRobot's parquet writers, which would otherwise write into the removed folder
@@ -131,11 +141,24 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
     return count
 
 
-def _write_episodes(ds, first: Episode | None, rest: Iterable[Episode], with_action: bool, with_roi: bool,
-                    with_state: bool) -> int:
+@contextlib.contextmanager
+def _quiet_datasets() -> Iterator[None]:
+    """Hide the Hugging Face `datasets` bars LeRobot triggers per episode ("Map: 100%"); ours counts episodes."""
+    from datasets.utils import logging as ds_logging
+
+    was = ds_logging.is_progress_bar_enabled()
+    ds_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if was:
+            ds_logging.enable_progress_bar()
+
+
+def _write_episodes(ds, episodes: Iterable[Episode], with_action: bool, with_roi: bool, with_state: bool) -> int:
     """Add every episode's frames to an open LeRobotDataset and finalize it; returns the episode count."""
     count = 0
-    for ep in itertools.chain([] if first is None else [first], rest):
+    for ep in episodes:
         lacks = [k for k, miss in (("action", with_action and ep.action is None), ("roi", with_roi and not ep.roi))
                  if miss]
         if lacks:

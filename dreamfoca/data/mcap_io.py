@@ -428,7 +428,7 @@ def import_recordings(paths: Iterable[Path | str] | Path | str, out_root: Path |
             yield ep
 
     return write_dataset(episodes(), out_root, size, repo_id=repo_id, fps=int(rate), with_action=with_action,
-                         with_roi=False, overwrite=overwrite)
+                         with_roi=False, overwrite=overwrite, total=len(paths), desc="import")
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -40,7 +40,7 @@ def build_suite_dataset(ctx: StageContext, tasks: list[Task], n_per_task: dict[s
             yield load_episode(cache, r["task_name"], r["seed"])
 
     count = write_dataset(episodes(), ctx.out_dir / "dataset", ctx.cfg.sim.image_size, repo_id=repo_id,
-                          overwrite=True)
+                          overwrite=True, total=len(rows), desc=f"{ctx.rule.name} dataset")
     ctx.logger.info("wrote %d episodes to %s", count, ctx.out_dir / "dataset")
     write_jsonl_atomic(ctx.out_dir / "episodes.jsonl", rows)
     write_json_atomic(ctx.out_dir / "expert_stats.json", attempt_stats(names, cache, selected))

@@ -12,6 +12,7 @@ from tqdm import tqdm
 from dreamfoca.idm.model import InverseDynamics
 from dreamfoca.policy.data import PolicyData, sample_frames
 from dreamfoca.policy.train import TrainSpec, lr_lambda
+from dreamfoca.tracking import Track
 
 
 def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generator):
@@ -24,8 +25,8 @@ def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generat
     return pair, data.action[np.minimum(idx, last[:, None])], valid, data.state[t]
 
 
-def train_idm(model: InverseDynamics, data: PolicyData, spec: TrainSpec, log: Callable[[str], None] = print
-              ) -> list[float]:
+def train_idm(model: InverseDynamics, data: PolicyData, spec: TrainSpec, log: Callable[[str], None] = print,
+              track: Track | None = None) -> list[float]:
     torch.manual_seed(spec.seed)
     rng = np.random.default_rng(spec.seed)
     opt = torch.optim.AdamW(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay)
@@ -33,7 +34,8 @@ def train_idm(model: InverseDynamics, data: PolicyData, spec: TrainSpec, log: Ca
     losses: list[float] = []
     start = time.time()
     model.train()
-    for step in tqdm(range(spec.steps), desc="idm"):
+    bar = tqdm(range(spec.steps), desc="idm")
+    for step in bar:
         loss = model.loss(*idm_batch(data, spec.batch, model.cfg.horizon, rng))
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -41,7 +43,10 @@ def train_idm(model: InverseDynamics, data: PolicyData, spec: TrainSpec, log: Ca
         opt.step()
         sched.step()
         losses.append(float(loss.detach()))
+        if track is not None:
+            track(step, {"loss": losses[-1], "lr": sched.get_last_lr()[0]})
         if step % spec.log_every == 0 or step == spec.steps - 1:
+            bar.set_postfix_str(f"loss {np.mean(losses[-50:]):.4f}", refresh=False)
             log(f"idm step {step} loss {np.mean(losses[-50:]):.4f} ({time.time() - start:.0f}s)")
     model.eval()
     return losses

@@ -18,10 +18,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from tqdm import tqdm
+
 from dreamfoca.errors import UserFacingError
+from dreamfoca.tracking import Track
 
 SUPPORTED = ("act",)
 _LOG_LINE = re.compile(r"step:(\S+) .*?updt_s:([0-9.]+) data_s:([0-9.]+)")
+_LOSS_LINE = re.compile(r"step:(\S+) .*?loss:([-+0-9.eE]+)(?: grdn:([-+0-9.eE]+))?(?: lr:([-+0-9.eE]+))?")
 
 
 class LeRobotTrainError(UserFacingError, RuntimeError):
@@ -52,6 +56,8 @@ class PeerSpec:
     num_workers: int = 1
     device: str = "cpu"
     extra_args: list[str] = field(default_factory=list)
+    wandb_project: str = ""     # non-empty: lerobot-train logs to Weights & Biases (wandb_mode), else it does not
+    wandb_mode: str = "offline"
 
     def args(self) -> list[str]:
         if self.policy not in SUPPORTED:
@@ -65,6 +71,7 @@ class PeerSpec:
             "--dataset.video_backend=pyav",
             f"--policy.type={self.policy}", f"--policy.device={self.device}", "--policy.push_to_hub=false",
             "--policy.pretrained_backbone_weights=null",
+            f"--policy.input_features={json.dumps(policy_input_features(self.dataset_root))}",
             f"--policy.optimizer_lr={self.lr}", f"--policy.optimizer_lr_backbone={self.lr}",
             f"--policy.chunk_size={self.chunk_size}", f"--policy.n_action_steps={self.n_action_steps}",
             f"--policy.dim_model={self.dim_model}", f"--policy.n_heads={self.n_heads}",
@@ -73,9 +80,34 @@ class PeerSpec:
             f"--policy.n_vae_encoder_layers={self.n_vae_encoder_layers}",
             f"--batch_size={self.batch}", f"--steps={self.steps}", f"--seed={self.seed}",
             f"--save_freq={min(self.save_freq, self.steps)}", f"--log_freq={max(1, min(self.log_freq, self.steps))}",
-            "--eval_freq=0", f"--num_workers={self.num_workers}", "--wandb.enable=false",
+            "--eval_freq=0", f"--num_workers={self.num_workers}", *self.wandb_args(),
             f"--output_dir={self.output_dir}", *self.extra_args,
         ]
+
+
+    def wandb_args(self) -> list[str]:
+        if not self.wandb_project:
+            return ["--wandb.enable=false"]
+        return ["--wandb.enable=true", f"--wandb.project={self.wandb_project}", f"--wandb.mode={self.wandb_mode}",
+                "--wandb.disable_artifact=true"]
+
+
+def policy_input_features(dataset_root: Path) -> dict[str, dict]:
+    """The inputs a LeRobot policy may take from our dataset: the cameras and `observation.state`.
+
+    LeRobot would otherwise make every `observation.*` feature a STATE input, `observation.roi.*` included; those
+    boxes are training-time annotations (the grounder's or the simulator's) that no environment provides, so a
+    policy that read them could not run. Shapes as LeRobot's policy features: images channel-first.
+    """
+    info = json.loads((Path(dataset_root) / "meta" / "info.json").read_text())
+    out = {}
+    for key, ft in info["features"].items():
+        if ft["dtype"] in ("video", "image"):
+            h, w, c = ft["shape"]
+            out[key] = {"type": "VISUAL", "shape": [c, h, w]}
+        elif key == "observation.state":
+            out[key] = {"type": "STATE", "shape": list(ft["shape"])}
+    return out
 
 
 def matched_budget(policy_steps: int, policy_batch: int, peer_steps: int = 0, peer_batch: int = 0) -> tuple[int, int]:
@@ -113,18 +145,53 @@ def last_checkpoint(output_dir: Path) -> tuple[Path, int] | None:
     return model, int(json.loads(step_file.read_text())["step"])
 
 
+def _step(text: str) -> int:
+    """lerobot's `format_big_number`: 950, 1K, 1.5K, 2M."""
+    scale = {"K": 1_000, "M": 1_000_000, "B": 1_000_000_000}.get(text[-1:], 1)
+    return round(float(text[:-1] if scale > 1 else text) * scale)
+
+
 def parse_update_seconds(log_text: str) -> list[tuple[int, float, float]]:
     """(step, update seconds, data seconds) per `lerobot-train` log line (averages over its log interval)."""
-    out = []
-    for m in _LOG_LINE.finditer(log_text):
-        step = m.group(1)
-        step = int(float(step[:-1]) * 1000) if step.endswith("K") else int(step)
-        out.append((step, float(m.group(2)), float(m.group(3))))
-    return out
+    return [(_step(m.group(1)), float(m.group(2)), float(m.group(3))) for m in _LOG_LINE.finditer(log_text)]
 
 
-def train(spec: PeerSpec, log_path: Path) -> tuple[Path, dict]:
-    """Run (or resume, or skip if finished) `lerobot-train`; returns the final pretrained_model dir and timing."""
+def parse_progress(line: str) -> tuple[int, dict[str, float]] | None:
+    """(step, {loss, grad_norm, lr}) from one `lerobot-train` log line, or None for other lines."""
+    m = _LOSS_LINE.search(line)
+    if m is None:
+        return None
+    values = {"loss": float(m.group(2))}
+    if m.group(3):
+        values["grad_norm"] = float(m.group(3))
+    if m.group(4):
+        values["lr"] = float(m.group(4))
+    return _step(m.group(1)), values
+
+
+def _run_forwarding(cmd: list[str], log_path: Path, steps: int, initial: int, track: Track | None) -> int:
+    """Run `cmd`, every output line to `log_path`; its training progress to a console bar and to `track`."""
+    with open(log_path, "a") as log, tqdm(total=steps, initial=initial, desc="lerobot-train") as bar:
+        log.write(f"$ {' '.join(cmd)}\n")
+        log.flush()
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=offline_env(), text=True,
+                                errors="replace", bufsize=1)
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            log.write(line)
+            progress = parse_progress(line)
+            if progress is not None:
+                step, values = progress
+                bar.update(max(0, step - bar.n))
+                bar.set_postfix_str(f"loss {values['loss']:.4f}", refresh=False)
+                if track is not None:
+                    track(step, values)
+        return proc.wait()
+
+
+def train(spec: PeerSpec, log_path: Path, track: Track | None = None) -> tuple[Path, dict]:
+    """Run (or resume, or skip if finished) `lerobot-train`; returns the final pretrained_model dir and timing.
+    Its log goes to `log_path`; the logged steps show as a console progress bar and go to `track`."""
     done = last_checkpoint(spec.output_dir)
     if done is not None and done[1] >= spec.steps:
         return done[0], {"resumed_from": done[1], "train_seconds": 0.0}
@@ -139,10 +206,7 @@ def train(spec: PeerSpec, log_path: Path) -> tuple[Path, dict]:
         resumed = 0
     log_path.parent.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    with open(log_path, "a") as log:
-        log.write(f"$ {' '.join(cmd)}\n")
-        log.flush()
-        rc = subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=offline_env()).returncode
+    rc = _run_forwarding(cmd, log_path, spec.steps, resumed, track)
     seconds = time.time() - start
     finished = last_checkpoint(spec.output_dir)
     if rc != 0 or finished is None or finished[1] < spec.steps:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
+import re
 import shutil
 import time
 from collections.abc import Callable
@@ -22,6 +23,7 @@ from omegaconf import DictConfig, OmegaConf
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.distributed import barrier, world
 from dreamfoca.pipeline.config import select
+from dreamfoca.tracking import Tracker, make_tracker
 
 log = logging.getLogger("dreamfoca")
 
@@ -61,6 +63,7 @@ class StageContext:
     inputs: dict[str, Path]
     workers: int = 1
     logger: logging.Logger = field(default_factory=lambda: log)
+    tracker: Tracker = field(default_factory=Tracker)  # experiment logger (runtime `tracking:` keys)
 
 
 RULES: dict[str, Rule] = {}
@@ -188,22 +191,45 @@ def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> N
             if p.status in ("forced", "stale") and p.out_dir.exists():
                 shutil.rmtree(p.out_dir)
             p.out_dir.mkdir(parents=True, exist_ok=True)
+            sweep_temporaries(p.out_dir)
         barrier()
         if rank == 0 or p.rule.distributed:
             _run_stage(p, cfg, dirs, workers, rank)
         barrier()
 
 
+# `atomic.atomic_path` temp files (`.NAME.tmpPID[.suffix]`) and the old copy of a dataset being replaced
+# (`.NAME.oldPID`): what a killed writer leaves behind, never a finished output
+_TEMPORARY = re.compile(r"^\..+\.(tmp|old)\d+(\.[^.]+)?$")
+
+
+def sweep_temporaries(out_dir: Path) -> list[Path]:
+    """Remove what killed writers left in a stage dir about to (re)run; the resumable caches stay."""
+    swept = [p for p in out_dir.rglob(".*") if _TEMPORARY.match(p.name)]
+    for p in swept:
+        if p.is_dir():
+            shutil.rmtree(p, ignore_errors=True)
+        else:
+            p.unlink(missing_ok=True)
+    return swept
+
+
 def _run_stage(p: PlannedStage, cfg: DictConfig, dirs: dict[str, Path], workers: int, rank: int) -> None:
     needs = p.rule.needs_for(cfg)
     logger = _file_logger(p.out_dir, p.rule.name) if rank == 0 else logging.getLogger(f"dreamfoca.rank{rank}")
-    ctx = StageContext(rule=p.rule, cfg=select(cfg, [*p.rule.keys, *p.rule.runtime_keys]), out_dir=p.out_dir,
-                       inputs={n: dirs[n] for n in needs}, workers=workers, logger=logger)
+    view = select(cfg, [*p.rule.keys, *p.rule.runtime_keys])
+    tracker = make_tracker(cfg.get("tracking") if rank == 0 else None, p.out_dir.parents[1], p.rule.name, p.hash,
+                           OmegaConf.to_container(view, resolve=True))
+    ctx = StageContext(rule=p.rule, cfg=view, out_dir=p.out_dir, inputs={n: dirs[n] for n in needs},
+                       workers=workers, logger=logger, tracker=tracker)
     if rank == 0:
         log.info("run %s -> %s", p.rule.name, p.out_dir)
         ctx.logger.info("start %s %s", p.rule.name, p.hash)
     start = time.time()
-    p.rule.run(ctx)
+    try:
+        p.rule.run(ctx)
+    finally:
+        tracker.close()
     if rank != 0:
         return
     missing = [o for o in p.rule.outputs if not (p.out_dir / o).exists()]

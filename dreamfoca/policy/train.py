@@ -26,6 +26,7 @@ from dreamfoca.errors import UserFacingError
 from dreamfoca.policy.data import FutureSpec, Mixture, PolicyData
 from dreamfoca.policy.losses import LossWeights, PolicyObjective
 from dreamfoca.policy.model import VLA
+from dreamfoca.tracking import Track
 
 
 class TrainingDiverged(UserFacingError, RuntimeError):
@@ -77,8 +78,9 @@ def lr_lambda(spec: TrainSpec) -> Callable[[int], float]:
 
 def train_policy(model: VLA, data: PolicyData | Mixture, spec: TrainSpec, terms: frozenset[str], weights: LossWeights,
                  future: FutureSpec | None, state_path: Path | None, log: Callable[[str], None] = print,
-                 desc: str = "policy") -> dict[str, list[float]]:
-    """Train every parameter of `model` in place; returns per-step loss curves (per term)."""
+                 desc: str = "policy", track: Track | None = None) -> dict[str, list[float]]:
+    """Train every parameter of `model` in place; returns per-step loss curves (per term). `track` receives
+    every step's losses and learning rate (an experiment logger, see `dreamfoca.tracking`)."""
     rank, size = world()
     params = list(model.parameters())
     opt = make_optimizer(params, spec)
@@ -101,8 +103,8 @@ def train_policy(model: VLA, data: PolicyData | Mixture, spec: TrainSpec, terms:
         net = nn.parallel.DistributedDataParallel(net, find_unused_parameters=True)
     model.train()
     started = time.time()
-    for step in tqdm(range(start_step, spec.steps), desc=desc, initial=start_step, total=spec.steps,
-                     disable=rank != 0):
+    bar = tqdm(range(start_step, spec.steps), desc=desc, initial=start_step, total=spec.steps, disable=rank != 0)
+    for step in bar:
         batch = data.sample(spec.batch, rng, model.cfg.chunk, future)
         losses = net(batch)
         if not torch.isfinite(losses["total"]):
@@ -115,8 +117,11 @@ def train_policy(model: VLA, data: PolicyData | Mixture, spec: TrainSpec, terms:
         for k, v in losses.items():
             history.setdefault(k, []).append(float(v.detach()))
         done = step + 1
+        if track is not None and rank == 0:
+            track(step, {k: v[-1] for k, v in history.items()} | {"lr": sched.get_last_lr()[0]})
         if rank == 0 and (step % spec.log_every == 0 or done == spec.steps):
             recent = ", ".join(f"{k} {np.mean(v[-50:]):.4f}" for k, v in history.items())
+            bar.set_postfix_str(recent, refresh=False)
             log(f"{desc} step {step} {recent} ({time.time() - started:.0f}s)")
         if state_path is not None and (done % spec.checkpoint_every == 0 or done == spec.steps):
             _checkpoint(model, opt, sched, rng, history, done, state_path, rank, size)

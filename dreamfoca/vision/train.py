@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 from tqdm import tqdm
 
+from dreamfoca.tracking import Track
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig, to_tensor
 
 
@@ -20,7 +21,8 @@ def foreground_weight(images: torch.Tensor, mean_image: torch.Tensor) -> torch.T
 
 
 def train_vision(frames: np.ndarray, cfg: VisionConfig, steps: int, batch: int = 64, lr: float = 2e-3,
-                 seed: int = 0, log: Callable[[str], None] | None = None) -> tuple[FrozenVision, list[float]]:
+                 seed: int = 0, log: Callable[[str], None] | None = None, track: Track | None = None
+                 ) -> tuple[FrozenVision, list[float]]:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = FrozenVision(cfg)
@@ -31,7 +33,8 @@ def train_vision(frames: np.ndarray, cfg: VisionConfig, steps: int, batch: int =
     losses: list[float] = []
     start = time.time()
     model.train()
-    for step in tqdm(range(steps), desc="pretrain V"):
+    bar = tqdm(range(steps), desc="pretrain V")
+    for step in bar:
         x = to_tensor(frames[rng.integers(0, len(frames), batch)])
         recon = model.decoder(model.encoder(x))
         w = foreground_weight(x, mean_image)
@@ -41,6 +44,10 @@ def train_vision(frames: np.ndarray, cfg: VisionConfig, steps: int, batch: int =
         opt.step()
         sched.step()
         losses.append(loss.item())
+        if track is not None:
+            track(step, {"loss": losses[-1], "lr": sched.get_last_lr()[0]})
+        if step % 200 == 0 or step == steps - 1:
+            bar.set_postfix_str(f"loss {np.mean(losses[-50:]):.5f}", refresh=False)
         if log and (step % 200 == 0 or step == steps - 1):
             log(f"V step {step} loss {np.mean(losses[-50:]):.5f} ({time.time() - start:.0f}s)")
     model.eval()

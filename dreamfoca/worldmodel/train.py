@@ -10,6 +10,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from dreamfoca.tracking import Track
 from dreamfoca.worldmodel.model import VideoModel
 
 
@@ -81,7 +82,7 @@ def flow_loss(model: VideoModel, z0, residual, prompts, sigma, grounding=None,
 
 def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int = 32,
                       lr: float = 1e-3, seed: int = 0, log: Callable[[str], None] | None = None,
-                      desc: str = "video model") -> list[float]:
+                      desc: str = "video model", track: Track | None = None) -> list[float]:
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     params = [p for p in model.parameters() if p.requires_grad]
@@ -90,7 +91,8 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
     losses: list[float] = []
     start = time.time()
     model.train()
-    for step in tqdm(range(steps), desc=desc):
+    bar = tqdm(range(steps), desc=desc)
+    for step in bar:
         loss = flow_loss(model, *make_batch(episodes, model, batch, rng))
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -98,6 +100,10 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
         opt.step()
         sched.step()
         losses.append(loss.item())
+        if track is not None:
+            track(step, {"loss": losses[-1], "lr": sched.get_last_lr()[0]})
+        if step % 100 == 0 or step == steps - 1:
+            bar.set_postfix_str(f"loss {np.mean(losses[-50:]):.4f}", refresh=False)
         if log and (step % 100 == 0 or step == steps - 1):
             log(f"{desc} step {step} loss {np.mean(losses[-50:]):.4f} ({time.time() - start:.0f}s)")
     model.eval()
