@@ -11,6 +11,7 @@ under `name/metric`. Nothing is created until a loop writes its first value.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +43,8 @@ class Tracker:
             else:
                 import wandb
 
+                if self.wandb_mode == "offline":  # offline means nothing leaves the machine, crash reports included
+                    os.environ.setdefault("WANDB_ERROR_REPORTING", "false")
                 self._sink = wandb.init(project=self.project, name=self.run_name, dir=str(self.log_dir),
                                         mode=self.wandb_mode, config=self.config, reinit="finish_previous")
         return self._sink

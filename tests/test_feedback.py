@@ -118,3 +118,15 @@ def test_dataset_writing_shows_progress_and_no_encoder_log(tmp_path):
     assert done.stdout.strip().endswith("3")
     assert "demo set: 100%" in done.stderr and "3/3" in done.stderr
     assert "Svt[" not in done.stderr and "Map:" not in done.stderr
+
+
+def test_wandb_backend_writes_an_offline_run(tmp_path, monkeypatch):
+    monkeypatch.setenv("WANDB_SILENT", "true")
+    tracker = Tracker(backend="wandb", log_dir=tmp_path / "wb", run_name="idm-abc", config={"idm": {"steps": 3}})
+    track = tracker.writer("idm")
+    for step in range(3):
+        track(step, {"loss": 1.0 / (step + 1)})
+    tracker.close()
+    (run,) = (tmp_path / "wb" / "wandb").glob("offline-run-*/run-*.wandb")  # offline: nothing left the machine
+    blob = run.read_bytes()
+    assert b"idm/loss" in blob and b"idm-abc" in blob

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -285,7 +286,7 @@ def _write_bag(frames: dict, path: Path, kind: str, start_ns: int = START_NS) ->
     return path
 
 
-@pytest.mark.parametrize("kind", ["rosbag2", "db3", "ros1"])
+@pytest.mark.parametrize("kind", ["rosbag2", "db3", "bare_db3", "ros1"])
 def test_rosbag2_folder_db3_file_and_ros1_bag_import_like_mcap(source, tmp_path, kind):
     """Recordings written by `rosbags` (not by this project) import to the same episode the dataset holds."""
     ref = source["frames"][0]
@@ -295,6 +296,8 @@ def test_rosbag2_folder_db3_file_and_ros1_bag_import_like_mcap(source, tmp_path,
         folder = _write_bag(ref, tmp_path / "ep0_bag", "rosbag2")
         assert (folder / "metadata.yaml").is_file()
         rec = folder if kind == "rosbag2" else next(folder.glob("*.db3"))
+        if kind == "bare_db3":  # the storage file alone, its metadata.yaml left behind
+            rec = Path(shutil.copy(rec, tmp_path / "alone.db3"))
     out = tmp_path / "ds"
     assert main(["import", "--out", str(out), str(rec)]) == 0
     ds = open_dataset(out, required=["observation.state", "action"])
