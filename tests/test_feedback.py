@@ -130,3 +130,16 @@ def test_wandb_backend_writes_an_offline_run(tmp_path, monkeypatch):
     (run,) = (tmp_path / "wb" / "wandb").glob("offline-run-*/run-*.wandb")  # offline: nothing left the machine
     blob = run.read_bytes()
     assert b"idm/loss" in blob and b"idm-abc" in blob
+
+
+def test_preview_videos_are_written_without_encoder_statistics(tmp_path):
+    code = ("import numpy as np; from dreamfoca.data.preview import write_preview_mp4;"
+            "f = np.zeros((12, 64, 64, 3), np.uint8); f[:, 20:40, 20:40] = 200;"
+            "write_preview_mp4({'agentview': f, 'wrist': f}, 'clip.mp4', 10)")
+    done = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr[-2000:]
+    import av
+
+    with av.open(str(tmp_path / "clip.mp4")) as c:
+        assert sum(1 for _ in c.decode(video=0)) == 12
+    assert "libx264" not in done.stderr and "kb/s" not in done.stderr, done.stderr[-500:]

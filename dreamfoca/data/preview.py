@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import av
@@ -42,10 +44,23 @@ def frame_grid(frames: list[np.ndarray], cols: int) -> np.ndarray:
     return grid
 
 
+@contextmanager
+def quiet_ffmpeg() -> Iterator[None]:
+    """FFmpeg's errors only while encoding: libx264 prints ~10 statistics lines per file at its info level."""
+    import av.logging
+
+    before = av.logging.get_level()
+    av.logging.set_level(av.logging.ERROR)
+    try:
+        yield
+    finally:
+        av.logging.set_level(before)
+
+
 def write_preview_mp4(frames: dict[str, np.ndarray], path, fps: int, scale: int = 3) -> None:
     """Side-by-side agentview | wrist video, upscaled for viewing (H.264)."""
     both = np.concatenate([frames[c] for c in CAMERAS], axis=2).repeat(scale, 1).repeat(scale, 2)
-    with atomic_path(path, keep_suffix=True) as tmp, av.open(str(tmp), "w") as out:
+    with quiet_ffmpeg(), atomic_path(path, keep_suffix=True) as tmp, av.open(str(tmp), "w") as out:
         stream = out.add_stream("libx264", rate=fps)
         stream.width, stream.height, stream.pix_fmt = both.shape[2], both.shape[1], "yuv420p"
         for f in both:
