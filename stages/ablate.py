@@ -15,6 +15,7 @@ from pathlib import Path
 from omegaconf import DictConfig, OmegaConf
 
 from dreamfoca.atomic import write_text_atomic
+from dreamfoca.eval.paired import read_trials
 from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
 from dreamfoca.pipeline.config import ConfigError, closest, training_seed
 from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, execute, plan, register, write_json_atomic
@@ -27,6 +28,8 @@ METHODS: dict[str, tuple[str, dict]] = {
     "foca_full": ("FOCA(full)", {"evaluate.policy": "foca", "foca.losses": "fm+exp+imp"}),
     "act": ("LeRobot ACT (peer)", {}),
 }
+# paired comparisons in report.md (A against B), where the grid has both
+PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp")]
 # methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)
 CELL_STAGE = {"act": "peer"}
 SECTIONS = ("seed", "train_seed", "regime", "seeds", "sim", "demos", "play", "eval", "annotate", "vision",
@@ -79,11 +82,13 @@ def run(ctx: StageContext) -> None:
     methods = list(c.ablate.methods)
     regimes = list(c.ablate.regimes) or [c.regime]
     rows, cells = [], []
+    trials: dict[tuple[str, int], dict] = {}
     for m, g, seed, overrides, cfg, planned in grid(c, ctx.out_dir.parents[1]):
         ctx.logger.info("cell %s regime %s seed %s: %s", m, g, seed, _statuses(planned))
         execute(planned, cfg)
         ev = planned[-1].out_dir
         metrics = json.loads((ev / "metrics.json").read_text())
+        trials.setdefault((m, g), {}).update({(seed, *k): v for k, v in read_trials(ev).items()})
         cells.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
                       "evaluate_dir": str(ev), "policy_dir": metrics["policy_dir"],
                       "trials": metrics["trials"], "successes": metrics["successes"],
@@ -96,7 +101,8 @@ def run(ctx: StageContext) -> None:
     labels = {m: METHODS[m][0] for m in methods}
     write_results_csv(rows, ctx.out_dir / "results.csv")
     bar_plots(rows, methods, labels, regimes, ctx.out_dir)
-    write_text_atomic(ctx.out_dir / "report.md", render_report(rows, methods, labels, regimes, cells))
+    write_text_atomic(ctx.out_dir / "report.md", render_report(rows, methods, labels, regimes, cells,
+                                                                    trials, PAIRS))
     write_json_atomic(ctx.out_dir / "cells.json", cells)
 
 

@@ -97,6 +97,13 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
         assert f"| {label} |" in report
     for c in cells:
         assert c["evaluate_dir"] in report
+    # every method against the baseline on the same trials, and FOCA(D.G.) against FOCA(Imp)
+    paired = [ln for ln in report.split("## Paired differences")[1].split("\n## ")[0].splitlines()
+              if ln.startswith("| ") and "verdict" not in ln]
+    assert [ln.split(" | ")[:2] for ln in paired] == [
+        ["| IGM (DreamGen)", "baseline"], ["| FOCA(Imp)", "baseline"], ["| FOCA(D.G.)", "baseline"],
+        ["| FOCA(full)", "baseline"], ["| FOCA(D.G.)", "FOCA(Imp)"]]
+    assert all(any(v in ln for v in ("better", "worse", "not separated")) and "| 50 |" in ln for ln in paired)
     # compute: each cell lists the stages it planned with the seconds their done.json recorded; the total counts
     # every distinct stage dir once (shared upstream stages are not double-counted)
     for c in cells:

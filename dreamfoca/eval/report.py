@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from dreamfoca.atomic import write_text_atomic
+from dreamfoca.eval.paired import Trials, paired_difference, seeds_needed
 from dreamfoca.eval.plots import _save, plt
 from dreamfoca.eval.stats import wilson_interval
 
@@ -32,13 +33,21 @@ def cell_means(rows: list[dict]) -> dict[tuple[str, int], dict[int, float]]:
     return {k: {s: float(np.mean(v)) for s, v in seeds.items()} for k, seeds in out.items()}
 
 
+def seed_std(values: list[float]) -> float:
+    """Sample std over training seeds (ddof = 1); 0 for a single seed."""
+    return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
+
+
 def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], regimes: list[int],
-                  cells: list[dict]) -> str:
+                  cells: list[dict], trials: dict[tuple[str, int], Trials] | None = None,
+                  pairs: list[tuple[str, str]] = ()) -> str:
+    """`trials` ((method, regime) -> per-trial successes) and `pairs` ((a, b): a against b) add the paired
+    differences; pairs naming a method the grid lacks are left out."""
     means = cell_means(rows)
     lines = ["# dreamfoca ablation", "",
              "Closed-loop success on held-out initial states (disjoint from every demo and play seed). Each number is "
-             "the mean over tasks of per-task success; ± is the std over training seeds (every seed listed); the "
-             "Wilson 95% interval pools all trials of a cell.", "",
+             "the mean over tasks of per-task success; ± is the sample std over training seeds (ddof = 1, every "
+             "seed listed); the Wilson 95% interval pools all trials of a cell.", "",
              "## Headline (mean success over tasks)", "",
              "| method | " + " | ".join(f"regime {g}%" for g in regimes) + " |",
              "|---|" + "---|" * len(regimes)]
@@ -54,8 +63,10 @@ def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], 
             k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
             lo, hi = wilson_interval(k, n)
             listed = ", ".join(f"s{s}: {v:.3f}" for s, v in sorted(seeds.items()))
-            cols.append(f"{np.mean(vals):.3f} ± {np.std(vals):.3f} [{lo:.2f}, {hi:.2f}] ({listed})")
+            cols.append(f"{np.mean(vals):.3f} ± {seed_std(vals):.3f} [{lo:.2f}, {hi:.2f}] ({listed})")
         lines.append(f"| {labels[m]} | " + " | ".join(cols) + " |")
+    if trials:
+        lines += paired_section(trials, [(a, b) for a, b in pairs if a in methods and b in methods], labels, regimes)
     for g in regimes:
         tasks = sorted({r["task"] for r in rows if r["regime"] == g})
         lines += ["", f"## Per task, regime {g}% (success rate, mean over seeds)", "",
@@ -75,6 +86,33 @@ def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], 
                      f"`{c['policy_dir']}` | {c['trials']} | {c['successes']} |")
     lines += compute_section(cells, labels)
     return "\n".join(lines) + "\n"
+
+
+def paired_section(trials: dict[tuple[str, int], Trials], pairs: list[tuple[str, str]], labels: dict[str, str],
+                   regimes: list[int], effect: float = 0.03) -> list[str]:
+    """The paired-difference table (see `dreamfoca.eval.paired`) and how many seeds would separate `effect`."""
+    lines = ["", "## Paired differences (the same trials: training seed x task x initial state)", "",
+             "Difference in mean success, A − B, in points; 95 % interval from a stratified bootstrap (10 000 "
+             "resamples of the trials inside each training seed x task stratum, the same trials for both); "
+             f"verdict at 95 %. The last column is the training seeds a two-sided 95 % test would need to detect "
+             f"a {100 * effect:.0f}-point difference with 80 % power, from the measured within-trial and "
+             "seed-to-seed variances, at this grid's trials per task and at 50 per task (LIBERO's standard).", "",
+             "| A | B | regime | A − B (pts) | 95 % interval | per seed | verdict | paired trials | "
+             f"seeds for {100 * effect:.0f} pts (now / 50 per task) |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for g in regimes:
+        for a, b in pairs:
+            if (a, g) not in trials or (b, g) not in trials:
+                continue
+            p = paired_difference(trials[(a, g)], trials[(b, g)])
+            tasks = len({k[1] for k in trials[(a, g)]})
+            per_task = p.trials // max(1, tasks * len(p.per_seed))
+            need = [seeds_needed(p, effect, n, tasks) for n in (per_task, 50)]
+            need_s = " / ".join("–" if n is None else str(n) for n in need)
+            per_seed = ", ".join(f"s{s}: {100 * v:+.1f}" for s, v in p.per_seed.items())
+            lines.append(f"| {labels[a]} | {labels[b]} | {g} | {100 * p.diff:+.1f} | [{100 * p.lo:+.1f}, "
+                         f"{100 * p.hi:+.1f}] | {per_seed} | {p.verdict} | {p.trials} | {need_s} |")
+    return lines
 
 
 def compute_section(cells: list[dict], labels: dict[str, str]) -> list[str]:
@@ -111,7 +149,7 @@ def bar_plots(rows: list[dict], methods: list[str], labels: dict[str, str], regi
     width = 0.8 / len(methods)
     for j, m in enumerate(methods):
         mu = [np.mean(list(means.get((m, g), {0: np.nan}).values())) for g in regimes]
-        sd = [np.std(list(means.get((m, g), {0: np.nan}).values())) for g in regimes]
+        sd = [seed_std(list(means.get((m, g), {0: np.nan}).values())) for g in regimes]
         ax.bar(np.arange(len(regimes)) + j * width, mu, width, yerr=sd, capsize=3, label=labels[m])
     ax.set_xticks(np.arange(len(regimes)) + 0.4 - width / 2, [f"{g}% demos" for g in regimes])
     ax.set_ylabel("mean success")
