@@ -126,7 +126,10 @@ def run_igm(ctx: StageContext) -> None:
     c = ctx.cfg
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
     n, label_info = pseudo_label(ctx, vision, vision_hash)
-    pseudo = load_policy_data(ctx.out_dir / "pseudo_dataset", vision, vision_hash, feature_cache(ctx))
+    # the pseudo-labelled rows hold each keyframe over `stride` control steps: a sample starts only on a keyframe,
+    # so its action chunk a_c.. is the one the IDM labelled from that very frame
+    pseudo = load_policy_data(ctx.out_dir / "pseudo_dataset", vision, vision_hash, feature_cache(ctx),
+                              sample_stride=label_info["stride"])
     real = load_policy_data(ctx.inputs["demos"] / "dataset", vision, vision_hash, feature_cache(ctx),
                             episodes=regime_episodes(ctx.inputs["demos"], c.regime))
     frac = c.igm.synthetic_fraction
@@ -146,7 +149,7 @@ register(Rule(
     outputs=("idm.pt", "metrics.json", "loss.png")))
 register(Rule(
     name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"),
-    version="3",  # 3: fused AdamW
+    version="4",
     dynamic_needs=adaptation_needs("pretrain", "demos", "synthesize", "idm"),
     doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
     keys=("seed", "train_seed", "regime", "vision.channels", "sim.image_size", "policy.hidden", "policy.heads",

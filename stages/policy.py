@@ -203,33 +203,33 @@ def adaptation_needs(*base: str, scratch_extra: tuple[str, ...] = ()):
 
 
 register(Rule(
-    name="pretrain_policy", run=run_pretrain_policy, needs=("pretrain", "play"), version="3",  # 3: fused AdamW
+    name="pretrain_policy", run=run_pretrain_policy, needs=("pretrain", "play"), version="3",
     doc="the base VLA (no FOCA tokens) trained on play with the flow-matching loss",
     keys=(*POLICY_KEYS, "vision.channels", "policy.pretrain_steps", "policy.pretrain_lr"),
     runtime_keys=("policy.checkpoint_every",),
     outputs=OUTPUTS))
 register(Rule(
-    name="baseline", run=run_baseline, needs=("pretrain", "demos", "pretrain_policy"), version="3",  # 3: fused AdamW
+    name="baseline", run=run_baseline, needs=("pretrain", "demos", "pretrain_policy"), version="3",
     dynamic_needs=adaptation_needs("pretrain", "demos"),
     doc="the pi0-like baseline: flow matching only, on the regime's real demos",
     keys=(*POLICY_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
-    name="foca", run=run_foca, needs=("pretrain", "demos", "pretrain_policy"), version="3",  # 3: fused AdamW
+    name="foca", run=run_foca, needs=("pretrain", "demos", "pretrain_policy"), version="4",
     dynamic_needs=adaptation_needs("pretrain", "demos"),
     doc="FOCA on real demos only (foca.losses: fm+imp | fm+exp | fm+exp+imp)",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "policy.init", "foca.losses",
           "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
-    name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="3",  # 3: fused AdamW
+    name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="4",
     dynamic_needs=adaptation_needs("pretrain", "synthesize", scratch_extra=("demos",)),
     doc="FOCA phase 1: implicit (+ explicit) future losses on synthetic videos only, no action loss",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "phase1.steps", "phase1.losses", "policy.init",
           "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
 register(Rule(
-    name="phase2", run=run_phase2, needs=("pretrain", "demos", "phase1"), version="3",  # 3: fused AdamW
+    name="phase2", run=run_phase2, needs=("pretrain", "demos", "phase1"), version="4",
     doc="FOCA phase 2: from phase 1, co-train on the regime's real demos (phase2.losses)",
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "phase2.losses", "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))

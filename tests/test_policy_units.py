@@ -266,3 +266,56 @@ def test_policy_config_takes_foca_sizes_from_the_config_and_only_for_enabled_ter
     imp_only = policy_config(cfg, frozenset({"fm", "imp"}))
     assert (imp_only.n_exp, imp_only.implicit) == (0, True)
     assert policy_config(cfg).n_exp == 0 and not policy_config(cfg).implicit
+
+
+def _rows(lengths: list[int], row_steps: int = 1, sample_stride: int = 1):
+    from dreamfoca.policy.data import PolicyData
+
+    n = sum(lengths)
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    return PolicyData(grids=torch.arange(n, dtype=torch.float32).view(n, 1, 1, 1, 1).expand(n, 2, 1, 1, 1),
+                      state=torch.zeros(n, 4), action=torch.zeros(n, 4), roi=None, starts=starts,
+                      ends=starts + np.asarray(lengths), instructions=[f"t{i}" for i in range(len(lengths))],
+                      task_ids=np.arange(len(lengths)), row_steps=row_steps, sample_stride=sample_stride)
+
+
+def test_plain_sampling_is_uniform_over_frames_as_before():
+    """Stride 1 and no future: the same draws as sampling an episode by length, then a frame in it."""
+    from dreamfoca.policy.data import sample_frames
+
+    data = _rows([7, 3, 12, 5])
+    ep, t = sample_frames(data, 500, np.random.default_rng(4))
+    rng = np.random.default_rng(4)
+    ref_ep = np.searchsorted(data.ends, rng.integers(0, data.frames, 500), side="right")
+    ref_t = data.starts[ref_ep] + (rng.random(500) * (data.ends[ref_ep] - data.starts[ref_ep])).astype(np.int64)
+    assert np.array_equal(ep, ref_ep) and np.array_equal(t, ref_t)
+
+
+def test_held_frame_rows_start_samples_only_on_their_own_frames():
+    from dreamfoca.policy.data import sample_frames
+
+    data = _rows([9, 4, 6], sample_stride=2)
+    ep, t = sample_frames(data, 4000, np.random.default_rng(0))
+    offsets = t - data.starts[ep]
+    assert set(np.unique(offsets % 2)) == {0} and (t < data.ends[ep]).all()
+    # every keyframe row is drawn, equally often: 5 + 2 + 3 of them
+    counts = np.bincount(t, minlength=data.frames)
+    keyrows = np.concatenate([np.arange(s, e, 2) for s, e in zip(data.starts, data.ends, strict=True)])
+    assert (counts[keyrows] > 0).all() and counts.sum() == counts[keyrows].sum()
+    assert counts[keyrows].min() > 0.6 * 4000 / len(keyrows)
+
+
+def test_future_frames_are_strictly_later_and_k_counts_control_steps():
+    from dreamfoca.policy.data import FutureSpec, sample_batch
+
+    for row_steps in (1, 2):
+        data = _rows([6, 2, 11], row_steps=row_steps)
+        b = sample_batch(data, 3000, np.random.default_rng(1), chunk=4, future=FutureSpec(gamma=0.5, k_max=4))
+        t = b.grids[:, 0, 0, 0, 0].long()
+        fut = b.future_grids[:, 0, 0, 0, 0, 0].long()
+        assert (fut > t).all()  # t+ > t, also at an episode's end
+        gap = (fut - t).numpy()
+        ends = np.array([data.ends[np.searchsorted(data.ends, x, side="right")] for x in t.numpy()])
+        free = (t.numpy() + 4 // row_steps) < ends - 1  # far enough from the end that nothing is clipped
+        # k in 1..4 control steps -> at most 4 rows at 10 Hz, at most 2 at 5 Hz
+        assert gap.max() <= 4 // row_steps and gap[free].max() == 4 // row_steps

@@ -18,7 +18,7 @@ import torch
 from dreamfoca.data.frames import episode_slices
 from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, DatasetError, open_dataset
 from dreamfoca.policy.foca import future_indices, sample_future_offsets
-from dreamfoca.sim.env import CAMERAS
+from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.vision.encoder import FrozenVision
 from dreamfoca.worldmodel.data import encoded_dataset
 
@@ -41,6 +41,8 @@ class PolicyData:
     ends: np.ndarray                  # (E,) one past its last frame
     instructions: list[str]           # (E,)
     task_ids: np.ndarray              # (E,) equal ids <=> equal instruction
+    row_steps: int = 1                # control steps between consecutive rows (synthetic videos: the stride)
+    sample_stride: int = 1            # only every n-th row of an episode starts a sample (its own frame)
 
     @property
     def frames(self) -> int:
@@ -55,9 +57,11 @@ class PolicyData:
 
 
 def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path,
-                     episodes: list[int] | None = None, need_actions: bool = True, need_roi: bool = False
-                     ) -> PolicyData:
-    """Read a LeRobot dataset (optionally a subset of its episodes) into a PolicyData."""
+                     episodes: list[int] | None = None, need_actions: bool = True, need_roi: bool = False,
+                     sample_stride: int = 1) -> PolicyData:
+    """Read a LeRobot dataset (optionally a subset of its episodes) into a PolicyData. The dataset's fps gives
+    `row_steps`; `sample_stride` > 1 marks rows that hold a frame over several control steps (a pseudo-labelled
+    video at control rate): samples then start only on the rows that carry their own frame."""
     required = [IMAGE_KEY.format(c) for c in CAMERAS]
     required += ["action", "observation.state"] if need_actions else []
     if need_roi:
@@ -95,7 +99,8 @@ def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_d
     return PolicyData(
         grids=torch.cat([latents[i] for i in picked]), state=column("observation.state"),
         action=column("action") if need_actions else None, roi=roi, starts=starts, ends=starts + lengths,
-        instructions=instructions, task_ids=instruction_ids(instructions))
+        instructions=instructions, task_ids=instruction_ids(instructions),
+        row_steps=max(1, round(CONTROL_HZ / ds.fps)), sample_stride=sample_stride)
 
 
 @dataclass(frozen=True)
@@ -117,17 +122,24 @@ class Batch:
     future_boxes: torch.Tensor | None = None  # (B, frames, views, 4)
 
 
-def sample_frames(data: PolicyData, batch: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(episode, global frame index) pairs: an episode drawn in proportion to its length, a frame in it."""
-    ep = np.searchsorted(data.ends, rng.integers(0, data.frames, batch), side="right")
-    t = data.starts[ep] + (rng.random(batch) * (data.ends[ep] - data.starts[ep])).astype(np.int64)
+def sample_frames(data: PolicyData, batch: int, rng: np.random.Generator, need_future: bool = False
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(episode, global frame index) pairs, uniform over the rows that may start a sample: every
+    `sample_stride`-th row of an episode, and (`need_future`) never its last row, so a future t+ > t exists."""
+    lengths = data.ends - data.starts - (1 if need_future else 0)
+    allowed = np.maximum(0, -(-lengths // data.sample_stride))
+    if allowed.sum() == 0:
+        raise DatasetError("no episode is long enough to sample from (a future frame needs two frames)")
+    cum = np.cumsum(allowed)  # with stride 1 and no future this is `ends`: the draws are the plain uniform ones
+    ep = np.searchsorted(cum, rng.integers(0, cum[-1], batch), side="right")
+    t = data.starts[ep] + (rng.random(batch) * allowed[ep]).astype(np.int64) * data.sample_stride
     return ep, t
 
 
 def sample_batch(data: PolicyData, batch: int, rng: np.random.Generator, chunk: int,
                  future: FutureSpec | None = None) -> Batch:
     """Uniform over frames; the action chunk a_t..a_{t+H-1} (masked past the end) and, for FOCA, futures."""
-    ep, t = sample_frames(data, batch, rng)
+    ep, t = sample_frames(data, batch, rng, need_future=future is not None)
     out = Batch(grids=data.grids[t], texts=[data.instructions[e] for e in ep],
                 task_ids=torch.from_numpy(data.task_ids[ep]))
     if data.action is not None:
@@ -138,8 +150,10 @@ def sample_batch(data: PolicyData, batch: int, rng: np.random.Generator, chunk: 
         out.action_valid = torch.from_numpy(valid)
         out.state = data.state[t]
     if future is not None:
+        # k counts control steps whatever the dataset's frame rate; in rows that is k / row_steps, at least 1
         k = sample_future_offsets(rng, batch, future.gamma, future.k_max)
-        fidx = future_indices(t, k, data.ends[ep] - 1, future.frames)
+        rows = np.maximum(1, np.rint(k / data.row_steps).astype(np.int64))
+        fidx = future_indices(t, rows, data.ends[ep] - 1, future.frames)
         out.future_grids = data.grids[fidx]
         out.future_boxes = data.roi[fidx] if data.roi is not None else torch.zeros(batch, future.frames,
                                                                                     data.grids.shape[1], 4)
@@ -154,6 +168,9 @@ def _cat_field(objs: list, name: str) -> torch.Tensor | None:
 
 def concat_data(parts: list[PolicyData]) -> PolicyData:
     """One PolicyData from several (e.g. play + demos for the IDM); instructions keep one id space."""
+    if len({(p.row_steps, p.sample_stride) for p in parts}) > 1:
+        raise DatasetError("datasets at different frame rates or sample strides cannot be concatenated; "
+                           "mix them with Mixture instead")
     offsets = np.cumsum([0] + [p.frames for p in parts[:-1]])
     instructions = [t for p in parts for t in p.instructions]
     shifted = list(zip(parts, offsets, strict=True))
@@ -161,7 +178,8 @@ def concat_data(parts: list[PolicyData]) -> PolicyData:
                       action=_cat_field(parts, "action"), roi=_cat_field(parts, "roi"),
                       starts=np.concatenate([p.starts + o for p, o in shifted]),
                       ends=np.concatenate([p.ends + o for p, o in shifted]),
-                      instructions=instructions, task_ids=instruction_ids(instructions))
+                      instructions=instructions, task_ids=instruction_ids(instructions),
+                      row_steps=parts[0].row_steps, sample_stride=parts[0].sample_stride)
 
 
 @dataclass
