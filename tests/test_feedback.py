@@ -117,7 +117,7 @@ def test_dataset_writing_shows_progress_and_no_encoder_log(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert done.stdout.strip().endswith("3")
     assert "demo set: 100%" in done.stderr and "3/3" in done.stderr
-    assert "Svt[" not in done.stderr and "Map:" not in done.stderr
+    assert "Svt[" not in done.stderr and "Map:" not in done.stderr and "[mp4 @" not in done.stderr
 
 
 def test_wandb_backend_writes_an_offline_run(tmp_path, monkeypatch):

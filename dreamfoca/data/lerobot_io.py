@@ -118,7 +118,7 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
     ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=feats, root=partial,
                                robot_type="dreamfoca_tabletop", use_videos=True)
     try:
-        with _quiet_datasets():
+        with _quiet_datasets(), quiet_ffmpeg():
             episodes_ = itertools.chain([] if first is None else [first], it)
             count = _write_episodes(ds, tqdm(episodes_, total=total, desc=desc, unit="ep"), with_action, with_roi,
                                     with_state)
@@ -139,6 +139,23 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
     else:
         os.replace(partial, root)
     return count
+
+
+@contextlib.contextmanager
+def quiet_ffmpeg() -> Iterator[None]:
+    """FFmpeg's errors only while encoding: its encoders and muxers log statistics and passes at info level
+    (libx264 ~10 lines per file, the mp4 muxer's faststart pass). FFmpeg's own level is set too, because LeRobot
+    restores FFmpeg's printing callback after every video it encodes."""
+    import av.logging
+
+    before = av.logging.get_level()
+    av.logging.set_level(av.logging.ERROR)
+    av.logging.set_libav_level(av.logging.ERROR)
+    try:
+        yield
+    finally:
+        av.logging.set_level(before)
+        av.logging.set_libav_level(av.logging.INFO)  # FFmpeg's default
 
 
 @contextlib.contextmanager

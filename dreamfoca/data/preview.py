@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import av
 import numpy as np
 
 from dreamfoca.atomic import atomic_path
+from dreamfoca.data.lerobot_io import quiet_ffmpeg
 from dreamfoca.data.recording import Episode
 from dreamfoca.sim.env import CAMERAS
 
@@ -42,19 +41,6 @@ def frame_grid(frames: list[np.ndarray], cols: int) -> np.ndarray:
     for i, f in enumerate(frames):
         grid[(i // cols) * h:(i // cols + 1) * h, (i % cols) * w:(i % cols + 1) * w] = f
     return grid
-
-
-@contextmanager
-def quiet_ffmpeg() -> Iterator[None]:
-    """FFmpeg's errors only while encoding: libx264 prints ~10 statistics lines per file at its info level."""
-    import av.logging
-
-    before = av.logging.get_level()
-    av.logging.set_level(av.logging.ERROR)
-    try:
-        yield
-    finally:
-        av.logging.set_level(before)
 
 
 def write_preview_mp4(frames: dict[str, np.ndarray], path, fps: int, scale: int = 3) -> None:
