@@ -6,8 +6,9 @@
 1. Reference: `runner.py stage=ablate profile=smoke` uninterrupted in `<work>/reference` (it builds every stage the
    targets need); each stage's `done.json` seconds give the work a target still has to do.
 2. Campaign, in `<work>/faults`, target by target (each reuses what the previous ones finished): launch
-   `runner.py stage=TARGET profile=smoke`, SIGKILL its whole process group after a random delay drawn (seeded)
-   over the start-up plus the work still missing, `--kills` times; after every kill check that no stage dir
+   `runner.py stage=TARGET profile=smoke`, SIGKILL its whole process group after a random delay (seeded): the
+   runner's start-up plus a uniform draw over the next 2 / (kills left) share of the work still missing, until
+   `--kills` kills (the first kill may land in the start-up itself); after every kill check that no stage dir
    without `done.json` is planned as done and that every dir with one holds all its declared outputs. Then one
    last uninterrupted run finishes the target.
 3. Comparison, stage dir by stage dir (same hashes in both trees): every file bitwise, except the per-run logs and
@@ -47,6 +48,16 @@ def launch(target: str, outputs: Path, log: Path) -> subprocess.Popen:
 
 def plan(target: str, outputs: Path) -> list[tuple[str, str, Path]]:
     """(status, stage, dir) of the target's plan, from the runner's own dry run."""
+    return _dry_run(target, outputs)[0]
+
+
+def startup_seconds(target: str, outputs: Path) -> float:
+    """How long a runner takes before its first stage starts: a dry run's imports and planning."""
+    return _dry_run(target, outputs)[1]
+
+
+def _dry_run(target: str, outputs: Path) -> tuple[list[tuple[str, str, Path]], float]:
+    t0 = time.time()
     out = subprocess.run(run_args(target, outputs, "dry_run=true"), cwd=REPO, capture_output=True, text=True,
                          check=True, env={**os.environ, "HF_HUB_OFFLINE": "1"}).stdout
     rows = []
@@ -54,7 +65,7 @@ def plan(target: str, outputs: Path) -> list[tuple[str, str, Path]]:
         parts = line.split()
         if len(parts) == 3 and parts[0] in ("done", "missing", "stale", "forced"):
             rows.append((parts[0], parts[1], Path(parts[2])))
-    return rows
+    return rows, time.time() - t0
 
 
 def declared_outputs() -> dict[str, tuple[str, ...]]:
@@ -161,7 +172,6 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--targets", nargs="+", default=["demos", "synthesize", "baseline", "ablate"])
     ap.add_argument("--work", type=Path, default=Path("/tmp/dreamfoca_faults"))
-    ap.add_argument("--startup", type=float, default=8.0, help="seconds before a runner starts its first stage")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     rng = np.random.default_rng(args.seed)
@@ -180,12 +190,16 @@ def main() -> None:
     result = {"seed": args.seed, "kills_per_target": args.kills, "reference_seconds": reference_s, "targets": {}}
     for target in args.targets:
         kills, violations, delays = 0, [], []
-        for _ in range(args.kills):
+        startup = startup_seconds(target, faults)
+        for attempt in range(3 * args.kills):
             todo = [d for status, _, d in plan(target, faults) if status != "done"]
-            if not todo:
+            if not todo or kills >= args.kills:
                 break
             work = sum(seconds.get(str(d.relative_to(faults)), 5.0) for d in todo)
-            delay = float(rng.uniform(0.5, args.startup + work))
+            # a kill point in the next share of the remaining work, so the kills spread over the whole run;
+            # a run the cached work lets finish first simply completes (and the target ends early)
+            share = 2.0 * work / (args.kills - kills)
+            delay = float(startup + rng.uniform(0.0, share)) if attempt else float(rng.uniform(0.5, startup + share))
             proc = launch(target, faults, log)
             try:
                 proc.wait(timeout=delay)

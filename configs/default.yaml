@@ -72,6 +72,10 @@ worldmodel:            # the video model, in V's latent space
   heldout_seed_start: 2000000
   eval_keyframes: 16   # horizon of the held-out metrics, in keyframes
 
+synthesize:
+  source: worldmodel       # worldmodel (the fine-tuned video model) | oracle (the simulator replays each plan entry:
+                           # the source demo's initial state, the scripted expert, a fresh style; a perfect world model)
+
 synth:
   rollouts_per_episode: 4  # N samples per (source episode, prompt)
   use_variations: true     # also roll out annotate.prompt_variations on their source tasks' first frames
@@ -118,8 +122,10 @@ phase1:                # FOCA pre-training on synthetic videos only (no actions,
   losses: imp          # implicit-only (DESIGN: "implicit-only pretrained FOCA policy"); imp+exp adds explicit
   steps: 2000
 
-phase2:                # from phase1, co-train on the regime's real demos
+phase2:                # from phase1, train on the regime's real demos
   losses: fm+imp
+  synthetic_fraction: 0.0  # share of each minibatch from the synthetic videos (FOCA terms only, no action loss);
+                           # 0 is the paper's phase 2 (FOCA(D.G.)), > 0 co-trains (ablate's foca_cotrain methods)
 
 evaluate:
   policy: baseline     # which policy stage to evaluate
@@ -138,6 +144,8 @@ idm:                   # DreamGen's inverse dynamics model (stage idm), trained 
 
 igm:
   synthetic_fraction: 0.5  # share of each IGM minibatch drawn from the pseudo-labelled synthetic data
+  pseudo_source: synthetic # synthetic (the synthesize stage's videos) | real (the IDM's labels of the regime's own
+                           # demo videos, at the same keyframe stride: labelling and mixing without new content)
 
 seeds: 1               # ablate: training seeds seed, seed+1, ... per cell
 ablate:

@@ -20,21 +20,31 @@ from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
 from dreamfoca.pipeline.config import ConfigError, closest, training_seed
 from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, execute, plan, register, write_json_atomic
 
+ORACLE = {"synthesize.source": "oracle"}  # the same synthesis plan, rolled out by the simulator
+DG = {"evaluate.policy": "phase2", "phase1.losses": "imp", "phase2.losses": "fm+imp"}
+COTRAIN_FRACTION = 0.25  # foca_cotrain's share of synthetic rows per phase-2 minibatch
 METHODS: dict[str, tuple[str, dict]] = {
     "baseline": ("baseline", {"evaluate.policy": "baseline"}),
     "igm": ("IGM (DreamGen)", {"evaluate.policy": "igm"}),
     "foca_imp": ("FOCA(Imp)", {"evaluate.policy": "foca", "foca.losses": "fm+imp"}),
-    "foca_dg": ("FOCA(D.G.)", {"evaluate.policy": "phase2", "phase1.losses": "imp", "phase2.losses": "fm+imp"}),
+    "foca_dg": ("FOCA(D.G.)", {**DG, "phase2.synthetic_fraction": 0.0}),
     "foca_full": ("FOCA(full)", {"evaluate.policy": "foca", "foca.losses": "fm+exp+imp"}),
+    "foca_dg_oracle": ("FOCA(D.G.) oracle videos", {**DG, "phase2.synthetic_fraction": 0.0, **ORACLE}),
+    "foca_cotrain": ("FOCA co-train", {**DG, "phase2.synthetic_fraction": COTRAIN_FRACTION}),
+    "foca_cotrain_oracle": ("FOCA co-train oracle videos", {**DG, "phase2.synthetic_fraction": COTRAIN_FRACTION,
+                                                             **ORACLE}),
+    "igm_oracle": ("IGM oracle videos", {"evaluate.policy": "igm", "igm.pseudo_source": "synthetic", **ORACLE}),
+    "igm_real": ("IGM real-video labels", {"evaluate.policy": "igm", "igm.pseudo_source": "real"}),
     "act": ("LeRobot ACT (peer)", {}),
 }
 # paired comparisons in report.md (A against B), where the grid has both
-PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp")]
+PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp"),
+         ("foca_dg", "foca_dg_oracle"), ("foca_cotrain", "foca_dg"), ("igm", "igm_oracle")]
 # methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)
 CELL_STAGE = {"act": "peer"}
 SECTIONS = ("seed", "train_seed", "regime", "seeds", "sim", "demos", "play", "eval", "annotate", "vision",
-            "worldmodel", "synth", "critic", "policy", "foca", "phase1", "phase2", "evaluate", "idm", "igm", "peer",
-            "ablate")
+            "worldmodel", "synthesize", "synth", "critic", "policy", "foca", "phase1", "phase2", "evaluate", "idm",
+            "igm", "peer", "ablate")
 
 
 def check_methods(c: DictConfig) -> None:

@@ -19,7 +19,7 @@ from dreamfoca.data.frames import load_video_frames
 from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, DatasetError, open_dataset, write_dataset
 from dreamfoca.data.recording import Episode
 from dreamfoca.eval.plots import loss_curves
-from dreamfoca.idm.label import LabellingError, label_video
+from dreamfoca.idm.label import LabellingError, label_error, label_video
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
 from dreamfoca.idm.train import action_error, train_idm
 from dreamfoca.pipeline.config import training_seed
@@ -80,6 +80,9 @@ def run_idm(ctx: StageContext) -> None:
         "vision_hash": vision_hash, "final_loss": float(np.mean(losses[-50:])), "heldout_episodes": len(eps),
         "heldout_real": action_error(model, _episode_data(eps, real)),
         "heldout_reconstructed": action_error(model, _episode_data(eps, recon)),
+        # what IGM's labels of perfect (oracle) videos get: keyframes every stride steps, sliding-window labels
+        "heldout_oracle_video_labels": label_error(model, [(z, e.action) for z, e in zip(real, eps, strict=True)],
+                                                   c.worldmodel.stride, seed=training_seed(c)),
     })
 
 
@@ -87,39 +90,64 @@ def load_idm(path) -> tuple[InverseDynamics, dict]:
     return load_module(path, "idm", lambda cfg: InverseDynamics(IDMConfig(**cfg)))
 
 
+def _dataset_videos(root, vision, vision_hash: str, cache, episodes: list[int] | None, step: int):
+    """Per episode (index, V latents, frames, boxes) of every `step`-th row: the synthetic set as written
+    (step 1), real demo videos at the synthetic videos' keyframe stride."""
+    ds = open_dataset(root, required=[IMAGE_KEY.format(cam) for cam in CAMERAS], check_videos=False)
+    latents = encoded_dataset(root, vision, vision_hash, cache)
+    frames = {cam: load_video_frames(ds, IMAGE_KEY.format(cam)) for cam in CAMERAS}
+    rois = {cam: np.asarray(ds.hf_dataset[ROI_KEY.format(cam)], dtype=np.float32) for cam in CAMERAS}
+    bounds = [(int(e["dataset_from_index"]), int(e["dataset_to_index"])) for e in ds.meta.episodes]
+    picked = list(range(len(bounds))) if episodes is None else list(episodes)
+    for k in picked:
+        lo, hi = bounds[k]
+        rows = np.arange(lo, hi, step)
+        yield (k, latents[k][::step], {cam: frames[cam][rows] for cam in CAMERAS},
+               {cam: rois[cam][rows] for cam in CAMERAS})
+
+
 def pseudo_label(ctx: StageContext, vision, vision_hash) -> tuple[int, dict]:
-    """Label every kept synthetic video; write `pseudo_dataset` (control rate, frames held between keyframes)."""
+    """Label every video of `igm.pseudo_source` with the IDM: the kept synthetic videos, or (`real`) the regime's
+    own demo videos at the synthetic videos' keyframe stride, their actions dropped. Writes `pseudo_dataset` at
+    control rate, each keyframe held over `stride` steps (samples start on keyframes only, see `run_igm`)."""
     c = ctx.cfg
-    syn = ctx.inputs["synthesize"]
-    stats = json.loads((syn / "synth_stats.json").read_text())
-    if stats["kept"] == 0:
-        raise DatasetError(f"the synthetic dataset in {syn} is empty (the critic kept 0 of {stats['rollouts']} "
-                           f"rollouts); lower critic.threshold")
     idm, extra = load_idm(ctx.inputs["idm"] / "idm.pt")
     if extra.get("vision_hash") != vision_hash:
         raise LabellingError(f"the IDM in {ctx.inputs['idm']} was trained on another V; rerun stage=idm force=true")
-    root = syn / "dataset"
-    ds = open_dataset(root, required=[IMAGE_KEY.format(cam) for cam in CAMERAS], check_videos=False)
-    stride = round(CONTROL_HZ / ds.fps)
-    latents = encoded_dataset(root, vision, vision_hash, feature_cache(ctx))
-    frames = {cam: load_video_frames(ds, IMAGE_KEY.format(cam)) for cam in CAMERAS}
-    rows = read_rows(syn / "episodes.jsonl")
-    rois = {cam: np.asarray(ds.hf_dataset[ROI_KEY.format(cam)], dtype=np.float32) for cam in CAMERAS}
-    bounds = [(int(e["dataset_from_index"]), int(e["dataset_to_index"])) for e in ds.meta.episodes]
+    stride = c.worldmodel.stride
+    if c.igm.pseudo_source == "real":
+        demos = ctx.inputs["demos"]
+        rows = {r["episode_index"]: {**r, "source_task": r["task_name"]} for r in read_rows(demos / "episodes.jsonl")}
+        picked = regime_episodes(demos, c.regime)
+        videos = _dataset_videos(demos / "dataset", vision, vision_hash, feature_cache(ctx), picked, stride)
+        count = len(picked)
+    else:
+        syn = ctx.inputs["synthesize"]
+        stats = json.loads((syn / "synth_stats.json").read_text())
+        if stats["kept"] == 0:
+            raise DatasetError(f"the synthetic dataset in {syn} is empty (the critic kept 0 of {stats['rollouts']} "
+                               f"rollouts); lower critic.threshold")
+        if stats["fps"] * stride != CONTROL_HZ:
+            raise LabellingError(f"the synthetic videos run at {stats['fps']} fps, not {CONTROL_HZ} / "
+                                 f"worldmodel.stride={stride}; rerun synthesize")
+        rows = dict(enumerate(read_rows(syn / "episodes.jsonl")))
+        videos = _dataset_videos(syn / "dataset", vision, vision_hash, feature_cache(ctx), None, 1)
+        count = stats["kept"]
     magnitudes = []
 
     def episodes():
-        for k, (lo, hi) in enumerate(bounds):
-            actions, states = label_video(idm, latents[k], stride, seed=training_seed(c) * 100_003 + k)
-            hold = np.minimum(np.arange(len(actions)) // stride, hi - lo - 1)
+        for k, lat, frames, roi in videos:
+            actions, states = label_video(idm, lat, stride, seed=training_seed(c) * 100_003 + k)
+            hold = np.minimum(np.arange(len(actions)) // stride, len(lat) - 1)
             magnitudes.append(float(np.linalg.norm(actions[:, :3], axis=1).mean()))
-            yield Episode(task_name=rows[k]["source_task"], instruction=rows[k]["instruction"], seed=rows[k]["seed"],
-                          success=True, images={cam: frames[cam][lo:hi][hold] for cam in CAMERAS}, state=states,
-                          action=actions, roi={cam: rois[cam][lo:hi][hold] for cam in CAMERAS},
-                          meta={"source_synthetic_episode": k})
+            r = rows[k]
+            yield Episode(task_name=r["source_task"], instruction=r["instruction"], seed=r["seed"], success=True,
+                          images={cam: frames[cam][hold] for cam in CAMERAS}, state=states, action=actions,
+                          roi={cam: roi[cam][hold] for cam in CAMERAS}, meta={"source_episode": k})
     n = write_dataset(episodes(), ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
-                      overwrite=True, total=len(bounds), desc="pseudo-labelled dataset")
-    return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "mean_pseudo_speed": float(np.mean(magnitudes))}
+                      overwrite=True, total=count, desc="pseudo-labelled dataset")
+    return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "pseudo_source": c.igm.pseudo_source,
+               "mean_pseudo_speed": float(np.mean(magnitudes))}
 
 
 def run_igm(ctx: StageContext) -> None:
@@ -145,15 +173,21 @@ register(Rule(
     name="idm", run=run_idm, needs=("pretrain", "play", "demos"), version="1",
     doc="inverse dynamics model (frames t, t+H -> a_t..a_{t+H-1}) on play + the regime's demos, held-out error",
     keys=("seed", "train_seed", "regime", "vision.channels", "sim.image_size", "sim.max_steps", "idm.horizon",
-          "idm.objective", "idm.steps", "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start"),
+          "idm.objective", "idm.steps", "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start",
+          "worldmodel.stride"),
     outputs=("idm.pt", "metrics.json", "loss.png")))
+def _igm_needs(cfg) -> tuple[str, ...]:
+    """The synthetic videos unless the pseudo-labels are of the regime's real demo videos."""
+    videos = () if cfg.igm.pseudo_source == "real" else ("synthesize",)
+    return adaptation_needs("pretrain", "demos", *videos, "idm")(cfg)
+
+
 register(Rule(
     name="igm", run=run_igm, needs=("pretrain", "demos", "synthesize", "idm", "pretrain_policy"),
-    version="4",
-    dynamic_needs=adaptation_needs("pretrain", "demos", "synthesize", "idm"),
+    version="4", dynamic_needs=_igm_needs,
     doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
     keys=("seed", "train_seed", "regime", "vision.channels", "sim.image_size", "policy.hidden", "policy.heads",
           "policy.layers", "policy.expert_layers", "policy.chunk", "policy.batch", "policy.lr", "policy.steps",
-          "policy.init", "igm.synthetic_fraction"),
+          "policy.init", "igm.synthetic_fraction", "igm.pseudo_source", "worldmodel.stride"),
     runtime_keys=("policy.checkpoint_every",), outputs=("policy.pt", "metrics.json", "loss.png", "pseudo_dataset"),
     distributed=True))

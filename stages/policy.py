@@ -20,7 +20,7 @@ from dreamfoca.eval.plots import loss_curves
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
 from dreamfoca.policy.checkpoint import adapt_from, load_policy, save_policy
-from dreamfoca.policy.data import FutureSpec, PolicyData, load_policy_data
+from dreamfoca.policy.data import FutureSpec, Mixture, PolicyData, load_policy_data
 from dreamfoca.policy.losses import LossSpecError, LossWeights, parse_losses
 from dreamfoca.policy.model import VLA, PolicyConfig
 from dreamfoca.policy.train import TrainSpec, parameter_sync_error, train_policy
@@ -127,6 +127,17 @@ def demo_data(ctx: StageContext, vision, vision_hash, terms: frozenset[str]) -> 
                             need_roi="exp" in terms)
 
 
+def synthetic_data(ctx: StageContext, vision, vision_hash, need_roi: bool) -> PolicyData:
+    """The synthesize stage's kept videos (no actions, no state), or a clear error when it kept none."""
+    syn = ctx.inputs["synthesize"]
+    stats = json.loads((syn / "synth_stats.json").read_text())
+    if stats["kept"] == 0:
+        raise DatasetError(f"the synthetic dataset in {syn} is empty: the critic kept 0 of {stats['rollouts']} "
+                           f"rollouts; lower critic.threshold or improve the video model")
+    return load_policy_data(syn / "dataset", vision, vision_hash, feature_cache(ctx), need_actions=False,
+                            need_roi=need_roi)
+
+
 # ---------------------------------------------------------------------------------------------- stages
 def run_pretrain_policy(ctx: StageContext) -> None:
     c = ctx.cfg
@@ -165,13 +176,8 @@ def run_phase1(ctx: StageContext) -> None:
     if "fm" in terms:
         raise LossSpecError(f"phase1.losses={c.phase1.losses!r}: synthetic videos have no actions; "
                             f"use imp or imp+exp")
-    stats = json.loads((ctx.inputs["synthesize"] / "synth_stats.json").read_text())
-    if stats["kept"] == 0:
-        raise DatasetError(f"the synthetic dataset in {ctx.inputs['synthesize']} is empty: the critic kept 0 of "
-                           f"{stats['rollouts']} rollouts; lower critic.threshold or improve the video model")
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
-    data = load_policy_data(ctx.inputs["synthesize"] / "dataset", vision, vision_hash, feature_cache(ctx),
-                            need_actions=False, need_roi="exp" in terms)
+    data = synthetic_data(ctx, vision, vision_hash, need_roi="exp" in terms)
     # from scratch, proprio statistics come from the real demos phase 2 will train on (videos carry no state)
     stats_from = demo_data(ctx, vision, vision_hash, frozenset({"fm"})) if c.policy.init == "scratch" else None
     torch.manual_seed(training_seed(c))
@@ -190,9 +196,14 @@ def run_phase2(ctx: StageContext) -> None:
                               f"(it trained {extra.get('losses')}); add them to phase1.losses")
     vision, vision_hash = load_v(ctx.inputs["pretrain"])
     data = demo_data(ctx, vision, vision_hash, terms)
+    frac = c.phase2.synthetic_fraction
+    if frac > 0:  # co-training: the synthetic videos stay in every minibatch, under the FOCA terms only
+        videos = synthetic_data(ctx, vision, vision_hash, need_roi="exp" in terms)
+        data = Mixture([data, videos], [1.0 - frac, frac])
     torch.manual_seed(training_seed(c))
     train_and_save(ctx, phase1.train(), data, terms, c.policy.steps,
-                   {"stage": "phase2", "regime": c.regime, "init": "phase1", "vision_hash": vision_hash})
+                   {"stage": "phase2", "regime": c.regime, "init": "phase1", "vision_hash": vision_hash,
+                    "synthetic_fraction": frac})
 
 
 def adaptation_needs(*base: str, scratch_extra: tuple[str, ...] = ()):
@@ -228,8 +239,15 @@ register(Rule(
     keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "phase1.steps", "phase1.losses", "policy.init",
           "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))
+def _phase2_needs(cfg) -> tuple[str, ...]:
+    """Co-training (phase2.synthetic_fraction > 0) reads the synthetic videos again."""
+    return ("pretrain", "demos", "phase1", *(("synthesize",) if cfg.phase2.synthetic_fraction > 0 else ()))
+
+
 register(Rule(
-    name="phase2", run=run_phase2, needs=("pretrain", "demos", "phase1"), version="4",
-    doc="FOCA phase 2: from phase 1, co-train on the regime's real demos (phase2.losses)",
-    keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "phase2.losses", "train_seed"),
+    name="phase2", run=run_phase2, needs=("pretrain", "demos", "phase1"), dynamic_needs=_phase2_needs, version="4",
+    doc="FOCA phase 2: from phase 1, train on the regime's real demos (phase2.losses); with "
+        "phase2.synthetic_fraction > 0 the synthetic videos stay in every minibatch (co-training)",
+    keys=(*POLICY_KEYS, *FOCA_KEYS, "vision.channels", "regime", "policy.steps", "phase2.losses",
+          "phase2.synthetic_fraction", "train_seed"),
     runtime_keys=("policy.checkpoint_every",), outputs=OUTPUTS, distributed=True))

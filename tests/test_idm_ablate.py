@@ -27,6 +27,20 @@ class WindowIndexIDM(InverseDynamics):
         return torch.arange(len(pair), dtype=torch.float32)[:, None].expand(-1, 4).clone()
 
 
+def test_oracle_video_label_error_compares_window_labels_with_the_true_actions():
+    from dreamfoca.idm.label import label_error
+
+    idm = WindowIndexIDM(IDMConfig(channels=4, horizon=2))
+    lat = torch.zeros(9, 2, 4, 8, 8)  # 9 control steps -> keyframes 0, 2, 4, 6, 8 -> labels for steps 0..8
+    j = np.arange(9) // 2
+    truth = np.stack([j, 10 * j, -j, np.ones(9)], axis=1).astype(np.float32)
+    exact = label_error(idm, [(lat, truth)], stride=2)
+    assert exact["mae_xyz"] == pytest.approx(0.0) and exact["magnitude_ratio_xyz"] == pytest.approx(1.0)
+    still = label_error(idm, [(lat, np.zeros_like(truth))], stride=2)
+    n = 8  # the final label only repeats its neighbour and is not scored
+    assert still["mae_xyz"] == pytest.approx(np.mean(12 * j[:n] / 3)) and still["mae_gripper"] == pytest.approx(1.0)
+
+
 def test_sliding_window_labels_average_the_overlapping_windows():
     idm = WindowIndexIDM(IDMConfig(horizon=4))
     keyframes = torch.zeros(5, 2, 32, 8, 8)
@@ -117,8 +131,9 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     igm = json.loads((Path([c for c in cells if c["method"] == "igm"][0]["policy_dir"]) / "metrics.json").read_text())
     assert igm["pseudo_episodes"] > 0 and igm["synthetic_fraction"] == 0.5
     idm = json.loads((_done(outputs / "idm")[0] / "metrics.json").read_text())
-    for split in ("heldout_real", "heldout_reconstructed"):
+    for split in ("heldout_real", "heldout_reconstructed", "heldout_oracle_video_labels"):
         assert np.isfinite(idm[split]["mae_xyz"]) and idm[split]["magnitude_ratio_xyz"] >= 0
+    assert idm["heldout_oracle_video_labels"]["stride"] == 2
     # rerunning the grid reuses every cell: every stage of every cell is planned as done
     assert main(["stage=ablate", "profile=smoke", f"outputs={outputs}", "force=true"]) == 0
     cell_lines = [ln for ln in (ab / "log.txt").read_text().splitlines() if " cell " in ln]
@@ -140,3 +155,54 @@ def test_ablate_dry_run_lists_cells_and_seeds_share_the_upstream(smoke_synth, ca
         assert "evaluate=missing" in ln
     assert "synthesize=done" in next(ln for ln in seed1 if ln.startswith("cell foca_dg"))
     assert "idm=missing" in next(ln for ln in seed1 if ln.startswith("cell igm"))
+
+
+ORACLE_GRID = ["baseline", "foca_dg", "foca_dg_oracle", "foca_cotrain", "foca_cotrain_oracle", "igm", "igm_oracle",
+               "igm_real"]
+
+
+def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
+    from dreamfoca.data.generate import load_episode
+    from dreamfoca.data.lerobot_io import open_dataset
+    from dreamfoca.pipeline.cli import stage_dir
+
+    outputs = smoke_synth
+    args = ["stage=ablate", "profile=smoke", f"ablate.methods=[{','.join(ORACLE_GRID)}]", f"outputs={outputs}"]
+    assert main(args) == 0
+    ab = stage_dir(args, "ablate", outputs)
+    with open(ab / "results.csv") as f:
+        assert {r["method"] for r in csv.DictReader(f)} == set(ORACLE_GRID)
+    report = (ab / "report.md").read_text()
+    paired = [ln for ln in report.split("## Paired differences")[1].split("\n## ")[0].splitlines()
+              if ln.startswith("| ") and "verdict" not in ln]
+    assert len(paired) == 7 + 3  # every method against the baseline; D.G. vs oracle, co-train vs D.G., IGM vs oracle
+    assert all(ln.count("[") == 1 and any(v in ln for v in ("better", "worse", "not separated")) for ln in paired)
+    assert any(ln.startswith("| FOCA(D.G.) | FOCA(D.G.) oracle videos |") for ln in paired)
+
+    # the oracle synthesis: simulator frames from each plan entry's demo initial state, the synthetic schema
+    smoke = ["profile=smoke", f"outputs={outputs}"]
+    oracle = stage_dir(["stage=synthesize", *smoke, "synthesize.source=oracle"], "synthesize", outputs)
+    world = stage_dir(["stage=synthesize", *smoke], "synthesize", outputs)
+    stats = json.loads((oracle / "synth_stats.json").read_text())
+    assert stats["source"] == "oracle" and stats["video_model_hash"] is None and stats["fps"] == 5
+    ds, ref = open_dataset(oracle / "dataset"), open_dataset(world / "dataset")
+    assert "action" not in ds.meta.features and "observation.state" not in ds.meta.features
+    assert set(ds.meta.features) == set(ref.meta.features) and ds.meta.fps == ref.meta.fps
+    demos = stage_dir(["stage=demos", *smoke], "demos", outputs)
+    demo_rows = {r["episode_index"]: r for r in map(json.loads, (demos / "episodes.jsonl").read_text().split())}
+    rollouts = [json.loads(ln) for ln in (oracle / "all_rollouts.jsonl").read_text().splitlines()]
+    assert rollouts and all(r["source"] == "oracle" for r in rollouts)
+    for r in rollouts[:3]:
+        src = demo_rows[r["source_episode"]]
+        first = load_episode(demos / "episode_cache", src["task_name"], src["seed"]).images
+        with np.load(oracle / "rollouts" / f"{r['id']}.npz") as z:
+            for cam in ("agentview", "wrist"):
+                assert np.array_equal(z[f"img_{cam}"][0], first[cam][0])  # the demo's own initial state
+            assert len(z["img_agentview"]) > 1 and z["img_agentview"][0].shape == first["agentview"][0].shape
+    # co-training keeps the videos in phase 2's minibatches; igm_real labels the regime's own demo videos
+    cells = {c["method"]: c for c in json.loads((ab / "cells.json").read_text())}
+    cotrain = json.loads((Path(cells["foca_cotrain"]["policy_dir"]) / "metrics.json").read_text())
+    assert cotrain["synthetic_fraction"] == 0.25
+    real = json.loads((Path(cells["igm_real"]["policy_dir"]) / "metrics.json").read_text())
+    assert real["pseudo_source"] == "real" and real["pseudo_episodes"] == len(json.loads(
+        (demos / "regimes.json").read_text())["regimes"]["100"])

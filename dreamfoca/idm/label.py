@@ -54,3 +54,23 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, se
         actions[-1] = actions[-2]
     held_states = states[np.minimum(np.arange(total) // stride, k - 1)]
     return actions.numpy().astype(np.float32), held_states.numpy().astype(np.float32)
+
+
+def label_error(model: InverseDynamics, episodes: list[tuple[torch.Tensor, np.ndarray]], stride: int,
+                seed: int = 0) -> dict[str, float]:
+    """The labelling pipeline on perfect videos: each episode's true frames kept every `stride` control steps
+    (an oracle video), labelled by `label_video`, against the actions the expert took. episodes: (latents
+    (T, views, C, h, w) at control rate, actions (T, 4)). Mean |â − a| and the predicted/true hand-speed ratio."""
+    err, grip, pred_speed, true_speed = [], [], 0.0, 0.0
+    for k, (lat, actions) in enumerate(episodes):
+        labels, _ = label_video(model, lat[::stride], stride, seed=seed + k)
+        n = min(len(labels) - 1, len(actions))  # the last label repeats its neighbour: nothing follows it
+        if n <= 0:
+            continue
+        diff = np.abs(labels[:n] - actions[:n])
+        err.append(diff[:, :3].mean(1))
+        grip.append(diff[:, 3])
+        pred_speed += float(np.linalg.norm(labels[:n, :3], axis=1).sum())
+        true_speed += float(np.linalg.norm(actions[:n, :3], axis=1).sum())
+    return {"mae_xyz": float(np.concatenate(err).mean()), "mae_gripper": float(np.concatenate(grip).mean()),
+            "magnitude_ratio_xyz": pred_speed / max(true_speed, 1e-8), "stride": stride}

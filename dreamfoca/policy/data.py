@@ -184,7 +184,8 @@ def concat_data(parts: list[PolicyData]) -> PolicyData:
 
 @dataclass
 class Mixture:
-    """Minibatches drawn from several datasets in fixed proportions (IGM: real demos + pseudo-labelled)."""
+    """Minibatches drawn from several datasets in fixed proportions (IGM: real demos + pseudo-labelled; FOCA
+    co-training: real demos + action-free videos, whose rows get no action loss)."""
 
     parts: list[PolicyData]
     fractions: list[float]
@@ -197,6 +198,12 @@ class Mixture:
         counts = np.floor(np.array(self.fractions) / sum(self.fractions) * batch).astype(int)
         counts[0] += batch - counts.sum()
         batches = [sample_batch(p, int(n), rng, chunk, future) for p, n in zip(self.parts, counts, strict=True) if n]
+        if any(b.actions is not None for b in batches):
+            for b in batches:  # action-free rows (videos) next to labelled ones: masked out of the action loss
+                if b.actions is None:
+                    n = len(b.texts)
+                    b.actions, b.state = torch.zeros(n, chunk, 4), torch.zeros(n, 4)
+                    b.action_valid = torch.zeros(n, chunk, dtype=torch.bool)
         texts = [t for b in batches for t in b.texts]
         fields = ("grids", "state", "actions", "action_valid", "future_grids", "future_boxes")
         return Batch(texts=texts, task_ids=torch.tensor([self._ids[t] for t in texts]),

@@ -166,6 +166,14 @@ class TabletopEnv(gym.Env):
         self._resolve_aliases()
         self._steps = 0
 
+    def retarget(self, task: Task) -> None:
+        """Pursue `task` (same scene) from the current state: an instruction the episode did not start with,
+        on the layout its own task sampled. Aliases ('the yellow cube on the left') bind to this layout."""
+        if task.scene != self.task.scene:
+            raise ValueError(f"task {task.name!r} is in scene {task.scene!r}, the env in {self.task.scene!r}")
+        self.task = task
+        self._resolve_aliases()
+
     def step(self, action):
         success, truncated = self.advance(action)
         return self._observation(), float(success), success, truncated, self._info()
