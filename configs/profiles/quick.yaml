@@ -5,7 +5,7 @@ play:
   episodes_per_task: 20
   explore_episodes: 30
 eval:
-  n_seeds: 20
+  n_seeds: 50            # initial states per task (LIBERO's standard): 500 paired trials per cell and seed
 vision:
   steps: 2000
 worldmodel:
