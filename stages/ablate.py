@@ -2,8 +2,12 @@
 
 Methods (the paper's table): baseline; IGM (DreamGen: IDM pseudo-labels + policy); FOCA(Imp) = fm+imp on real
 demos; FOCA(D.G.) = phase 1 (implicit on synthetic videos) → phase 2 (fm+imp on real demos); FOCA(full) =
-fm+exp+imp on real demos. The stage's hash covers the whole configuration, so any change re-plans the grid;
-cells whose stages are already done are reused. Optional peer row: `act` = LeRobot's ACT (stage `peer`).
+fm+exp+imp on real demos. Where synthetic videos help: `*_oracle` runs a recipe on the simulator's videos of
+the same synthesis plan (a perfect world model), `foca_cotrain` keeps the videos in phase 2's minibatches, and
+`igm_real` pseudo-labels the regime's own demo videos (labelling and mixing without new content). The stage's
+hash covers the whole configuration, so any change re-plans the grid; cells whose stages are already done are
+reused. Optional peer row: `act` = LeRobot's ACT (stage `peer`). Every path it writes is relative to the
+outputs root.
 """
 
 from __future__ import annotations
@@ -80,10 +84,15 @@ def dry_run_lines(c: DictConfig, outputs: Path) -> list[str]:
     return [f"cell {m} regime {g} seed {seed}: {_statuses(planned)}" for m, g, seed, _, _, planned in grid(c, outputs)]
 
 
-def _stage_time(p: PlannedStage) -> dict:
+def _relative(path: Path | str, outputs: Path) -> str:
+    """A stage dir as `<stage>/<hash>`, relative to the outputs root: the same on every machine."""
+    return str(Path(path).resolve().relative_to(outputs.resolve()))
+
+
+def _stage_time(p: PlannedStage, outputs: Path) -> dict:
     """A cell's stage with the wall seconds its done.json recorded (whenever and wherever it was built)."""
     done = json.loads((p.out_dir / "done.json").read_text())
-    return {"stage": p.rule.name, "dir": str(p.out_dir), "seconds": float(done.get("seconds", 0.0)),
+    return {"stage": p.rule.name, "dir": _relative(p.out_dir, outputs), "seconds": float(done.get("seconds", 0.0)),
             "finished": done.get("finished")}
 
 
@@ -93,21 +102,23 @@ def run(ctx: StageContext) -> None:
     regimes = list(c.ablate.regimes) or [c.regime]
     rows, cells = [], []
     trials: dict[tuple[str, int], dict] = {}
-    for m, g, seed, overrides, cfg, planned in grid(c, ctx.out_dir.parents[1]):
+    outputs = ctx.out_dir.parents[1]
+    for m, g, seed, overrides, cfg, planned in grid(c, outputs):
         ctx.logger.info("cell %s regime %s seed %s: %s", m, g, seed, _statuses(planned))
         execute(planned, cfg)
         ev = planned[-1].out_dir
         metrics = json.loads((ev / "metrics.json").read_text())
         trials.setdefault((m, g), {}).update({(seed, *k): v for k, v in read_trials(ev).items()})
         cells.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
-                      "evaluate_dir": str(ev), "policy_dir": metrics["policy_dir"],
+                      "evaluate_dir": _relative(ev, outputs), "policy_dir": _relative(metrics["policy_dir"], outputs),
                       "trials": metrics["trials"], "successes": metrics["successes"],
-                      "stages": [_stage_time(p) for p in planned]})
+                      "stages": [_stage_time(p, outputs) for p in planned]})
         for task, r in metrics["per_task"].items():
             rows.append({"method": m, "regime": g, "seed": seed, "task": task,
                          "successes": r["successes"], "trials": r["trials"],
                          "success_rate": r["success_rate"], "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
-                         "evaluate_dir": str(ev), "policy_dir": metrics["policy_dir"]})
+                         "evaluate_dir": _relative(ev, outputs),
+                         "policy_dir": _relative(metrics["policy_dir"], outputs)})
     labels = {m: METHODS[m][0] for m in methods}
     write_results_csv(rows, ctx.out_dir / "results.csv")
     bar_plots(rows, methods, labels, regimes, ctx.out_dir)
@@ -117,7 +128,7 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="ablate", run=run, version="1",
+    name="ablate", run=run, version="2",
     doc="methods x regimes x seeds (each cell a cached evaluate): results.csv, report.md, bar plots",
     keys=SECTIONS, dry_run_lines=dry_run_lines, check=check_methods,
     outputs=("results.csv", "report.md", "cells.json", "success_by_method.png"),

@@ -12,7 +12,7 @@ import torch
 
 from dreamfoca.idm.label import LabellingError, label_video
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
-from dreamfoca.pipeline.cli import main
+from dreamfoca.pipeline.cli import main, stage_dir
 
 
 class WindowIndexIDM(InverseDynamics):
@@ -91,7 +91,7 @@ def _done(path: Path) -> list[Path]:
 def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     outputs = smoke_synth
     assert main(["stage=ablate", "profile=smoke", f"outputs={outputs}"]) == 0
-    (ab,) = _done(outputs / "ablate")
+    ab = stage_dir(["stage=ablate", "profile=smoke"], "ablate", outputs)
     with open(ab / "results.csv") as f:
         rows = list(csv.DictReader(f))
     methods = {"baseline", "igm", "foca_imp", "foca_dg", "foca_full"}
@@ -100,10 +100,11 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     cells = json.loads((ab / "cells.json").read_text())
     assert len(cells) == 5
     for r in rows:
-        ev = json.loads((Path(r["evaluate_dir"]) / "metrics.json").read_text())
+        assert not Path(r["evaluate_dir"]).is_absolute() and r["evaluate_dir"].startswith("evaluate/")
+        ev = json.loads((outputs / r["evaluate_dir"] / "metrics.json").read_text())
         task = ev["per_task"][r["task"]]
         assert int(r["successes"]) == task["successes"] and int(r["trials"]) == task["trials"]
-        assert r["policy_dir"] == ev["policy_dir"]
+        assert outputs / r["policy_dir"] == Path(ev["policy_dir"])
     # the five methods are five different trained policies
     assert len({c["policy_dir"] for c in cells}) == 5
     report = (ab / "report.md").read_text()
@@ -123,12 +124,13 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     for c in cells:
         assert c["stages"][-1]["dir"] == c["evaluate_dir"] and c["stages"][-1]["stage"] == "evaluate"
         for st in c["stages"]:
-            assert st["seconds"] == json.loads((Path(st["dir"]) / "done.json").read_text())["seconds"] > 0
+            assert st["seconds"] == json.loads((outputs / st["dir"] / "done.json").read_text())["seconds"] > 0
     distinct = {st["dir"]: st["seconds"] for c in cells for st in c["stages"]}
     assert len(distinct) < sum(len(c["stages"]) for c in cells)
     assert f"total from nothing: {sum(distinct.values()) / 60:.1f} min." in report
     assert (ab / "success_by_method.png").stat().st_size > 0 and (ab / "per_task_regime100.png").exists()
-    igm = json.loads((Path([c for c in cells if c["method"] == "igm"][0]["policy_dir"]) / "metrics.json").read_text())
+    igm_dir = outputs / next(c for c in cells if c["method"] == "igm")["policy_dir"]
+    igm = json.loads((igm_dir / "metrics.json").read_text())
     assert igm["pseudo_episodes"] > 0 and igm["synthetic_fraction"] == 0.5
     idm = json.loads((_done(outputs / "idm")[0] / "metrics.json").read_text())
     for split in ("heldout_real", "heldout_reconstructed", "heldout_oracle_video_labels"):
@@ -164,7 +166,6 @@ ORACLE_GRID = ["baseline", "foca_dg", "foca_dg_oracle", "foca_cotrain", "foca_co
 def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
     from dreamfoca.data.generate import load_episode
     from dreamfoca.data.lerobot_io import open_dataset
-    from dreamfoca.pipeline.cli import stage_dir
 
     outputs = smoke_synth
     args = ["stage=ablate", "profile=smoke", f"ablate.methods=[{','.join(ORACLE_GRID)}]", f"outputs={outputs}"]
@@ -201,8 +202,8 @@ def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
             assert len(z["img_agentview"]) > 1 and z["img_agentview"][0].shape == first["agentview"][0].shape
     # co-training keeps the videos in phase 2's minibatches; igm_real labels the regime's own demo videos
     cells = {c["method"]: c for c in json.loads((ab / "cells.json").read_text())}
-    cotrain = json.loads((Path(cells["foca_cotrain"]["policy_dir"]) / "metrics.json").read_text())
+    cotrain = json.loads((outputs / cells["foca_cotrain"]["policy_dir"] / "metrics.json").read_text())
     assert cotrain["synthetic_fraction"] == 0.25
-    real = json.loads((Path(cells["igm_real"]["policy_dir"]) / "metrics.json").read_text())
+    real = json.loads((outputs / cells["igm_real"]["policy_dir"] / "metrics.json").read_text())
     assert real["pseudo_source"] == "real" and real["pseudo_episodes"] == len(json.loads(
         (demos / "regimes.json").read_text())["regimes"]["100"])

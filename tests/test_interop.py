@@ -117,7 +117,7 @@ def test_ablate_reads_the_peer_row(peer_dir, smoke_demos):
     with open(ab / "results.csv") as f:
         rows = list(csv.DictReader(f))
     assert {r["method"] for r in rows} == {"act"} and len(rows) == len(TARGET_TASKS)
-    assert {r["evaluate_dir"] for r in rows} == {str(peer_dir)}
+    assert {r["evaluate_dir"] for r in rows} == {str(peer_dir.relative_to(peer_dir.parents[1]))}
 
 
 def test_an_interrupted_lerobot_train_resumes_from_its_last_checkpoint(smoke_demos, tmp_path):
