@@ -17,9 +17,9 @@ synth:
   rollouts_per_episode: 2
 policy:
   pretrain_steps: 4500
-  steps: 1600           # every method alike; 2000 put FOCA's runs at 6-7 min on 2 cores (issue 5's budget: 6)
-  init: scratch          # measured: the play-pretrained base costs the baseline 10-15 points (regime 10: 21 vs 31 %,
-                         # regime 100: 57.5 vs 72.5 %), so every quick method starts from random init
+  steps: 1600           # every method alike
+  init: scratch          # the play-pretrained base lowered every method's success (README, "Why from scratch"),
+                         # so every quick method starts from random init
 phase1:
   steps: 1000
 idm:
