@@ -33,7 +33,8 @@ import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
 SKIP = {"log.txt", "done.json", "train_log.txt"}
-TIMING = ("seconds", "_s", "finished", "started", "elapsed")
+TIMING = ("seconds", "_s", "per_second", "finished", "started", "elapsed")
+COMPUTE = "\n## Compute"  # report.md's section of wall times from done.json: per run by nature
 
 
 def run_args(target: str, outputs: Path, *extra: str) -> list[str]:
@@ -148,6 +149,8 @@ def compare(ref: Path, got: Path) -> dict:
                 differ.append(f"{rel} (missing)")
             elif f.read_bytes() == g.read_bytes():
                 continue
+            elif f.name == "report.md" and f.read_text().split(COMPUTE)[0] == g.read_text().split(COMPUTE)[0]:
+                continue
             elif f.suffix == ".json" and _strip_timing(json.loads(f.read_text())) == \
                     _strip_timing(json.loads(g.read_text())):
                 continue
@@ -166,6 +169,16 @@ def stage_seconds(outputs: Path) -> dict[str, float]:
             for d in outputs.glob("*/*/done.json")}
 
 
+def _verdict(result: dict) -> None:
+    """Kills survived: all of them when every invariant held, every final run succeeded and nothing differs."""
+    result["kills_total"] = sum(t["kills"] for t in result["targets"].values())
+    result["survived"] = result["kills_total"] if (
+        not result["comparison"]["files_differing"] and not result["comparison"]["stages_missing"]
+        and all(not t["invariant_violations"] and t["final_rc"] == 0 for t in result["targets"].values())) else 0
+    print(json.dumps(result["comparison"], indent=1))
+    print(f"kills {result['kills_total']}, survived {result['survived']}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--kills", type=int, default=10)
@@ -173,7 +186,15 @@ def main() -> None:
     ap.add_argument("--targets", nargs="+", default=["demos", "synthesize", "baseline", "ablate"])
     ap.add_argument("--work", type=Path, default=Path("/tmp/dreamfoca_faults"))
     ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--compare-only", type=Path, default=None,
+                    help="a result JSON of an earlier campaign in --work: redo only its comparison")
     args = ap.parse_args()
+    if args.compare_only:
+        result = json.loads(args.compare_only.read_text())
+        result["comparison"] = compare(args.work / "reference", args.work / "faults")
+        _verdict(result)
+        (args.out or args.compare_only).write_text(json.dumps(result, indent=2) + "\n")
+        return
     rng = np.random.default_rng(args.seed)
     ref, faults = args.work / "reference", args.work / "faults"
     if faults.exists():
@@ -215,13 +236,8 @@ def main() -> None:
                                      "final_rc": rc}
         print(json.dumps({target: result["targets"][target]}), flush=True)
     result["comparison"] = compare(ref, faults)
-    result["kills_total"] = sum(t["kills"] for t in result["targets"].values())
-    result["survived"] = result["kills_total"] if (
-        not result["comparison"]["files_differing"] and not result["comparison"]["stages_missing"]
-        and all(not t["invariant_violations"] and t["final_rc"] == 0 for t in result["targets"].values())) else 0
     result["campaign_seconds"] = round(time.time() - t0 - reference_s, 1)
-    print(json.dumps(result["comparison"], indent=1))
-    print(f"kills {result['kills_total']}, survived {result['survived']}")
+    _verdict(result)
     if args.out:
         args.out.write_text(json.dumps(result, indent=2) + "\n")
 
