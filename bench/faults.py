@@ -6,9 +6,9 @@
 1. Reference: `runner.py stage=ablate profile=smoke` uninterrupted in `<work>/reference` (it builds every stage the
    targets need); each stage's `done.json` seconds give the work a target still has to do.
 2. Campaign, in `<work>/faults`, target by target (each reuses what the previous ones finished): launch
-   `runner.py stage=TARGET profile=smoke`, SIGKILL its whole process group after a random delay (seeded): the
-   runner's start-up plus a uniform draw over the next 2 / (kills left) share of the work still missing, until
-   `--kills` kills (the first kill may land in the start-up itself); after every kill check that no stage dir
+   `runner.py stage=TARGET profile=smoke`, wait until it starts its first stage, then SIGKILL its whole process
+   group after a random delay (seeded) drawn over the next 2 / (kills left) share of the stage work still
+   missing, until `--kills` kills; after every kill check that no stage dir
    without `done.json` is planned as done and that every dir with one holds all its declared outputs. Then one
    last uninterrupted run finishes the target.
 3. Comparison, stage dir by stage dir (same hashes in both trees): every file bitwise, except the per-run logs and
@@ -47,18 +47,20 @@ def launch(target: str, outputs: Path, log: Path) -> subprocess.Popen:
                             env=env, start_new_session=True)  # its own process group: workers die with it
 
 
+def wait_for_first_stage(proc: subprocess.Popen, log: Path, offset: int, timeout: float = 300.0) -> float:
+    """Seconds until the runner logs its first `run <stage>` line (its imports and planning), or until it exits."""
+    t0 = time.time()
+    while time.time() - t0 < timeout and proc.poll() is None:
+        with open(log, "rb") as f:
+            f.seek(offset)
+            if b" dreamfoca run " in f.read():
+                break
+        time.sleep(0.05)
+    return time.time() - t0
+
+
 def plan(target: str, outputs: Path) -> list[tuple[str, str, Path]]:
     """(status, stage, dir) of the target's plan, from the runner's own dry run."""
-    return _dry_run(target, outputs)[0]
-
-
-def startup_seconds(target: str, outputs: Path) -> float:
-    """How long a runner takes before its first stage starts: a dry run's imports and planning."""
-    return _dry_run(target, outputs)[1]
-
-
-def _dry_run(target: str, outputs: Path) -> tuple[list[tuple[str, str, Path]], float]:
-    t0 = time.time()
     out = subprocess.run(run_args(target, outputs, "dry_run=true"), cwd=REPO, capture_output=True, text=True,
                          check=True, env={**os.environ, "HF_HUB_OFFLINE": "1"}).stdout
     rows = []
@@ -66,7 +68,7 @@ def _dry_run(target: str, outputs: Path) -> tuple[list[tuple[str, str, Path]], f
         parts = line.split()
         if len(parts) == 3 and parts[0] in ("done", "missing", "stale", "forced"):
             rows.append((parts[0], parts[1], Path(parts[2])))
-    return rows, time.time() - t0
+    return rows
 
 
 def declared_outputs() -> dict[str, tuple[str, ...]]:
@@ -211,24 +213,24 @@ def main() -> None:
     result = {"seed": args.seed, "kills_per_target": args.kills, "reference_seconds": reference_s, "targets": {}}
     for target in args.targets:
         kills, violations, delays = 0, [], []
-        startup = startup_seconds(target, faults)
-        for attempt in range(3 * args.kills):
+        for _ in range(3 * args.kills):
             todo = [d for status, _, d in plan(target, faults) if status != "done"]
             if not todo or kills >= args.kills:
                 break
             work = sum(seconds.get(str(d.relative_to(faults)), 5.0) for d in todo)
-            # a kill point in the next share of the remaining work, so the kills spread over the whole run;
-            # a run the cached work lets finish first simply completes (and the target ends early)
-            share = 2.0 * work / (args.kills - kills)
-            delay = float(startup + rng.uniform(0.0, share)) if attempt else float(rng.uniform(0.5, startup + share))
+            # a kill point in the next share of the remaining stage work, counted from the first stage's start,
+            # so the kills spread over the whole run; a run that the cached work lets finish first completes
+            delay = float(rng.uniform(0.0, 2.0 * work / (args.kills - kills)))
+            offset = log.stat().st_size if log.exists() else 0
             proc = launch(target, faults, log)
+            startup = wait_for_first_stage(proc, log, offset)
             try:
                 proc.wait(timeout=delay)
             except subprocess.TimeoutExpired:
                 os.killpg(proc.pid, signal.SIGKILL)
                 proc.wait()
                 kills += 1
-                delays.append(round(delay, 1))
+                delays.append(round(startup + delay, 1))
             violations += check_invariants(target, faults, outputs_of)
         final = launch(target, faults, log)
         rc = final.wait()
