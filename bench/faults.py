@@ -132,8 +132,14 @@ def _same_pt(a: Path, b: Path) -> bool:
     return True
 
 
+def _text(path: Path, root: Path) -> str:
+    """A text output with its tree's root written as OUTPUTS (a stage records its inputs' absolute dirs)."""
+    return path.read_text().replace(str(root.resolve()), "OUTPUTS").replace(str(root), "OUTPUTS")
+
+
 def compare(ref: Path, got: Path) -> dict:
-    """Per stage dir present in both trees: files compared, identical, and the paths that differ."""
+    """Per stage dir present in both trees: files compared, identical, and the paths that differ. Text outputs
+    compare with each tree's root replaced (the two trees live in different folders)."""
     checked, differ, missing = 0, [], []
     for done in sorted(ref.glob("*/*/done.json")):
         rel_dir = done.parent.relative_to(ref)
@@ -151,10 +157,11 @@ def compare(ref: Path, got: Path) -> dict:
                 differ.append(f"{rel} (missing)")
             elif f.read_bytes() == g.read_bytes():
                 continue
-            elif f.name == "report.md" and f.read_text().split(COMPUTE)[0] == g.read_text().split(COMPUTE)[0]:
+            elif f.suffix in (".csv", ".md", ".jsonl") and _text(f, ref).split(COMPUTE)[0] == \
+                    _text(g, got).split(COMPUTE)[0]:
                 continue
-            elif f.suffix == ".json" and _strip_timing(json.loads(f.read_text())) == \
-                    _strip_timing(json.loads(g.read_text())):
+            elif f.suffix == ".json" and _strip_timing(json.loads(_text(f, ref))) == \
+                    _strip_timing(json.loads(_text(g, got))):
                 continue
             elif f.suffix == ".pt" and _same_pt(f, g):
                 continue

@@ -190,7 +190,7 @@ def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
     assert "action" not in ds.meta.features and "observation.state" not in ds.meta.features
     assert set(ds.meta.features) == set(ref.meta.features) and ds.meta.fps == ref.meta.fps
     demos = stage_dir(["stage=demos", *smoke], "demos", outputs)
-    demo_rows = {r["episode_index"]: r for r in map(json.loads, (demos / "episodes.jsonl").read_text().split())}
+    demo_rows = {r["episode_index"]: r for r in map(json.loads, (demos / "episodes.jsonl").read_text().splitlines())}
     rollouts = [json.loads(ln) for ln in (oracle / "all_rollouts.jsonl").read_text().splitlines()]
     assert rollouts and all(r["source"] == "oracle" for r in rollouts)
     for r in rollouts[:3]:

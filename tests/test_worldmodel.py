@@ -16,7 +16,7 @@ import torch
 
 from dreamfoca.data.lerobot_io import DatasetError, open_dataset
 from dreamfoca.data.recording import record_episode
-from dreamfoca.pipeline.cli import main
+from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.tasks import SCENES
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, VisionConfig, load_vision, save_vision
@@ -99,9 +99,8 @@ def test_critic_reads_the_goal_from_real_final_frames():
 
 def test_pretrain_finetune_synthesize_chain(smoke_synth):
     outputs = smoke_synth
-    (pre,) = (outputs / "pretrain").iterdir()
-    (ft,) = (outputs / "finetune_video").iterdir()
-    (syn,) = (outputs / "synthesize").iterdir()
+    smoke = ["stage=synthesize", "profile=smoke"]
+    pre, ft, syn = (stage_dir(smoke, s, outputs) for s in ("pretrain", "finetune_video", "synthesize"))
     pm = json.loads((pre / "metrics.json").read_text())
     assert set(pm["vision_recon_psnr_heldout"]) == {"agentview", "wrist"}
     fm = json.loads((ft / "metrics.json").read_text())
@@ -137,7 +136,7 @@ def test_dataset_without_images_is_a_clear_error(tmp_path):
 
 def test_corrupt_video_checkpoint_is_a_clear_error(smoke_synth, capsys):
     outputs = smoke_synth
-    (ft,) = (outputs / "finetune_video").iterdir()
+    ft = stage_dir(["stage=synthesize", "profile=smoke"], "finetune_video", outputs)
     ckpt = ft / "video.pt"
     original = ckpt.read_bytes()
     try:
