@@ -8,7 +8,8 @@
 2. Campaign, in `<work>/faults`, target by target (each reuses what the previous ones finished): launch
    `runner.py stage=TARGET profile=smoke`, wait until it starts its first stage, then SIGKILL its whole process
    group after a random delay (seeded) drawn over the next 2 / (kills left) share of the stage work still
-   missing, until `--kills` kills; after every kill check that no stage dir
+   missing, until `--kills` kills (a target whose caches let a rerun finish first is rebuilt: the stage dirs it
+   made are removed, up to 3 times); after every kill check that no stage dir
    without `done.json` is planned as done and that every dir with one holds all its declared outputs. Then one
    last uninterrupted run finishes the target.
 3. Comparison, stage dir by stage dir (same hashes in both trees): every file bitwise, except the per-run logs and
@@ -219,11 +220,21 @@ def main() -> None:
     log = args.work / "faults.log"
     result = {"seed": args.seed, "kills_per_target": args.kills, "reference_seconds": reference_s, "targets": {}}
     for target in args.targets:
-        kills, violations, delays = 0, [], []
-        for _ in range(3 * args.kills):
-            todo = [d for status, _, d in plan(target, faults) if status != "done"]
-            if not todo or kills >= args.kills:
+        kills, violations, delays, rebuilds = 0, [], [], 0
+        before = {d.parent for d in faults.glob("*/*/done.json")}
+        for _ in range(4 * args.kills):
+            if kills >= args.kills:
                 break
+            todo = [d for status, _, d in plan(target, faults) if status != "done"]
+            if not todo:
+                if rebuilds == 3:
+                    break
+                # finished before enough kills: remove what this target built (the bench's own tree) and go on
+                # killing a fresh build of it; the last build is the one compared with the reference
+                for d in {d.parent for d in faults.glob("*/*/done.json")} - before:
+                    shutil.rmtree(d)
+                rebuilds += 1
+                continue
             work = sum(seconds.get(str(d.relative_to(faults)), 5.0) for d in todo)
             # a kill point in the next share of the remaining stage work, counted from the first stage's start,
             # so the kills spread over the whole run; a run that the cached work lets finish first completes
@@ -241,7 +252,8 @@ def main() -> None:
             violations += check_invariants(target, faults, outputs_of)
         final = launch(target, faults, log)
         rc = final.wait()
-        result["targets"][target] = {"kills": kills, "kill_delays_s": delays, "invariant_violations": violations,
+        result["targets"][target] = {"kills": kills, "kill_delays_s": delays, "rebuilds": rebuilds,
+                                     "invariant_violations": violations,
                                      "final_rc": rc}
         print(json.dumps({target: result["targets"][target]}), flush=True)
     result["comparison"] = compare(ref, faults)
