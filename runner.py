@@ -6,6 +6,7 @@
 
 import sys
 
+import stages  # noqa: F401  (registers every stage's rule)
 from dreamfoca.pipeline.cli import main
 
 if __name__ == "__main__":

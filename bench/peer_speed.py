@@ -32,17 +32,19 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from dreamfoca.artifacts import Demos  # noqa: E402
 from dreamfoca.interop.lerobot_train import PeerSpec, parse_update_seconds, train  # noqa: E402
 from dreamfoca.pipeline.config import load_config  # noqa: E402
+from dreamfoca.policy.configuration import FM, PolicyConfig  # noqa: E402
 from dreamfoca.policy.data import load_policy_data  # noqa: E402
-from dreamfoca.policy.losses import LossWeights  # noqa: E402
 from dreamfoca.policy.model import VLA  # noqa: E402
-from dreamfoca.policy.train import TrainSpec, train_policy  # noqa: E402
+from dreamfoca.policy.recipes import set_state_stats  # noqa: E402
+from dreamfoca.policy.train import policy_optimisation, train_policy  # noqa: E402
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig  # noqa: E402
-from stages.policy import policy_config, regime_episodes, set_state_stats  # noqa: E402
 
 
 def smoke_demos(root: Path) -> Path:
+    import stages  # noqa: F401  (registers the rules)
     from dreamfoca.pipeline.cli import main
 
     assert main(["stage=demos", "profile=smoke", f"outputs={root}"]) == 0
@@ -57,14 +59,14 @@ def children_cpu_seconds() -> float:
 def baseline_seconds_per_step(cfg, data, batch: int, steps: int) -> tuple[float, float, int]:
     """(wall seconds, CPU seconds, parameters) per training step of the baseline's own loop."""
     torch.manual_seed(0)
-    model = VLA(policy_config(cfg))
+    model = VLA(PolicyConfig.for_terms(cfg, FM))
     set_state_stats(model, data)
     quiet = lambda _msg: None  # noqa: E731
-    train_policy(model, data, TrainSpec(steps=5, batch=batch, lr=cfg.policy.lr), frozenset({"fm"}), LossWeights(),
-                 None, None, log=quiet, desc="baseline warm-up")
+    train_policy(model, data, policy_optimisation(5, cfg.policy.lr), batch, 0, FM, None, None, log=quiet,
+                 desc="baseline warm-up")
     wall, cpu = time.perf_counter(), time.process_time()
-    train_policy(model, data, TrainSpec(steps=steps, batch=batch, lr=cfg.policy.lr), frozenset({"fm"}),
-                 LossWeights(), None, None, log=quiet, desc="baseline")
+    train_policy(model, data, policy_optimisation(steps, cfg.policy.lr), batch, 0, FM, None, None, log=quiet,
+                 desc="baseline")
     return ((time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps,
             sum(p.numel() for p in model.parameters()))
 
@@ -72,13 +74,8 @@ def baseline_seconds_per_step(cfg, data, batch: int, steps: int) -> tuple[float,
 def act_run(cfg, dataset: Path, episodes: list[int], batch: int, steps: int, log_every: int, out: Path
             ) -> tuple[float, str]:
     """One lerobot-train run as stage `peer` makes it: (its CPU seconds, its log)."""
-    p = cfg.peer
-    spec = PeerSpec(dataset_root=dataset, output_dir=out, episodes=episodes, steps=steps, batch=batch,
-                    policy=p.policy, lr=p.lr, chunk_size=p.chunk_size, n_action_steps=p.n_action_steps,
-                    dim_model=p.dim_model, n_heads=p.n_heads, dim_feedforward=p.dim_feedforward,
-                    n_encoder_layers=p.n_encoder_layers, n_vae_encoder_layers=p.n_vae_encoder_layers,
-                    save_freq=steps, log_freq=log_every, num_workers=p.num_workers, device=p.device,
-                    extra_args=[str(a) for a in p.extra_args])
+    spec = PeerSpec.from_cfg(cfg, dataset_root=dataset, output_dir=out, episodes=episodes, steps=steps, batch=batch,
+                             seed=0, save_freq=steps, log_freq=log_every, wandb_project="", wandb_mode="offline")
     log_path = out.with_suffix(".log")
     cpu = children_cpu_seconds()
     train(spec, log_path)
@@ -114,9 +111,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="peer_speed_") as tmp:
         work = Path(tmp)
         demos = args.demos or smoke_demos(work / "outputs")
-        episodes = regime_episodes(demos, args.regime)
-        vision = FrozenVision(VisionConfig(image_size=cfg.sim.image_size, channels=cfg.vision.channels,
-                                           width=cfg.vision.width)).eval()
+        episodes = Demos(demos).regime(args.regime)
+        vision = FrozenVision(VisionConfig.from_cfg(cfg)).eval()
         start = time.perf_counter()
         data = load_policy_data(demos / "dataset", vision, "bench-random-v", work / "cache", episodes=episodes)
         encode_seconds = time.perf_counter() - start

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dreamfoca.pipeline.config import load_config
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig, load_vision
 from dreamfoca.worldmodel.checkpoint import load_video_model
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
@@ -37,7 +38,9 @@ def main() -> None:
         vision = load_vision(Path(args.checkpoint_dir) / "vision.pt")
         model, _ = load_video_model(Path(args.checkpoint_dir) / "video_base.pt")
     else:
-        vision, model = FrozenVision(VisionConfig()).eval(), VideoModel(VideoModelConfig()).eval()
+        cfg, _ = load_config({})  # default.yaml's sizes, random weights
+        vision = FrozenVision(VisionConfig.from_cfg(cfg)).eval()
+        model = VideoModel(VideoModelConfig.from_cfg(cfg)).eval()
     cfg = model.cfg
     z0 = torch.randn(args.batch, 2, cfg.latent_channels, cfg.grid, cfg.grid)
     prompts = ["put the red cube on the plate. Setting: a table"] * args.batch

@@ -26,11 +26,12 @@ import numpy as np
 import torch
 
 from dreamfoca.pipeline.config import load_config
-from dreamfoca.policy.data import FutureSpec, PolicyData, sample_batch
-from dreamfoca.policy.losses import LossWeights, policy_losses
-from dreamfoca.policy.model import VLA, PolicyConfig
-from dreamfoca.policy.train import TrainSpec, gradient_step, make_optimizer
-from stages.policy import loss_weights, policy_config
+from dreamfoca.policy.configuration import FocaConfig, PolicyConfig, Terms
+from dreamfoca.policy.data import PolicyData, sample_batch
+from dreamfoca.policy.losses import policy_losses
+from dreamfoca.policy.model import VLA
+from dreamfoca.policy.train import policy_optimisation
+from dreamfoca.training import gradient_step, make_optimizer
 
 GATE = 1.15
 
@@ -48,21 +49,21 @@ def synthetic_data(frames: int = 4000, length: int = 50, channels: int = 32) -> 
 class Trainer:
     """One method's model, optimiser and sampler, stepped a few steps at a time between the others."""
 
-    def __init__(self, pcfg: PolicyConfig, terms: frozenset[str], future: FutureSpec | None, weights: LossWeights,
-                 batch: int):
+    def __init__(self, pcfg: PolicyConfig, terms: Terms, foca: FocaConfig, batch: int):
         torch.manual_seed(0)
         self.model = VLA(pcfg)
         self.params = list(self.model.parameters())
-        self.opt = make_optimizer(self.params, TrainSpec(steps=1, lr=3e-4))
+        self.opt = make_optimizer(self.params, policy_optimisation(1, 3e-4))
         self.rng = np.random.default_rng(0)
-        self.terms, self.future, self.weights, self.batch = terms, future, weights, batch
+        self.terms, self.foca, self.batch = terms, foca, batch
+        self.future = foca if terms.foca else None
 
     def run(self, data: PolicyData, steps: int) -> tuple[float, float]:
         """(wall, CPU) seconds per step over `steps` steps."""
         wall, cpu = time.perf_counter(), time.process_time()
         for _ in range(steps):
             b = sample_batch(data, self.batch, self.rng, self.model.cfg.chunk, self.future)
-            gradient_step(policy_losses(self.model, b, self.terms, self.weights)["total"], self.params, self.opt)
+            gradient_step(policy_losses(self.model, b, self.terms, self.foca)["total"], self.params, self.opt)
         return (time.perf_counter() - wall) / steps, (time.process_time() - cpu) / steps
 
 
@@ -77,14 +78,14 @@ def main() -> None:
     cfg, _ = load_config({})
     batch = args.batch or cfg.policy.batch
     data = synthetic_data(channels=cfg.vision.channels)
-    future = FutureSpec(cfg.foca.gamma, cfg.foca.k_max, cfg.foca.future_frames)
-    imp_terms, foca_terms = frozenset({"fm", "imp"}), frozenset({"fm", "exp", "imp"})
-    configs = {"baseline": (policy_config(cfg), frozenset({"fm"}), None),
-               "foca_imp": (policy_config(cfg, imp_terms), imp_terms, future),
-               "foca": (policy_config(cfg, foca_terms), foca_terms, future),
-               "foca_paper_ne8": (dataclasses.replace(policy_config(cfg, foca_terms), n_exp=8, exp_width=64),
-                                  foca_terms, future)}
-    trainers = {k: Trainer(p, t, f, loss_weights(cfg), batch) for k, (p, t, f) in configs.items()}
+    foca = FocaConfig.from_cfg(cfg)
+    fm, imp_terms, foca_terms = Terms.parse("fm"), Terms.parse("fm+imp"), Terms.parse("fm+exp+imp")
+    configs = {"baseline": (PolicyConfig.for_terms(cfg, fm), fm),
+               "foca_imp": (PolicyConfig.for_terms(cfg, imp_terms), imp_terms),
+               "foca": (PolicyConfig.for_terms(cfg, foca_terms), foca_terms),
+               "foca_paper_ne8": (dataclasses.replace(PolicyConfig.for_terms(cfg, foca_terms), n_exp=8, exp_width=64),
+                                  foca_terms)}
+    trainers = {k: Trainer(p, t, foca, batch) for k, (p, t) in configs.items()}
     for t in trainers.values():
         t.run(data, 3)  # warm-up: allocator, kernels
     wall: dict[str, list[float]] = {k: [] for k in trainers}

@@ -66,8 +66,8 @@ worldmodel:            # the video model, in V's latent space
   finetune_steps: 3000
   finetune_lr: 0.0005
   sample_steps: 8      # Euler steps per chunk
-  guidance: 8.0        # classifier-free guidance weight (1 = off); measured on the quick regime-10 synthesize plan
-                       # (grounded model): kept 21 / 38 / 52 / 47 / 43 of 150 at 1.5 / 4 / 8 / 12 / 16
+  guidance: 8.0        # classifier-free guidance weight (1 = off); chosen by the critic's kept count on the quick
+                       # regime-10 synthesize plan (README, world model section)
   heldout_per_task: 3  # fresh expert episodes per task for video metrics
   heldout_seed_start: 2000000
   eval_keyframes: 16   # horizon of the held-out metrics, in keyframes
@@ -105,8 +105,8 @@ policy:                # the VLA every policy stage trains (same optimiser, step
 foca:
   losses: fm+exp+imp   # stage foca: '+'-joined terms of fm, exp, imp
   n_exp: 2             # explicit tokens in total, n_exp / 2 per view. The paper's 4 per view sit next to ~256
-                       # image tokens per view in pi0 (1.6 %); here a view has 17, so 4 per view were 24 % of its
-                       # tokens and cost FOCA 1.28-1.30x the baseline's step (bench/train_speed.py). 1 per view: 1.13x
+                       # image tokens per view in pi0 (1.6 %); here a view has 17 image tokens, so 1 per view keeps
+                       # a similar share and FOCA's step cost near the baseline's (bench/train_speed.py measures it)
   exp_width: 32        # P_exp's width (its 2 blocks decode N_p box queries from the view's r_exp outputs)
   exp_init: adaptive   # adaptive (from V's pooled features) | random
   exp_weight: 0.1

@@ -25,11 +25,15 @@ Track = Callable[[int, dict[str, float]], None]
 class Tracker:
     """One stage run's experiment log. `backend` none makes `writer` return None (the loops skip logging)."""
 
-    backend: str = "none"
+    @classmethod
+    def off(cls) -> Tracker:
+        return cls(backend="none")
+
+    backend: str
     log_dir: Path | None = None
     run_name: str = ""
-    project: str = "dreamfoca"
-    wandb_mode: str = "offline"
+    project: str = ""       # wandb: the project (the `tracking:` section's)
+    wandb_mode: str = ""    # wandb: offline | online (the `tracking:` section's)
     config: dict[str, Any] = field(default_factory=dict)
     _sink: Any = field(default=None, repr=False)
 
@@ -74,7 +78,7 @@ class Tracker:
 def make_tracker(section: Any, outputs: Path, stage: str, stage_hash: str, config: dict[str, Any]) -> Tracker:
     """The tracker for one stage run from the `tracking:` config section."""
     if section is None or section.backend == "none":
-        return Tracker()
+        return Tracker.off()
     return Tracker(backend=section.backend, log_dir=outputs / "tracking" / stage / stage_hash,
                    run_name=f"{stage}-{stage_hash}", project=section.project, wandb_mode=section.wandb_mode,
                    config=config)

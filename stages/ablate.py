@@ -12,17 +12,16 @@ outputs root.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from dreamfoca.atomic import write_text_atomic
-from dreamfoca.eval.paired import read_trials
+from dreamfoca.artifacts import Evaluation
+from dreamfoca.atomic import write_json_atomic, write_text_atomic
 from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
 from dreamfoca.pipeline.config import ConfigError, closest, training_seed
-from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, execute, plan, register, write_json_atomic
+from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, done_record, execute, plan, register
 
 ORACLE = {"synthesize.source": "oracle"}  # the same synthesis plan, rolled out by the simulator
 DG = {"evaluate.policy": "phase2", "phase1.losses": "imp", "phase2.losses": "fm+imp"}
@@ -91,7 +90,7 @@ def _relative(path: Path | str, outputs: Path) -> str:
 
 def _stage_time(p: PlannedStage, outputs: Path) -> dict:
     """A cell's stage with the wall seconds its done.json recorded (whenever and wherever it was built)."""
-    done = json.loads((p.out_dir / "done.json").read_text())
+    done = done_record(p.out_dir)
     return {"stage": p.rule.name, "dir": _relative(p.out_dir, outputs), "seconds": float(done.get("seconds", 0.0)),
             "finished": done.get("finished")}
 
@@ -102,13 +101,14 @@ def run(ctx: StageContext) -> None:
     regimes = list(c.ablate.regimes) or [c.regime]
     rows, cells = [], []
     trials: dict[tuple[str, int], dict] = {}
-    outputs = ctx.out_dir.parents[1]
+    outputs = ctx.outputs
     for m, g, seed, overrides, cfg, planned in grid(c, outputs):
         ctx.logger.info("cell %s regime %s seed %s: %s", m, g, seed, _statuses(planned))
         execute(planned, cfg)
         ev = planned[-1].out_dir
-        metrics = json.loads((ev / "metrics.json").read_text())
-        trials.setdefault((m, g), {}).update({(seed, *k): v for k, v in read_trials(ev).items()})
+        evaluation = Evaluation(ev)
+        metrics = evaluation.metrics
+        trials.setdefault((m, g), {}).update({(seed, *k): v for k, v in evaluation.trials().items()})
         cells.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
                       "evaluate_dir": _relative(ev, outputs), "policy_dir": _relative(metrics["policy_dir"], outputs),
                       "trials": metrics["trials"], "successes": metrics["successes"],

@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.regimes import regime_subsets
 from dreamfoca.data.suite_dataset import build_suite_dataset
-from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
+from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.tasks import TARGET_TASKS, resolve_tasks
 
 
@@ -12,8 +13,9 @@ def run(ctx: StageContext) -> None:
     c = ctx.cfg
     tasks = resolve_tasks(c.demos.tasks, TARGET_TASKS)
     n = c.demos.episodes_per_task
-    by_task = build_suite_dataset(ctx, tasks, {t.name: n for t in tasks}, c.demos.seed_start,
-                                  c.demos.max_attempts_factor * n, repo_id="dreamfoca/demos")
+    by_task = build_suite_dataset(ctx.out_dir, ctx.rule.name, tasks, {t.name: n for t in tasks}, c.demos.seed_start,
+                                  c.demos.max_attempts_factor * n, "dreamfoca/demos", c.sim.image_size,
+                                  c.sim.max_steps, ctx.workers, ctx.logger)
     write_json_atomic(ctx.out_dir / "regimes.json", {
         "regimes": regime_subsets(by_task, list(c.demos.regimes), c.seed),
         "per_task": {t: len(v) for t, v in by_task.items()},
@@ -28,7 +30,7 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="demos", run=run, version="3",  # 2: target scenes place objects in jittered slots; 3: +-2 cm
+    name="demos", run=run, version="3",
     doc="expert demonstrations of the target tasks as a LeRobot dataset, regimes and eval seeds",
     keys=("seed", "sim.image_size", "sim.max_steps", "demos.tasks", "demos.episodes_per_task",
           "demos.seed_start", "demos.max_attempts_factor", "demos.regimes", "eval.seed_start", "eval.n_seeds"),

@@ -17,33 +17,29 @@ from pathlib import Path
 
 import numpy as np
 
+from dreamfoca.artifacts import Demos
+from dreamfoca.atomic import write_json_atomic
 from dreamfoca.eval.rollout import run_lockstep
+from dreamfoca.eval.trials import plan_trials, write_evaluation
 from dreamfoca.interop.lerobot_train import PeerSpec, matched_budget, parse_update_seconds, train
 from dreamfoca.pipeline.config import training_seed
-from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
+from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.tasks import TARGET_TASKS
-from stages.evaluate import plan_trials, write_evaluation
-from stages.policy import regime_episodes
 
-PEER_KEYS = ("peer.policy", "peer.steps", "peer.batch", "peer.lr", "peer.chunk_size", "peer.n_action_steps",
-             "peer.dim_model", "peer.n_heads", "peer.dim_feedforward", "peer.n_encoder_layers",
-             "peer.n_vae_encoder_layers", "peer.extra_args")
+# speed and placement only (lerobot-train's dataloader workers, its device, checkpoint spacing): not hashed
+RUNTIME = ("peer.num_workers", "peer.device", "policy.checkpoint_every")
+PEER_KEYS = ("peer.steps", "peer.batch", *(k for k in PeerSpec.keys() if k not in RUNTIME))
 
 
 def peer_spec(ctx: StageContext) -> PeerSpec:
     c, p = ctx.cfg, ctx.cfg.peer
     steps, batch = matched_budget(c.policy.steps, c.policy.batch, p.steps, p.batch)
-    demos = ctx.inputs["demos"]
-    return PeerSpec(dataset_root=demos / "dataset", output_dir=ctx.out_dir / "lerobot_train",
-                    episodes=regime_episodes(demos, c.regime), steps=steps, batch=batch, seed=training_seed(c),
-                    policy=p.policy, lr=p.lr, chunk_size=p.chunk_size, n_action_steps=p.n_action_steps,
-                    dim_model=p.dim_model, n_heads=p.n_heads, dim_feedforward=p.dim_feedforward,
-                    n_encoder_layers=p.n_encoder_layers, n_vae_encoder_layers=p.n_vae_encoder_layers,
-                    save_freq=c.policy.checkpoint_every, num_workers=p.num_workers, device=p.device,
-                    extra_args=[str(a) for a in p.extra_args],
-                    # W&B: lerobot-train logs itself; TensorBoard: its logged lines are forwarded (train_peer)
-                    wandb_project=ctx.tracker.project if ctx.tracker.backend == "wandb" else "",
-                    wandb_mode=ctx.tracker.wandb_mode)
+    demos = Demos(ctx.inputs["demos"])
+    # W&B: lerobot-train logs itself; TensorBoard: its logged lines are forwarded (train_peer)
+    return PeerSpec.from_cfg(c, dataset_root=demos.dataset, output_dir=ctx.out_dir / "lerobot_train",
+                             episodes=demos.regime(c.regime), steps=steps, batch=batch, seed=training_seed(c),
+                             wandb_project=ctx.tracker.project if ctx.tracker.backend == "wandb" else "",
+                             wandb_mode=ctx.tracker.wandb_mode)
 
 
 def train_peer(ctx: StageContext, spec: PeerSpec) -> tuple[Path, dict]:
@@ -76,8 +72,9 @@ def run(ctx: StageContext) -> None:
     c = ctx.cfg
     spec = peer_spec(ctx)
     policy_dir, train_stats = train_peer(ctx, spec)
-    demos = ctx.inputs["demos"]
-    plan = plan_trials(c, demos, demos, TARGET_TASKS)
+    demos = Demos(ctx.inputs["demos"])
+    plan = plan_trials(demos, demos, TARGET_TASKS, c.eval.n_seeds, c.evaluate.horizon_factor, c.sim.max_steps,
+                       c.evaluate.videos)
     from dreamfoca.interop.lerobot_policy import LeRobotPlanner  # lerobot's policy stack: import when used
 
     planner = LeRobotPlanner(policy_dir, c.sim.image_size)
@@ -98,7 +95,7 @@ register(Rule(
         "on evaluate's held-out seeds and horizons",
     keys=("seed", "train_seed", "regime", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.horizon_factor",
           "evaluate.videos", "policy.steps", "policy.batch", *PEER_KEYS),
-    runtime_keys=("evaluate.envs", "policy.checkpoint_every", "peer.num_workers", "peer.device"),
+    runtime_keys=("evaluate.envs", *RUNTIME),
     outputs=("pretrained_model", "metrics.json", "trials.csv", "success.png", "videos", "train_log.txt",
              "train_stats.json"),
 ))

@@ -13,7 +13,8 @@ def run(ctx: StageContext) -> None:
     counts = {t.name: c.play.explore_episodes if t.name == EXPLORE_TASK else c.play.episodes_per_task
               for t in tasks}
     tasks = [t for t in tasks if counts[t.name] > 0]
-    build_suite_dataset(ctx, tasks, counts, c.play.seed_start, 2 * max(counts.values()), repo_id="dreamfoca/play")
+    build_suite_dataset(ctx.out_dir, ctx.rule.name, tasks, counts, c.play.seed_start, 2 * max(counts.values()),
+                        "dreamfoca/play", c.sim.image_size, c.sim.max_steps, ctx.workers, ctx.logger)
 
 
 register(Rule(

@@ -6,23 +6,19 @@ import numpy as np
 import torch
 from PIL import Image
 
+from dreamfoca.artifacts import Suite
+from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.frames import episode_slices, load_video_frames
 from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
 from dreamfoca.eval.plots import loss_curves
-from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
+from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.vision.encoder import VisionConfig, save_vision, to_tensor, to_uint8
 from dreamfoca.vision.train import reconstruction_psnr, train_vision
 from dreamfoca.worldmodel.checkpoint import save_video_model
-from dreamfoca.worldmodel.data import encoded_dataset, latent_episodes, read_rows, state_action_columns, suite_prompts
+from dreamfoca.worldmodel.data import encoded_dataset, latent_episodes, state_action_columns, suite_prompts
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
 from dreamfoca.worldmodel.train import train_video_model, validation_loss
-
-
-def video_config(cfg) -> VideoModelConfig:
-    w = cfg.worldmodel
-    return VideoModelConfig(latent_channels=cfg.vision.channels, keyframes=w.keyframes, stride=w.stride,
-                            hidden=w.hidden, blocks=w.blocks)
 
 
 def heldout_split(n_episodes: int) -> tuple[list[int], list[int]]:
@@ -34,8 +30,8 @@ def heldout_split(n_episodes: int) -> tuple[list[int], list[int]]:
 def run(ctx: StageContext) -> None:
     c = ctx.cfg
     torch.manual_seed(c.seed)
-    play = ctx.inputs["play"]
-    ds = open_dataset(play / "dataset", required=[IMAGE_KEY.format(cam) for cam in CAMERAS] + ["action"],
+    play = Suite(ctx.inputs["play"])
+    ds = open_dataset(play.dataset, required=[IMAGE_KEY.format(cam) for cam in CAMERAS] + ["action"],
                       check_videos=False)
     slices = episode_slices(ds)
     train_eps, val_eps = heldout_split(len(slices))
@@ -43,9 +39,9 @@ def run(ctx: StageContext) -> None:
     pick = np.concatenate([np.arange(slices[i].start, slices[i].stop) for i in train_eps])
     held = np.concatenate([np.arange(slices[i].start, slices[i].stop) for i in val_eps])
     train_frames = np.concatenate([frames[cam][pick] for cam in CAMERAS])
-    vcfg = VisionConfig(image_size=c.sim.image_size, channels=c.vision.channels, width=c.vision.width)
-    vision, v_losses = train_vision(train_frames, vcfg, steps=c.vision.steps, batch=c.vision.batch, lr=c.vision.lr,
-                                    seed=c.seed, log=ctx.logger.info, track=ctx.tracker.writer("vision"))
+    vision, v_losses = train_vision(train_frames, VisionConfig.from_cfg(c), steps=c.vision.steps,
+                                    batch=c.vision.batch, lr=c.vision.lr, seed=c.seed, log=ctx.logger.info,
+                                    track=ctx.tracker.writer("vision"))
     vision_hash = save_vision(ctx.out_dir / "vision.pt", vision)
     psnr = {cam: reconstruction_psnr(vision, frames[cam][held]) for cam in CAMERAS}
     sample = np.concatenate([frames[cam][held[:: max(1, len(held) // 6)][:6]] for cam in CAMERAS])
@@ -53,10 +49,10 @@ def run(ctx: StageContext) -> None:
     Image.fromarray(np.concatenate([np.concatenate(list(sample), 1), np.concatenate(list(recon), 1)], 0)).resize(
         (sample.shape[0] * 128, 256), Image.NEAREST).save(ctx.out_dir / "recon.png")
 
-    latents = encoded_dataset(play / "dataset", vision, vision_hash, ctx.out_dir.parents[1] / "_cache" / "features")
-    states, actions = state_action_columns(play / "dataset")
-    prompts = suite_prompts(read_rows(play / "episodes.jsonl"), states, actions)
-    model = VideoModel(video_config(c))
+    latents = encoded_dataset(play.dataset, vision, vision_hash, ctx.feature_cache)
+    states, actions = state_action_columns(play.dataset)
+    prompts = suite_prompts(play.rows, states, actions)
+    model = VideoModel(VideoModelConfig.from_cfg(c))
     w = c.worldmodel
     m_losses = train_video_model(model, latent_episodes(latents, prompts, train_eps), steps=w.pretrain_steps,
                                  batch=w.batch, lr=w.pretrain_lr, seed=c.seed, log=ctx.logger.info,
@@ -74,10 +70,9 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="pretrain", run=run, needs=("play",), version="3",  # 2: sub-pixel decoder; 3: two-bag text encoder
+    name="pretrain", run=run, needs=("play",), version="3",
     doc="frozen vision encoder V (+ decoder) and the base video model, trained on play data",
-    keys=("seed", "sim.image_size", "vision.channels", "vision.width", "vision.steps", "vision.batch", "vision.lr",
-          "worldmodel.keyframes", "worldmodel.stride", "worldmodel.hidden", "worldmodel.blocks", "worldmodel.batch",
-          "worldmodel.pretrain_steps", "worldmodel.pretrain_lr"),
+    keys=("seed", *VisionConfig.keys(), "vision.steps", "vision.batch", "vision.lr", *VideoModelConfig.keys(),
+          "worldmodel.batch", "worldmodel.pretrain_steps", "worldmodel.pretrain_lr"),
     outputs=("vision.pt", "video_base.pt", "metrics.json", "recon.png", "vision_loss.png", "video_loss.png"),
 ))

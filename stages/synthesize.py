@@ -14,25 +14,27 @@ from __future__ import annotations
 import io
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
+from PIL import Image
 from tqdm import tqdm
 
 from dreamfoca.annotate.caption import synthesis_prompt
-from dreamfoca.atomic import write_bytes_atomic, write_jsonl_atomic
+from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain
+from dreamfoca.atomic import write_bytes_atomic, write_json_atomic, write_jsonl_atomic
 from dreamfoca.data import grounder
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.data.preview import frame_grid, write_preview_mp4
 from dreamfoca.data.recording import Episode
-from dreamfoca.pipeline.dag import Rule, StageContext, register, write_json_atomic
+from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.instructions import parse_instruction
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
-from dreamfoca.vision.encoder import CheckpointError, load_vision, to_tensor, to_uint8
-from dreamfoca.worldmodel.checkpoint import load_video_model
+from dreamfoca.vision.encoder import to_tensor, to_uint8
 from dreamfoca.worldmodel.critic import Critic
-from dreamfoca.worldmodel.data import encoded_dataset, first_frames, read_rows
+from dreamfoca.worldmodel.data import encoded_dataset, first_frames
 from dreamfoca.worldmodel.grounding import instruction_maps
 from dreamfoca.worldmodel.oracle import oracle_video
 from dreamfoca.worldmodel.train import rollout
@@ -78,57 +80,50 @@ def _save_rollout(path, frames: dict[str, np.ndarray], latents: torch.Tensor, jo
 
 def run(ctx: StageContext) -> None:
     c = ctx.cfg
-    s = c.synth
-    pre, demos, ann = (ctx.inputs[k] for k in ("pretrain", "demos", "annotate"))
-    vision = load_vision(pre / "vision.pt")
-    vision_hash = json.loads((pre / "metrics.json").read_text())["vision_hash"]
-    oracle = c.synthesize.source == "oracle"
-    regime = json.loads((demos / "regimes.json").read_text())["regimes"][str(c.regime)]
-    rows = {r["episode_index"]: r for r in read_rows(ann / "annotations.jsonl")}
-    variations = json.loads((ann / "prompt_variations.json").read_text())
-    latents = encoded_dataset(demos / "dataset", vision, vision_hash, ctx.out_dir.parents[1] / "_cache" / "features")
-    stride = c.worldmodel.stride
-    fps = CONTROL_HZ // stride
-    critic = Critic(Critic.calibrate([latents[i] for i in regime], stride))
-    jobs = plan_jobs(rows, regime, variations, s.rollouts_per_episode, c.seed, s.use_variations)
+    pre, demos = Pretrain(ctx.inputs["pretrain"]), Demos(ctx.inputs["demos"])
+    ann = Annotations(ctx.inputs["annotate"])
+    regime = demos.regime(c.regime)
+    latents = encoded_dataset(demos.dataset, pre.vision, pre.vision_hash, ctx.feature_cache)
+    critic = Critic(Critic.calibrate([latents[i] for i in regime], c.worldmodel.stride))
+    jobs = plan_jobs(ann.rows, regime, ann.variations, c.synth.rollouts_per_episode, c.seed, c.synth.use_variations)
     cache = ctx.out_dir / "rollouts"
     cache.mkdir(exist_ok=True)
     todo = [j for j in jobs if not (cache / f"{j['id']}.npz").exists()]
     ctx.logger.info("%d %s rollouts planned, %d cached, %d to generate", len(jobs), c.synthesize.source,
                     len(jobs) - len(todo), len(todo))
-    if oracle:
+    if c.synthesize.source == "oracle":
         model_hash = None
-        demo_seeds = {r["episode_index"]: int(r["seed"]) for r in read_rows(demos / "episodes.jsonl")}
-        for j in tqdm(todo, desc="synthesize (oracle)"):
-            frames, success = oracle_video(j["source_task"], demo_seeds[j["source_episode"]], j["instruction"],
-                                           j["seed"], c.sim.image_size, c.sim.max_steps, stride, s.max_keyframes)
-            with torch.no_grad():
-                lat = torch.stack([vision.encode(to_tensor(frames[cam])) for cam in CAMERAS], dim=1)
-            _save_rollout(cache / f"{j['id']}.npz", frames, lat, j, critic, expert_success=np.array(success))
+        _oracle_rollouts(ctx, pre, demos, todo, critic, cache)
     else:
-        model_hash = _worldmodel_rollouts(ctx, vision, vision_hash, latents, todo, critic, cache)
-    _write_outputs(ctx, jobs, cache, model_hash, fps, critic.limit)
+        model_hash = _worldmodel_rollouts(ctx, pre, demos, latents, todo, critic, cache)
+    _write_outputs(ctx, jobs, cache, model_hash, CONTROL_HZ // c.worldmodel.stride, critic.limit)
 
 
-def _worldmodel_rollouts(ctx: StageContext, vision, vision_hash: str, latents, todo: list[dict], critic: Critic,
-                         cache) -> str:
+def _oracle_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, todo: list[dict], critic: Critic,
+                     cache: Path) -> None:
+    """The simulator's video of every job not cached yet: the source demo's initial state, the scripted expert."""
+    c = ctx.cfg
+    seeds = demos.seeds
+    for j in tqdm(todo, desc="synthesize (oracle)"):
+        frames, success = oracle_video(j["source_task"], seeds[j["source_episode"]], j["instruction"], j["seed"],
+                                       c.sim.image_size, c.sim.max_steps, c.worldmodel.stride, c.synth.max_keyframes)
+        with torch.no_grad():
+            lat = torch.stack([pre.vision.encode(to_tensor(frames[cam])) for cam in CAMERAS], dim=1)
+        _save_rollout(cache / f"{j['id']}.npz", frames, lat, j, critic, expert_success=np.array(success))
+
+
+def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents, todo: list[dict], critic: Critic,
+                         cache: Path) -> str:
     """Roll the fine-tuned video model out for every job not cached yet; returns the model's hash."""
     s, w = ctx.cfg.synth, ctx.cfg.worldmodel
-    ft, demos = ctx.inputs["finetune_video"], ctx.inputs["demos"]
-    model, extra = load_video_model(ft / "video.pt")
-    if extra.get("vision_hash") != vision_hash:
-        raise CheckpointError(f"{ft / 'video.pt'} was fine-tuned on another V; rerun finetune_video force=true")
-    if model.cfg.stride != w.stride:
-        raise CheckpointError(f"{ft / 'video.pt'} predicts keyframes every {model.cfg.stride} steps but "
-                              f"worldmodel.stride={w.stride}; rerun finetune_video force=true")
-    model_hash = json.loads((ft / "metrics.json").read_text())["model_hash"]
-    stride = w.stride
+    model, model_hash = FinetunedVideo(ctx.inputs["finetune_video"]).load(pre.vision_hash, w.stride)
+    vision, stride = pre.vision, w.stride
 
     def horizon(j: dict) -> int:
         length = len(latents[j["source_episode"]])
         return max(1, min(s.max_keyframes, math.ceil((length - 1) / stride)))
 
-    firsts = first_frames(demos / "dataset", sorted({j["source_episode"] for j in todo})) \
+    firsts = first_frames(demos.dataset, sorted({j["source_episode"] for j in todo})) \
         if model.cfg.grounding_channels and todo else {}
 
     def grounding(batch: list[dict]) -> torch.Tensor | None:
@@ -156,23 +151,30 @@ def _worldmodel_rollouts(ctx: StageContext, vision, vision_hash: str, latents, t
     return model_hash
 
 
-def _write_outputs(ctx: StageContext, jobs: list[dict], cache, model_hash: str | None, fps: int,
+def _write_outputs(ctx: StageContext, jobs: list[dict], cache: Path, model_hash: str | None, fps: int,
                    critic_limit: float) -> None:
     """The dataset of the kept rollouts, the manifests, previews, contact sheet and stats (both sources)."""
-    c, s = ctx.cfg, ctx.cfg.synth
-    source = c.synthesize.source
+    records = _judge(ctx, jobs, cache, model_hash)
+    kept = [r for r in records if r["kept"]]
+    write_jsonl_atomic(ctx.out_dir / "all_rollouts.jsonl", records)
+    _write_dataset(ctx, kept, cache, fps)
+    _write_previews(ctx.out_dir, records[: ctx.cfg.synth.previews], cache, fps)
+    _write_stats(ctx, records, kept, model_hash, fps, critic_limit)
 
-    records, kept = [], []
+
+def _judge(ctx: StageContext, jobs: list[dict], cache: Path, model_hash: str | None) -> list[dict]:
+    """Every job with its cached critic score and whether it clears critic.threshold."""
+    records = []
     for j in jobs:
         with np.load(cache / f"{j['id']}.npz") as z:
             score = json.loads(str(z["critic"]))
-        rec = {**j, "source": source, "video_model_hash": model_hash, "critic": score,
-               "kept": score["score"] >= c.critic.threshold}
-        records.append(rec)
-        if rec["kept"]:
-            kept.append(rec)
-    write_jsonl_atomic(ctx.out_dir / "all_rollouts.jsonl", records)
+        records.append({**j, "source": ctx.cfg.synthesize.source, "video_model_hash": model_hash, "critic": score,
+                        "kept": score["score"] >= ctx.cfg.critic.threshold})
+    return records
 
+
+def _write_dataset(ctx: StageContext, kept: list[dict], cache: Path, fps: int) -> None:
+    """`dataset/` (LeRobot, no actions or state, with boxes) and `episodes.jsonl`, one row per kept video."""
     def episodes():
         for r in kept:
             with np.load(cache / f"{r['id']}.npz") as z:
@@ -181,22 +183,24 @@ def _write_outputs(ctx: StageContext, jobs: list[dict], cache, model_hash: str |
                               roi={cam: z[f"roi_{cam}"] for cam in CAMERAS})
 
     if kept:
-        write_dataset(episodes(), ctx.out_dir / "dataset", c.sim.image_size, repo_id="dreamfoca/synthetic", fps=fps,
-                      with_action=False, with_roi=True, with_state=False, overwrite=True,
-                      total=len(kept), desc="synthetic dataset")
+        write_dataset(episodes(), ctx.out_dir / "dataset", ctx.cfg.sim.image_size, repo_id="dreamfoca/synthetic",
+                      fps=fps, with_action=False, with_roi=True, with_state=False, overwrite=True, total=len(kept),
+                      desc="synthetic dataset")
     else:
         ctx.logger.warning("the critic kept no rollout; the synthetic dataset is empty")
         (ctx.out_dir / "dataset").mkdir(exist_ok=True)
-    write_jsonl_atomic(ctx.out_dir / "episodes.jsonl", [
-        {"episode_index": i, "source_episode": r["source_episode"], "source_task": r["source_task"],
-         "instruction": r["instruction"], "prompt": r["prompt"], "source": source,
-         "video_model_hash": r["video_model_hash"],
-         "seed": r["seed"], "critic": r["critic"], "is_variation": r["is_variation"]} for i, r in enumerate(kept)])
+    fields = ("source_episode", "source_task", "instruction", "prompt", "source", "video_model_hash", "seed", "critic",
+              "is_variation")
+    write_jsonl_atomic(ctx.out_dir / "episodes.jsonl",
+                       [{"episode_index": i, **{k: r[k] for k in fields}} for i, r in enumerate(kept)])
 
-    previews = ctx.out_dir / "previews"
+
+def _write_previews(out_dir: Path, records: list[dict], cache: Path, fps: int) -> None:
+    """An mp4 per previewed rollout and `contact_sheet.png`: each row agentview over wrist, 8 frames."""
+    previews = out_dir / "previews"
     previews.mkdir(exist_ok=True)
     sheet_rows = []
-    for r in records[: s.previews]:
+    for r in records:
         with np.load(cache / f"{r['id']}.npz") as z:
             frames = {cam: z[f"img_{cam}"] for cam in CAMERAS}
         write_preview_mp4(frames, previews / f"{r['id']}.mp4", fps)
@@ -206,18 +210,22 @@ def _write_outputs(ctx: StageContext, jobs: list[dict], cache, model_hash: str |
     if sheet_rows:
         width = max(len(r) for r in sheet_rows)
         tiles = [t for r in sheet_rows for t in list(r) + [np.zeros_like(r[0])] * (width - len(r))]
-        from PIL import Image
         grid = frame_grid(tiles, width)
         Image.fromarray(grid).resize((grid.shape[1] * 2, grid.shape[0] * 2), Image.NEAREST).save(
-            ctx.out_dir / "contact_sheet.png")
-    scores = [r["critic"]["score"] for r in records]
+            out_dir / "contact_sheet.png")
+
+
+def _write_stats(ctx: StageContext, records: list[dict], kept: list[dict], model_hash: str | None, fps: int,
+                 critic_limit: float) -> None:
+    def mean(key: str) -> float:
+        return float(np.mean([r["critic"][key] for r in records])) if records else 0.0
+
     write_json_atomic(ctx.out_dir / "synth_stats.json", {
         "rollouts": len(records), "kept": len(kept), "kept_fraction": len(kept) / max(1, len(records)),
-        "threshold": c.critic.threshold, "mean_score": float(np.mean(scores)) if scores else 0.0,
-        "mean_instruction": float(np.mean([r["critic"]["instruction"] for r in records])) if records else 0.0,
-        "mean_consistency": float(np.mean([r["critic"]["consistency"] for r in records])) if records else 0.0,
-        "variation_rollouts": sum(r["is_variation"] for r in records), "fps": fps, "source": source,
-        "video_model_hash": model_hash, "critic_step_limit": critic_limit,
+        "threshold": ctx.cfg.critic.threshold, "mean_score": mean("score"), "mean_instruction": mean("instruction"),
+        "mean_consistency": mean("consistency"), "variation_rollouts": sum(r["is_variation"] for r in records),
+        "fps": fps, "source": ctx.cfg.synthesize.source, "video_model_hash": model_hash,
+        "critic_step_limit": critic_limit,
     })
 
 

@@ -15,6 +15,8 @@ from pathlib import Path  # noqa: E402
 
 import pytest  # noqa: E402
 
+import stages  # noqa: E402, F401  (registers every stage's rule, as runner.py does)
+
 REPO = Path(__file__).resolve().parents[1]
 
 

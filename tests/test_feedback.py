@@ -10,15 +10,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _configs import foca_cfg, policy_cfg
 from omegaconf import OmegaConf
 
 from dreamfoca.interop.lerobot_train import parse_progress, parse_update_seconds
 from dreamfoca.pipeline import dag
 from dreamfoca.pipeline.config import load_config, parse_cli
-from dreamfoca.policy.data import FutureSpec, PolicyData
-from dreamfoca.policy.losses import LossWeights
-from dreamfoca.policy.model import VLA, PolicyConfig
-from dreamfoca.policy.train import TrainSpec, train_policy
+from dreamfoca.policy.data import PolicyData
+from dreamfoca.policy.model import VLA
+from dreamfoca.policy.train import policy_optimisation, train_policy
 from dreamfoca.tracking import Tracker, make_tracker
 
 REPO = Path(__file__).resolve().parents[1]
@@ -42,9 +42,9 @@ def test_training_loop_logs_every_step_to_tensorboard(tmp_path):
                       roi=torch.tensor([0.2, 0.2, 0.7, 0.7]).expand(n, 2, 4).clone(), starts=starts,
                       ends=starts + length, instructions=[f"task {i}" for i in range(4)], task_ids=np.arange(4))
     tracker = Tracker(backend="tensorboard", log_dir=tmp_path / "tb")
-    model = VLA(PolicyConfig(hidden=32, heads=2, layers=1, expert_layers=1, implicit=True))
-    history = train_policy(model, data, TrainSpec(steps=6, batch=4), frozenset({"fm", "imp"}), LossWeights(),
-                           FutureSpec(k_max=4), None, log=lambda s: None, track=tracker.writer("policy"))
+    model = VLA(policy_cfg("fm+imp", hidden=32, heads=2, layers=1, expert_layers=1))
+    history = train_policy(model, data, policy_optimisation(6, 1e-3), 4, 0, frozenset({"fm", "imp"}),
+                           foca_cfg(k_max=4), None, log=lambda s: None, track=tracker.writer("policy"))
     tracker.close()
     events = _events(tmp_path / "tb")
     assert set(events) == {"policy/fm", "policy/imp", "policy/total", "policy/lr"}
@@ -122,7 +122,8 @@ def test_dataset_writing_shows_progress_and_no_encoder_log(tmp_path):
 
 def test_wandb_backend_writes_an_offline_run(tmp_path, monkeypatch):
     monkeypatch.setenv("WANDB_SILENT", "true")
-    tracker = Tracker(backend="wandb", log_dir=tmp_path / "wb", run_name="idm-abc", config={"idm": {"steps": 3}})
+    tracker = Tracker(backend="wandb", log_dir=tmp_path / "wb", run_name="idm-abc", project="dreamfoca",
+                      wandb_mode="offline", config={"idm": {"steps": 3}})
     track = tracker.writer("idm")
     for step in range(3):
         track(step, {"loss": 1.0 / (step + 1)})

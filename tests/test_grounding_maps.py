@@ -7,6 +7,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+from _configs import video_cfg
 
 from dreamfoca.sim.env import CAMERAS, TabletopEnv
 from dreamfoca.sim.instructions import InstructionError
@@ -14,10 +15,10 @@ from dreamfoca.sim.regions import project_points
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.grounding import CHANNELS, box_coverage, instruction_maps
-from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig, with_grounding
+from dreamfoca.worldmodel.model import VideoModel, with_grounding
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, train_video_model
 
-TINY = VideoModelConfig(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+TINY = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
 
 
 def test_box_coverage_hand_computed():
@@ -98,8 +99,8 @@ def test_fine_tuning_learns_to_follow_the_grounding_maps():
     """Same first frame, same prompt, two marked objects: only the maps say which one moves."""
     torch.manual_seed(0)
     base = VideoModel(TINY)
-    train_video_model(base, [LatentEpisode(torch.zeros(3, 2, 4, 8, 8), "move it")], steps=20, batch=8, seed=0,
-                      desc="base")
+    train_video_model(base, [LatentEpisode(torch.zeros(3, 2, 4, 8, 8), "move it")], steps=20, batch=8, lr=1e-3,
+                      seed=0, desc="base")
     model = with_grounding(base, CHANNELS)
     z0 = torch.zeros(2, 4, 8, 8)
     episodes, futures = [], {}

@@ -9,9 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _configs import idm_cfg
 
 from dreamfoca.idm.label import LabellingError, label_video
-from dreamfoca.idm.model import IDMConfig, InverseDynamics
+from dreamfoca.idm.model import InverseDynamics
 from dreamfoca.pipeline.cli import main, stage_dir
 
 
@@ -30,7 +31,7 @@ class WindowIndexIDM(InverseDynamics):
 def test_oracle_video_label_error_compares_window_labels_with_the_true_actions():
     from dreamfoca.idm.label import label_error
 
-    idm = WindowIndexIDM(IDMConfig(channels=4, horizon=2))
+    idm = WindowIndexIDM(idm_cfg(channels=4, horizon=2))
     lat = torch.zeros(9, 2, 4, 8, 8)  # 9 control steps -> keyframes 0, 2, 4, 6, 8 -> labels for steps 0..8
     j = np.arange(9) // 2
     truth = np.stack([j, 10 * j, -j, np.ones(9)], axis=1).astype(np.float32)
@@ -42,7 +43,7 @@ def test_oracle_video_label_error_compares_window_labels_with_the_true_actions()
 
 
 def test_sliding_window_labels_average_the_overlapping_windows():
-    idm = WindowIndexIDM(IDMConfig(horizon=4))
+    idm = WindowIndexIDM(idm_cfg(horizon=4))
     keyframes = torch.zeros(5, 2, 32, 8, 8)
     actions, states = label_video(idm, keyframes, stride=2)
     assert actions.shape == (9, 4) and states.shape == (9, 4)
@@ -57,13 +58,13 @@ def test_sliding_window_labels_average_the_overlapping_windows():
 
 def test_labelling_rejects_a_horizon_between_keyframes():
     with pytest.raises(LabellingError, match="multiple of the video stride"):
-        label_video(InverseDynamics(IDMConfig(horizon=5)), torch.zeros(4, 2, 32, 8, 8), stride=2)
+        label_video(InverseDynamics(idm_cfg(horizon=5)), torch.zeros(4, 2, 32, 8, 8), stride=2)
 
 
 def test_idm_learns_actions_from_frame_pairs():
     """Regression IDM on a toy world where the future feature is the present plus the summed actions."""
     torch.manual_seed(0)
-    idm = InverseDynamics(IDMConfig(horizon=2, hidden=32, heads=2, layers=1))
+    idm = InverseDynamics(idm_cfg(horizon=2, hidden=32, heads=2, layers=1))
     opt = torch.optim.Adam(idm.parameters(), lr=2e-3)
     g = torch.Generator().manual_seed(0)
 

@@ -69,8 +69,8 @@ def test_matched_budget_keeps_steps_times_batch():
 
 
 def test_peer_stage_trains_act_and_evaluates_on_evaluates_seeds(peer_dir, smoke_demos):
-    from dreamfoca.worldmodel.data import read_rows
-    from stages.evaluate import task_horizons
+    from dreamfoca.atomic import read_jsonl as read_rows
+    from dreamfoca.eval.trials import task_horizons
 
     m = json.loads((peer_dir / "metrics.json").read_text())
     assert set(m["per_task"]) == set(TARGET_TASKS) and m["policy_stage"] == "peer"
@@ -124,11 +124,14 @@ def test_an_interrupted_lerobot_train_resumes_from_its_last_checkpoint(smoke_dem
     """Two steps with a checkpoint, then the same spec asked for four: the second call resumes at step 2."""
     from dataclasses import replace
 
+    from _configs import DEFAULT
+
     from dreamfoca.interop.lerobot_train import PeerSpec, last_checkpoint, train
 
-    spec = PeerSpec(dataset_root=smoke_demos / "dataset", output_dir=tmp_path / "train", episodes=[0, 1], steps=2,
-                    batch=2, dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1, n_vae_encoder_layers=1,
-                    chunk_size=4, n_action_steps=4, save_freq=2, num_workers=0)
+    spec = replace(PeerSpec.from_cfg(DEFAULT, dataset_root=smoke_demos / "dataset", output_dir=tmp_path / "train",
+                                     episodes=[0, 1], steps=2, batch=2, seed=0, wandb_project="", wandb_mode="offline"),
+                   dim_model=32, n_heads=2, dim_feedforward=64, n_encoder_layers=1, n_vae_encoder_layers=1,
+                   chunk_size=4, n_action_steps=4, save_freq=2, num_workers=0)
     _, first = train(spec, tmp_path / "log.txt")
     assert first["resumed_from"] == 0 and last_checkpoint(spec.output_dir)[1] == 2
     model_dir, second = train(replace(spec, steps=4), tmp_path / "log.txt")

@@ -14,14 +14,15 @@ import av
 import numpy as np
 import pytest
 import torch
+from _configs import foca_cfg, policy_cfg, vision_cfg
 
 from dreamfoca.data.lerobot_io import DatasetError
 from dreamfoca.pipeline.cli import main, stage_dir
-from dreamfoca.policy.data import FutureSpec, PolicyData, load_policy_data
-from dreamfoca.policy.losses import LossWeights
-from dreamfoca.policy.model import VLA, PolicyConfig
-from dreamfoca.policy.train import TrainingDiverged, TrainSpec, train_policy
+from dreamfoca.policy.data import PolicyData, load_policy_data
+from dreamfoca.policy.model import VLA
+from dreamfoca.policy.train import policy_optimisation, train_policy
 from dreamfoca.sim.tasks import TARGET_TASKS
+from dreamfoca.training import TrainingDiverged
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -131,13 +132,13 @@ def test_explicit_loss_without_boxes_is_a_clear_error(smoke_demos, tmp_path):
     from dreamfoca.data.lerobot_io import write_dataset
     from dreamfoca.data.recording import record_episode
     from dreamfoca.sim.env import TabletopEnv
-    from dreamfoca.vision.encoder import FrozenVision, VisionConfig
+    from dreamfoca.vision.encoder import FrozenVision
 
     env = TabletopEnv("object_red_plate", image_size=64, max_steps=80)
     ep = record_episode(env, 7)
     root = tmp_path / "no_roi"
     write_dataset([ep], root, 64, with_roi=False)
-    vision = FrozenVision(VisionConfig())
+    vision = FrozenVision(vision_cfg())
     with pytest.raises(DatasetError, match="explicit FOCA loss needs interaction boxes"):
         load_policy_data(root, vision, "v0", tmp_path / "cache", need_roi=True)
     data = load_policy_data(root, vision, "v0", tmp_path / "cache", need_roi=False)
@@ -157,16 +158,17 @@ def _toy_data(n_episodes: int = 6, length: int = 12, nan_episode: int | None = N
                       task_ids=np.arange(n_episodes) % 3)
 
 
-TOY = PolicyConfig(hidden=32, heads=2, layers=1, expert_layers=1, n_exp=4, implicit=True, roi_grid=2)
+TOY = policy_cfg("fm+exp+imp", hidden=32, heads=2, layers=1, expert_layers=1, n_exp=4, roi_grid=2)
+FOCA = foca_cfg(k_max=4)
 TERMS = frozenset({"fm", "exp", "imp"})
 
 
 def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path):
     data = _toy_data()
-    spec = TrainSpec(steps=16, batch=8, lr=1e-3, checkpoint_every=8, log_every=1)
+    spec = policy_optimisation(16, 1e-3, checkpoint_every=8, log_every=1)
     torch.manual_seed(0)
     straight = VLA(TOY)
-    train_policy(straight, data, spec, TERMS, LossWeights(), FutureSpec(k_max=4), tmp_path / "a.pt",
+    train_policy(straight, data, spec, 8, 0, TERMS, FOCA, tmp_path / "a.pt",
                  log=lambda s: None)
 
     class Interrupt(Exception):
@@ -178,12 +180,12 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path):
     torch.manual_seed(0)
     first = VLA(TOY)
     with pytest.raises(Interrupt):
-        train_policy(first, data, spec, TERMS, LossWeights(), FutureSpec(k_max=4), tmp_path / "b.pt",
+        train_policy(first, data, spec, 8, 0, TERMS, FOCA, tmp_path / "b.pt",
                      log=stop_after_checkpoint)
     assert torch.load(tmp_path / "b.pt", weights_only=False)["step"] == 8
     torch.manual_seed(123)  # a fresh process: different init, overwritten by the checkpoint
     resumed = VLA(TOY)
-    history = train_policy(resumed, data, spec, TERMS, LossWeights(), FutureSpec(k_max=4), tmp_path / "b.pt",
+    history = train_policy(resumed, data, spec, 8, 0, TERMS, FOCA, tmp_path / "b.pt",
                            log=lambda s: None)
     assert len(history["total"]) == 16
     for (name, a), b in zip(straight.state_dict().items(), resumed.state_dict().values(), strict=True):
@@ -192,10 +194,10 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path):
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     data = _toy_data(n_episodes=40, nan_episode=39)
-    spec = TrainSpec(steps=200, batch=2, lr=1e-3, checkpoint_every=1, log_every=1000)
+    spec = policy_optimisation(200, 1e-3, checkpoint_every=1, log_every=1000)
     state = tmp_path / "state.pt"
     with pytest.raises(TrainingDiverged, match=r"loss became nan at step (\d+)") as err:
-        train_policy(VLA(TOY), data, spec, frozenset({"fm"}), LossWeights(), None, state, log=lambda s: None)
+        train_policy(VLA(TOY), data, spec, 2, 0, frozenset({"fm"}), None, state, log=lambda s: None)
     failed_at = int(str(err.value).split("at step ")[1].split(";")[0])
     assert failed_at > 0, "the toy set-up should fail after at least one good step"
     kept = torch.load(state, weights_only=False)
@@ -227,12 +229,12 @@ def test_ddp_two_cpu_processes_keep_parameters_in_sync(foca_eval):
 
 def test_rollout_results_do_not_depend_on_how_many_envs_step_together(foca_eval):
     """evaluate.envs is a runtime key (unhashed): per-trial noise streams make it unable to change outcomes."""
+    from dreamfoca.artifacts import Pretrain
     from dreamfoca.eval.rollout import Trial, run_trials
     from dreamfoca.policy.checkpoint import load_policy
-    from stages.policy import load_v
 
     policy, _ = load_policy(stage_dir(FOCA_EVAL, "foca", foca_eval) / "policy.pt")
-    vision, _ = load_v(stage_dir(FOCA_EVAL, "pretrain", foca_eval))
+    vision = Pretrain(stage_dir(FOCA_EVAL, "pretrain", foca_eval)).vision
     tasks = ["object_red_plate", "goal_push_blue_front"]
     horizons = dict.fromkeys(tasks, 12)
 

@@ -7,15 +7,17 @@ import math
 import numpy as np
 import pytest
 import torch
+from _configs import FOCA, foca_cfg, policy_cfg, vision_cfg
 
 from dreamfoca.eval.stats import wilson_interval
+from dreamfoca.policy.configuration import Terms
 from dreamfoca.policy.data import Batch
 from dreamfoca.policy.flow import euler_sample, noisy_chunk, sample_rho
 from dreamfoca.policy.foca import future_indices, geometric_pmf, info_nce, region_pool, roi_align, sample_future_offsets
-from dreamfoca.policy.losses import LossWeights, parse_losses, policy_losses
+from dreamfoca.policy.losses import policy_losses
 from dreamfoca.policy.model import VLA, PolicyConfig
 
-TINY = PolicyConfig(hidden=32, heads=2, layers=2, expert_layers=1, n_exp=4, implicit=True, roi_grid=2)
+TINY = policy_cfg("fm+exp+imp", hidden=32, heads=2, layers=2, expert_layers=1, n_exp=4, roi_grid=2)
 
 
 def _inputs(b: int = 3, seed: int = 0):
@@ -55,7 +57,7 @@ def test_isolation_mask_blocks_exp_imp_gradients_both_ways():
 
 def test_foca_tokens_leave_the_base_prefix_outputs_unchanged():
     torch.manual_seed(0)
-    base = VLA(PolicyConfig(hidden=32, heads=2, layers=2, expert_layers=1))
+    base = VLA(policy_cfg(hidden=32, heads=2, layers=2, expert_layers=1))
     foca = VLA(TINY)
     foca.load_state_dict(base.state_dict(), strict=False)
     grids, texts = _inputs()
@@ -151,7 +153,7 @@ def test_euler_sampler_recovers_a_target_under_the_exact_velocity_field():
 def test_flow_matching_training_recovers_a_linear_target():
     """A tiny VLA learns action = W · (pooled feature) for random scenes, then samples it from noise."""
     torch.manual_seed(0)
-    cfg = PolicyConfig(hidden=32, heads=2, layers=1, expert_layers=1, chunk=2)
+    cfg = policy_cfg(hidden=32, heads=2, layers=1, expert_layers=1, chunk=2)
     model = VLA(cfg)
     w = torch.randn(32, 4) * 0.3
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
@@ -161,7 +163,7 @@ def test_flow_matching_training_recovers_a_linear_target():
         a = (grids[:, 0].mean(dim=(-2, -1)) @ w)[:, None].expand(-1, 2, -1)
         batch = Batch(grids=grids, texts=["reach"] * 64, task_ids=torch.zeros(64, dtype=torch.long),
                       state=torch.zeros(64, 4), actions=a, action_valid=torch.ones(64, 2, dtype=torch.bool))
-        loss = policy_losses(model, batch, frozenset({"fm"}), LossWeights())["total"]
+        loss = policy_losses(model, batch, frozenset({"fm"}), None)["total"]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -186,8 +188,8 @@ def test_beta_schedule_favours_noisy_inputs():
 
 
 def test_vision_encoder_gets_no_gradient_from_policy_losses():
-    from dreamfoca.vision.encoder import FrozenVision, VisionConfig
-    vision = FrozenVision(VisionConfig())
+    from dreamfoca.vision.encoder import FrozenVision
+    vision = FrozenVision(vision_cfg())
     for p in vision.parameters():
         p.requires_grad_(False)
     images = torch.rand(4, 3, 64, 64)
@@ -198,7 +200,7 @@ def test_vision_encoder_gets_no_gradient_from_policy_losses():
                   task_ids=torch.tensor([0, 1, 0, 1]), state=torch.zeros(4, 4), actions=torch.zeros(4, 8, 4),
                   action_valid=torch.ones(4, 8, dtype=torch.bool), future_grids=grids[:, None],
                   future_boxes=torch.tensor([0.1, 0.1, 0.6, 0.6]).expand(4, 1, 2, 4))
-    losses = policy_losses(model, batch, frozenset({"fm", "exp", "imp"}), LossWeights())
+    losses = policy_losses(model, batch, frozenset({"fm", "exp", "imp"}), FOCA)
     losses["total"].backward()
     assert all(p.grad is None for p in vision.parameters())
     assert all(math.isfinite(float(v.detach())) for v in losses.values())
@@ -206,9 +208,11 @@ def test_vision_encoder_gets_no_gradient_from_policy_losses():
 
 
 def test_parse_losses_rejects_unknown_terms():
-    assert parse_losses("fm+exp+imp") == {"fm", "exp", "imp"}
+    terms = Terms.parse("fm+exp+imp")
+    assert terms == {"fm", "exp", "imp"} and terms.foca and terms.label == "exp+fm+imp"
+    assert not Terms.parse("fm").foca and Terms.parse(" imp ").implicit and not Terms.parse("imp").explicit
     with pytest.raises(ValueError, match="unknown terms"):
-        parse_losses("fm+future")
+        Terms.parse("fm+future")
 
 
 def test_wilson_interval_matches_reference_values():
@@ -232,13 +236,14 @@ def test_tokenize_hashes_words_pads_and_marks_valid_positions():
 
 def test_training_optimizer_is_fused_adamw_with_the_reference_update():
     """The loop's fused AdamW must take the same steps as the textbook per-tensor AdamW it replaced."""
-    from dreamfoca.policy.train import TrainSpec, make_optimizer
+    from dreamfoca.policy.train import policy_optimisation
+    from dreamfoca.training import Optimisation, make_optimizer
 
     torch.manual_seed(0)
     model, reference = VLA(TINY), VLA(TINY)
     reference.load_state_dict(model.state_dict())
     start = [p.detach().clone() for p in model.parameters()]
-    spec = TrainSpec(steps=3, lr=1e-2, weight_decay=0.1)
+    spec = Optimisation(**{**vars(policy_optimisation(3, 1e-2)), "weight_decay": 0.1})
     fused = make_optimizer(list(model.parameters()), spec)
     plain = torch.optim.AdamW(reference.parameters(), lr=spec.lr, weight_decay=spec.weight_decay, foreach=False)
     assert fused.defaults["fused"] is True
@@ -257,15 +262,16 @@ def test_training_optimizer_is_fused_adamw_with_the_reference_update():
 
 def test_policy_config_takes_foca_sizes_from_the_config_and_only_for_enabled_terms():
     from dreamfoca.pipeline.config import load_config, parse_cli
-    from stages.policy import policy_config
 
     cfg, _ = load_config(parse_cli(["foca.n_exp=4", "foca.exp_width=48"]))
-    full = policy_config(cfg, frozenset({"fm", "exp", "imp"}))
+    full = PolicyConfig.for_terms(cfg, Terms.parse("fm+exp+imp"))
+    base = PolicyConfig.for_terms(cfg, Terms.parse("fm"))
     assert (full.n_exp, full.exp_width, full.implicit) == (4, 48, True)
-    assert full.sequence_length == policy_config(cfg).sequence_length + 4 + 2  # + r_exp + one r_imp per view
-    imp_only = policy_config(cfg, frozenset({"fm", "imp"}))
+    assert full.sequence_length == base.sequence_length + 4 + 2  # + r_exp + one r_imp per view
+    imp_only = PolicyConfig.for_terms(cfg, Terms.parse("fm+imp"))
     assert (imp_only.n_exp, imp_only.implicit) == (0, True)
-    assert policy_config(cfg).n_exp == 0 and not policy_config(cfg).implicit
+    assert base.n_exp == 0 and not base.implicit and base.exp_width is None
+    assert full.terms == {"fm", "exp", "imp"} and imp_only.terms == {"fm", "imp"} and base.terms == {"fm"}
 
 
 def _rows(lengths: list[int], row_steps: int = 1, sample_stride: int = 1):
@@ -306,11 +312,12 @@ def test_held_frame_rows_start_samples_only_on_their_own_frames():
 
 
 def test_future_frames_are_strictly_later_and_k_counts_control_steps():
-    from dreamfoca.policy.data import FutureSpec, sample_batch
+    from dreamfoca.policy.data import sample_batch
 
     for row_steps in (1, 2):
         data = _rows([6, 2, 11], row_steps=row_steps)
-        b = sample_batch(data, 3000, np.random.default_rng(1), chunk=4, future=FutureSpec(gamma=0.5, k_max=4))
+        future = foca_cfg(gamma=0.5, k_max=4, future_frames=1)
+        b = sample_batch(data, 3000, np.random.default_rng(1), chunk=4, future=future)
         t = b.grids[:, 0, 0, 0, 0].long()
         fut = b.future_grids[:, 0, 0, 0, 0, 0].long()
         assert (fut > t).all()  # t+ > t, also at an episode's end

@@ -13,23 +13,24 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _configs import video_cfg, vision_cfg
 
 from dreamfoca.data.lerobot_io import DatasetError, open_dataset
 from dreamfoca.data.recording import record_episode
 from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.tasks import SCENES
-from dreamfoca.vision.encoder import CheckpointError, FrozenVision, VisionConfig, load_vision, save_vision
+from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, save_vision
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
-from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
+from dreamfoca.worldmodel.model import VideoModel
 from dreamfoca.worldmodel.train import LatentEpisode, rollout, train_video_model
 
 REPO = Path(__file__).resolve().parents[1]
 
 
 def test_vision_grid_pooling_freezing_and_checkpoints(tmp_path):
-    v = FrozenVision(VisionConfig(channels=16, width=16))
+    v = FrozenVision(vision_cfg(channels=16, width=16))
     grid = v.encode(torch.rand(2, 3, 64, 64))
     assert grid.shape == (2, 16, 8, 8) and v.pool(grid).shape == (2, 16)
     assert not grid.requires_grad  # V never passes gradients to its users
@@ -48,7 +49,7 @@ def test_vision_grid_pooling_freezing_and_checkpoints(tmp_path):
 def test_flow_matching_recovers_text_conditioned_targets():
     """Two prompts, two fixed residual patterns: the sampler must reproduce each from noise."""
     torch.manual_seed(0)
-    cfg = VideoModelConfig(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
     model = VideoModel(cfg)
     z0 = torch.zeros(2, 4, 8, 8)
     pattern = {"go left": torch.linspace(-1, 1, 8).repeat(8, 1),
@@ -131,7 +132,7 @@ def test_dataset_without_images_is_a_clear_error(tmp_path):
     (root / "meta" / "info.json").write_text(json.dumps({"features": {"observation.state": {"dtype": "float32"}},
                                                          "total_frames": 0}))
     with pytest.raises(DatasetError, match="lacks features.*observation.images.agentview"):
-        encoded_dataset(root, FrozenVision(VisionConfig()), "x", tmp_path / "cache")
+        encoded_dataset(root, FrozenVision(vision_cfg()), "x", tmp_path / "cache")
 
 
 def test_corrupt_video_checkpoint_is_a_clear_error(smoke_synth, capsys):

@@ -8,7 +8,6 @@ after every episode succeeded; the VLM backend's per-episode cache makes a rerun
 from __future__ import annotations
 
 import hashlib
-import json
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -135,6 +134,3 @@ def variation_prompts(variations: list[dict], rows: list[dict]) -> list[dict]:
         out.append({"source": v["source"], "instruction": v["instruction"], "episodes": episodes})
     return out
 
-
-def read_jsonl(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]

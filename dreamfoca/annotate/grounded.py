@@ -117,98 +117,126 @@ class GroundedAnnotator:
     def annotate(self, task: Task, seed: int, state: np.ndarray, action: np.ndarray,
                  fps: int = CONTROL_HZ) -> dict[str, str]:
         positions, named = self._initial_layout(task, seed)
-        objects = {o.name: o for o in self._envs[task.name].scene_objects}
+        scene = _Layout({o.name: o for o in self._envs[task.name].scene_objects}, positions, named)
         events = gripper_events(state, action)
         stats = motion_stats(state, fps)
-
-        def nearest(p: np.ndarray, kinds: tuple[str, ...]) -> str:
-            cands = [n for n, o in objects.items() if o.kind in kinds]
-            return min(cands, key=lambda n: float(np.hypot(*(positions[n][:2] - p[:2]))))
-
-        inventory = ", ".join(f"a {describe(o)} at the {where(positions[n][:2])}" for n, o in objects.items())
-        setting = (f"A tabletop workspace on a brown checkered table under even overhead light holds "
-                   f"{len(objects)} items: {inventory}. The scene is seen from a fixed front camera and a "
-                   f"wrist camera.")
-
-        start = state[0, :3]
-        first_target = named[0] if named else nearest(start, ("cube", "plate", "basket"))
-        d0 = float(np.hypot(*(start[:2] - positions[first_target][:2])) * 100)
-        arm = (f"A grey parallel-jaw gripper with two dark fingers, moved by a Cartesian gantry, starts "
-               f"{start[2] * 100:.0f} cm above the {where(start[:2])}, {d0:.0f} cm from the "
-               f"{describe(objects[first_target])}. Its fingers open to {state[0, 3] * 100:.0f} cm.")
-
-        steps: list[str] = []
-        details: list[str] = []
-        for ev in events:
-            t = ev.step / fps
-            if ev.kind == "grasp":
-                obj = nearest(ev.pos, ("cube",))
-                firm = "holds it firmly" if ev.gap > 0.02 else "closes on little or nothing"
-                steps.append(f"at {t:.1f} s it closes the fingers on the {describe(objects[obj])} at the "
-                             f"{where(positions[obj][:2])} and {firm}")
-                off = float(np.hypot(*(ev.pos[:2] - positions[obj][:2])) * 1000)
-                details.append(f"the grasp is centred {off:.0f} mm from the cube's centre at a height of "
-                               f"{ev.pos[2] * 100:.1f} cm with a {ev.gap * 100:.1f} cm finger gap")
-            elif ev.kind == "release":
-                onto = nearest(ev.pos, ("plate", "basket", "cube"))
-                off = float(np.hypot(*(ev.pos[:2] - positions[onto][:2])) * 1000)
-                steps.append(f"at {t:.1f} s it opens the fingers above the {describe(objects[onto])}")
-                details.append(f"the release is {off:.0f} mm from the {describe(objects[onto])}'s centre, "
-                               f"{ev.pos[2] * 100:.1f} cm above the table")
-            else:
-                obj = nearest(ev.pos, ("cube",))
-                steps.append(f"at {t:.1f} s it lowers the half-closed fingers behind the {describe(objects[obj])} "
-                             f"and pushes it across the table")
-                details.append(f"the push starts {ev.pos[2] * 100:.1f} cm above the table with the fingers "
-                               f"{ev.gap * 100:.1f} cm apart, forming a two-pronged pusher")
-        if not steps:
-            steps.append("it moves without closing the gripper")
-        end = state[-1, :3]
-        action_seq = (f"Over {stats['duration_s']:.1f} s the end-effector travels {stats['path_cm']:.0f} cm: "
-                      + "; ".join(steps) + f"; it finishes {end[2] * 100:.0f} cm above the {where(end[:2])}. "
-                      f"The motion is {_smoothness(stats['rms_jerk'])} (peak speed {stats['peak_speed_cms']:.0f} "
-                      f"cm/s, RMS jerk {stats['rms_jerk']:.0f} m/s^3).")
-
-        low = state[:, 2] < 0.1
-        others = [n for n in objects if n not in named]
-        if others and low.any():
-            clear = min(float(np.hypot(*(state[low, :2] - positions[n][:2]).T).min()) for n in others) * 100
-            neighbour = f"it keeps {clear:.0f} cm from the nearest object it does not use when low"
-        else:
-            neighbour = "no unused object is near its path"
-        has_basket = any(o.kind == "basket" for n, o in objects.items() if n in named)
-        if any(g.kind == "push" for g in task.subgoals):
-            walls = "keeps the fingers low and square behind the cube so it slides without tipping"
-        elif has_basket:
-            walls = "lifts carried cubes clear of the basket walls before lowering them in"
-        else:
-            walls = "lifts carried cubes above the other objects before moving sideways"
-        interaction = (f"The robot {walls}, travelling at up to {stats['max_height_cm']:.0f} cm and descending to "
-                       f"{stats['min_height_cm']:.0f} cm only above its targets; {neighbour}.")
-
-        corrections = int(np.sum(np.linalg.norm(action[:, :3], axis=1) < 0.15))
-        fine = f"{corrections} steps are small corrective motions" if corrections else "there are no corrective steps"
-        grip = (" The flat fingertip pads hold the cube by friction alone."
-                if any(e.kind == "grasp" for e in events) else "")
-        focus = ("Fine control shows in the approach: " + ("; ".join(details) if details else
-                 f"the gripper hovers within {stats['min_height_cm']:.0f} cm of its target")
-                 + f"; {fine}.{grip}")
-
-        goals = [_goal_sentence(g.kind, objects.get(_resolve(g.obj, named, task)),
-                                objects.get(_resolve(g.target, named, task)), positions,
-                                _resolve(g.obj, named, task), _resolve(g.target, named, task))
-                 for g in task.subgoals]
-        goals = goals[:1] + [f"Then {g[0].lower()}{g[1:]}" for g in goals[1:]]
-        task_text = " ".join([f"The operation is to {task.instruction}.", *goals])
+        action_seq, details = _action_sequence(scene, events, stats, state, fps)
         return {
-            "Setting": setting,
-            "Robotic Arm": arm,
-            "Task": task_text.strip(),
+            "Setting": _setting(scene),
+            "Robotic Arm": _arm(scene, state),
+            "Task": _task_text(scene, task),
             "Action Sequence": action_seq,
-            "Environment Interaction": interaction,
-            "Focus on Details": focus,
+            "Environment Interaction": _interaction(scene, task, state, stats),
+            "Focus on Details": _focus(details, stats, action, events),
             "Purpose": f"The episode demonstrates {PURPOSE.get(task.family, PURPOSE['play'])}.",
         }
+
+
+@dataclass
+class _Layout:
+    """An episode's objects, their initial positions, and the task's named objects as bound for it."""
+
+    objects: dict[str, SceneObject]
+    positions: dict[str, np.ndarray]
+    named: list[str]
+
+    def nearest(self, p: np.ndarray, kinds: tuple[str, ...]) -> str:
+        cands = [n for n, o in self.objects.items() if o.kind in kinds]
+        return min(cands, key=lambda n: float(np.hypot(*(self.positions[n][:2] - p[:2]))))
+
+    def at(self, name: str) -> str:
+        return where(self.positions[name][:2])
+
+
+def _setting(scene: _Layout) -> str:
+    inventory = ", ".join(f"a {describe(o)} at the {scene.at(n)}" for n, o in scene.objects.items())
+    return (f"A tabletop workspace on a brown checkered table under even overhead light holds "
+            f"{len(scene.objects)} items: {inventory}. The scene is seen from a fixed front camera and a "
+            f"wrist camera.")
+
+
+def _arm(scene: _Layout, state: np.ndarray) -> str:
+    start = state[0, :3]
+    first_target = scene.named[0] if scene.named else scene.nearest(start, ("cube", "plate", "basket"))
+    d0 = float(np.hypot(*(start[:2] - scene.positions[first_target][:2])) * 100)
+    return (f"A grey parallel-jaw gripper with two dark fingers, moved by a Cartesian gantry, starts "
+            f"{start[2] * 100:.0f} cm above the {where(start[:2])}, {d0:.0f} cm from the "
+            f"{describe(scene.objects[first_target])}. Its fingers open to {state[0, 3] * 100:.0f} cm.")
+
+
+def _event_lines(scene: _Layout, ev: GripperEvent, fps: int) -> tuple[str, str]:
+    """(what the gripper does at the event, the fine detail of how)."""
+    t = ev.step / fps
+    if ev.kind == "grasp":
+        obj = scene.nearest(ev.pos, ("cube",))
+        firm = "holds it firmly" if ev.gap > 0.02 else "closes on little or nothing"
+        off = float(np.hypot(*(ev.pos[:2] - scene.positions[obj][:2])) * 1000)
+        return (f"at {t:.1f} s it closes the fingers on the {describe(scene.objects[obj])} at the "
+                f"{scene.at(obj)} and {firm}",
+                f"the grasp is centred {off:.0f} mm from the cube's centre at a height of "
+                f"{ev.pos[2] * 100:.1f} cm with a {ev.gap * 100:.1f} cm finger gap")
+    if ev.kind == "release":
+        onto = scene.nearest(ev.pos, ("plate", "basket", "cube"))
+        off = float(np.hypot(*(ev.pos[:2] - scene.positions[onto][:2])) * 1000)
+        return (f"at {t:.1f} s it opens the fingers above the {describe(scene.objects[onto])}",
+                f"the release is {off:.0f} mm from the {describe(scene.objects[onto])}'s centre, "
+                f"{ev.pos[2] * 100:.1f} cm above the table")
+    obj = scene.nearest(ev.pos, ("cube",))
+    return (f"at {t:.1f} s it lowers the half-closed fingers behind the {describe(scene.objects[obj])} "
+            f"and pushes it across the table",
+            f"the push starts {ev.pos[2] * 100:.1f} cm above the table with the fingers "
+            f"{ev.gap * 100:.1f} cm apart, forming a two-pronged pusher")
+
+
+def _action_sequence(scene: _Layout, events: list[GripperEvent], stats: dict[str, float], state: np.ndarray,
+                     fps: int) -> tuple[str, list[str]]:
+    """The Action Sequence section and the per-event details that Focus on Details reports."""
+    lines = [_event_lines(scene, ev, fps) for ev in events]
+    steps = [step for step, _ in lines] or ["it moves without closing the gripper"]
+    end = state[-1, :3]
+    text = (f"Over {stats['duration_s']:.1f} s the end-effector travels {stats['path_cm']:.0f} cm: "
+            + "; ".join(steps) + f"; it finishes {end[2] * 100:.0f} cm above the {where(end[:2])}. "
+            f"The motion is {_smoothness(stats['rms_jerk'])} (peak speed {stats['peak_speed_cms']:.0f} "
+            f"cm/s, RMS jerk {stats['rms_jerk']:.0f} m/s^3).")
+    return text, [detail for _, detail in lines]
+
+
+def _interaction(scene: _Layout, task: Task, state: np.ndarray, stats: dict[str, float]) -> str:
+    low = state[:, 2] < 0.1
+    others = [n for n in scene.objects if n not in scene.named]
+    if others and low.any():
+        clear = min(float(np.hypot(*(state[low, :2] - scene.positions[n][:2]).T).min()) for n in others) * 100
+        neighbour = f"it keeps {clear:.0f} cm from the nearest object it does not use when low"
+    else:
+        neighbour = "no unused object is near its path"
+    has_basket = any(o.kind == "basket" for n, o in scene.objects.items() if n in scene.named)
+    if any(g.kind == "push" for g in task.subgoals):
+        walls = "keeps the fingers low and square behind the cube so it slides without tipping"
+    elif has_basket:
+        walls = "lifts carried cubes clear of the basket walls before lowering them in"
+    else:
+        walls = "lifts carried cubes above the other objects before moving sideways"
+    return (f"The robot {walls}, travelling at up to {stats['max_height_cm']:.0f} cm and descending to "
+            f"{stats['min_height_cm']:.0f} cm only above its targets; {neighbour}.")
+
+
+def _focus(details: list[str], stats: dict[str, float], action: np.ndarray, events: list[GripperEvent]) -> str:
+    corrections = int(np.sum(np.linalg.norm(action[:, :3], axis=1) < 0.15))
+    fine = f"{corrections} steps are small corrective motions" if corrections else "there are no corrective steps"
+    grip = (" The flat fingertip pads hold the cube by friction alone."
+            if any(e.kind == "grasp" for e in events) else "")
+    return ("Fine control shows in the approach: " + ("; ".join(details) if details else
+            f"the gripper hovers within {stats['min_height_cm']:.0f} cm of its target") + f"; {fine}.{grip}")
+
+
+def _task_text(scene: _Layout, task: Task) -> str:
+    goals = []
+    for g in task.subgoals:
+        obj, target = _resolve(g.obj, scene.named, task), _resolve(g.target, scene.named, task)
+        goals.append(_goal_sentence(g.kind, scene.objects.get(obj), scene.objects.get(target), scene.positions,
+                                    obj, target))
+    goals = goals[:1] + [f"Then {g[0].lower()}{g[1:]}" for g in goals[1:]]
+    return " ".join([f"The operation is to {task.instruction}.", *goals]).strip()
 
 
 def _resolve(name: str, named: list[str], task: Task) -> str:

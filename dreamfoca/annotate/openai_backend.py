@@ -19,11 +19,13 @@ import urllib.error
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
 from dreamfoca.annotate.sections import AnnotationFormatError, parse_sections
 from dreamfoca.atomic import write_text_atomic
+from dreamfoca.configuration import FromConfig
 from dreamfoca.errors import UserFacingError
 
 
@@ -47,15 +49,22 @@ def sample_indices(length: int, k: int) -> list[int]:
 
 
 @dataclass(frozen=True)
-class OpenAIConfig:
+class OpenAIConfig(FromConfig):
+    """The `annotate.openai:` section: base_url and model of any OpenAI-compatible server, api_key_env (the name of
+    the environment variable holding the key, never the key itself), frames sampled per camera, timeout_s,
+    max_retries with exponential backoff from backoff_s, and concurrency (requests in flight). temperature and
+    max_tokens are the request's fixed sampling settings."""
+
+    SECTION: ClassVar[str] = "annotate.openai"
+
     base_url: str
     model: str
-    api_key_env: str = "OPENAI_API_KEY"
-    frames: int = 8
-    timeout_s: float = 60.0
-    max_retries: int = 3
-    backoff_s: float = 1.0
-    concurrency: int = 4
+    api_key_env: str
+    frames: int
+    timeout_s: float
+    max_retries: int
+    backoff_s: float
+    concurrency: int
     temperature: float = 0.2
     max_tokens: int = 1200
 

@@ -42,9 +42,8 @@ import cv2
 import numpy as np
 
 from dreamfoca.sim.regions import EMPTY_BOX, box_is_empty
+from dreamfoca.sim.scene import CAMERAS
 from dreamfoca.sim.tasks import Task
-
-CAMERAS = ("agentview", "wrist")
 
 # An HSV range is ((h_lo, s_lo, v_lo), (h_hi, s_hi, v_hi)) in OpenCV units: H in [0, 179], S and V in
 # [0, 255]; a class is the union of its ranges. Rendered frames measure (5th-95th percentile): table H16
@@ -64,7 +63,6 @@ CLASS_RANGES: dict[str, tuple[HsvRange, ...]] = {
     "gripper": (((95, 15, 20), (150, 45, 195)),),
 }
 CLASSES: tuple[str, ...] = tuple(CLASS_RANGES)
-CUBE_CLASSES = ("red_cube", "green_cube", "blue_cube", "yellow_cube")
 
 # Components smaller than this many pixels (at 64x64; scaled with image area) are specks and dropped.
 MIN_PIXELS: dict[str, int] = {c: 2 for c in CLASSES} | {"plate": 4, "basket": 4, "gripper": 3}

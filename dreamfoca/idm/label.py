@@ -8,11 +8,19 @@ with a noise stream seeded per video, so labels are deterministic.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from pathlib import Path
+
 import numpy as np
 import torch
 
+from dreamfoca.data.frames import load_video_frames
+from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, open_dataset
 from dreamfoca.errors import UserFacingError
 from dreamfoca.idm.model import InverseDynamics
+from dreamfoca.sim.env import CAMERAS
+from dreamfoca.vision.encoder import FrozenVision
+from dreamfoca.worldmodel.data import encoded_dataset
 
 
 class LabellingError(UserFacingError, ValueError):
@@ -74,3 +82,20 @@ def label_error(model: InverseDynamics, episodes: list[tuple[torch.Tensor, np.nd
         true_speed += float(np.linalg.norm(actions[:n, :3], axis=1).sum())
     return {"mae_xyz": float(np.concatenate(err).mean()), "mae_gripper": float(np.concatenate(grip).mean()),
             "magnitude_ratio_xyz": pred_speed / max(true_speed, 1e-8), "stride": stride}
+
+
+def dataset_videos(root: Path, vision: FrozenVision, vision_hash: str, cache: Path, episodes: list[int] | None,
+                   step: int) -> Iterator[tuple[int, torch.Tensor, dict[str, np.ndarray], dict[str, np.ndarray]]]:
+    """Per episode (index, V latents, frames, boxes) of every `step`-th row: a synthetic set as written (step 1),
+    real demo videos at the synthetic videos' keyframe stride."""
+    ds = open_dataset(root, required=[IMAGE_KEY.format(cam) for cam in CAMERAS], check_videos=False)
+    latents = encoded_dataset(root, vision, vision_hash, cache)
+    frames = {cam: load_video_frames(ds, IMAGE_KEY.format(cam)) for cam in CAMERAS}
+    rois = {cam: np.asarray(ds.hf_dataset[ROI_KEY.format(cam)], dtype=np.float32) for cam in CAMERAS}
+    bounds = [(int(e["dataset_from_index"]), int(e["dataset_to_index"])) for e in ds.meta.episodes]
+    picked = list(range(len(bounds))) if episodes is None else list(episodes)
+    for k in picked:
+        lo, hi = bounds[k]
+        rows = np.arange(lo, hi, step)
+        yield (k, latents[k][::step], {cam: frames[cam][rows] for cam in CAMERAS},
+               {cam: rois[cam][rows] for cam in CAMERAS})

@@ -7,26 +7,37 @@ the same encoder, so the two can be compared on the same held-out episodes.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
+from typing import ClassVar
 
 import torch
 from torch import nn
 
+from dreamfoca.configuration import FromConfig
 from dreamfoca.policy.flow import euler_sample, noisy_chunk, sample_rho
 from dreamfoca.policy.model import Block
+from dreamfoca.vision.encoder import load_module
 from dreamfoca.worldmodel.model import timestep_embedding
 
 
-@dataclass(frozen=True)
-class IDMConfig:
-    channels: int = 32
+@dataclass(frozen=True, kw_only=True)
+class IDMConfig(FromConfig):
+    """channels: V's feature dim C (vision.channels). horizon: H, the frame offset in control steps = actions
+    predicted (idm.horizon). objective: regression (MSE) or flow (a flow-matching head, DreamGen's choice;
+    idm.objective). The rest are architecture constants."""
+
+    YAML: ClassVar[dict[str, str]] = {"channels": "vision.channels", "horizon": "idm.horizon",
+                                      "objective": "idm.objective"}
+
+    channels: int
     grid: int = 8
     views: int = 2
     action_dim: int = 4
-    horizon: int = 8          # H: frame offset in control steps = actions predicted
+    horizon: int
     hidden: int = 128
     heads: int = 4
     layers: int = 2
-    objective: str = "regression"  # regression | flow
+    objective: str
 
 
 class InverseDynamics(nn.Module):
@@ -92,3 +103,8 @@ class InverseDynamics(nn.Module):
         if self.cfg.objective == "flow":
             return euler_sample(lambda x, r: self._velocity(h, x, r), shape, steps=steps, generator=generator)
         return self.head(h).view(shape)
+
+
+def load_idm(path: Path) -> tuple[InverseDynamics, dict]:
+    """An IDM checkpoint (eval mode) and its recorded extras."""
+    return load_module(path, "idm", lambda cfg: InverseDynamics(IDMConfig(**cfg)))

@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from dreamfoca.idm.model import InverseDynamics
 from dreamfoca.policy.data import PolicyData, sample_frames
-from dreamfoca.policy.train import TrainSpec, lr_lambda
 from dreamfoca.tracking import Track
+from dreamfoca.training import Optimisation, fit
 
 
 def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generator):
@@ -25,31 +23,24 @@ def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generat
     return pair, data.action[np.minimum(idx, last[:, None])], valid, data.state[t]
 
 
-def train_idm(model: InverseDynamics, data: PolicyData, spec: TrainSpec, log: Callable[[str], None] = print,
-              track: Track | None = None) -> list[float]:
-    torch.manual_seed(spec.seed)
-    rng = np.random.default_rng(spec.seed)
-    opt = torch.optim.AdamW(model.parameters(), lr=spec.lr, weight_decay=spec.weight_decay)
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(spec))
-    losses: list[float] = []
-    start = time.time()
-    model.train()
-    bar = tqdm(range(spec.steps), desc="idm")
-    for step in bar:
-        loss = model.loss(*idm_batch(data, spec.batch, model.cfg.horizon, rng))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
-        opt.step()
-        sched.step()
-        losses.append(float(loss.detach()))
-        if track is not None:
-            track(step, {"loss": losses[-1], "lr": sched.get_last_lr()[0]})
-        if step % spec.log_every == 0 or step == spec.steps - 1:
-            bar.set_postfix_str(f"loss {np.mean(losses[-50:]):.4f}", refresh=False)
-            log(f"idm step {step} loss {np.mean(losses[-50:]):.4f} ({time.time() - start:.0f}s)")
-    model.eval()
-    return losses
+def idm_optimisation(steps: int, lr: float) -> Optimisation:
+    """AdamW, 5 % linear warm-up then cosine decay, gradient norm 1."""
+    return Optimisation(steps=steps, lr=lr, schedule="warmup_cosine", warmup=0.05, clip=1.0, fused=False)
+
+
+def train_idm(model: InverseDynamics, data: PolicyData, opt: Optimisation, batch: int, seed: int,
+              log: Callable[[str], None] = print, track: Track | None = None) -> list[float]:
+    """Train the IDM in place on frame pairs of `data`; returns the per-step loss."""
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+
+    def objective(pairs) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        loss = model.loss(*pairs)
+        return loss, {"loss": loss}
+
+    history = fit(model, objective, lambda r: idm_batch(data, batch, model.cfg.horizon, r), opt, rng,
+                  params=list(model.parameters()), desc="idm", log=log, track=track, hint="lower idm.lr")
+    return history["loss"]
 
 
 @torch.no_grad()

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from lerobot.configs.types import PolicyFeature
 from lerobot.envs.configs import EnvConfig
 
+from dreamfoca.configuration import yaml_default
 from dreamfoca.interop import gym_env
 from dreamfoca.interop.features import env_features
 from dreamfoca.interop.features import features_map as default_features_map
@@ -25,8 +26,8 @@ class DreamfocaEnv(EnvConfig):
 
     task: str | None = "object_red_plate"
     fps: int = CONTROL_HZ
-    episode_length: int = 300
-    image_size: int = 64
+    episode_length: int = field(default_factory=lambda: yaml_default("sim.max_steps"))
+    image_size: int = field(default_factory=lambda: yaml_default("sim.image_size"))
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=default_features_map)
 

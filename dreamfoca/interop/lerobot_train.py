@@ -15,11 +15,13 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, ClassVar
 
 from tqdm import tqdm
 
+from dreamfoca.configuration import ConfigValueError, FromConfig
 from dreamfoca.errors import UserFacingError
 from dreamfoca.tracking import Track
 
@@ -33,38 +35,56 @@ class LeRobotTrainError(UserFacingError, RuntimeError):
 
 
 @dataclass(frozen=True)
-class PeerSpec:
-    """What `lerobot-train` is asked to do; `args()` is the exact command line (minus the program)."""
+class PeerSpec(FromConfig):
+    """What `lerobot-train` is asked to do; `args()` is the exact command line (minus the program).
+
+    From the `peer:` section: policy (the LeRobot policy type), lr (transformer and backbone alike), chunk_size,
+    n_action_steps, ACT's sizes (dim_model, n_heads, dim_feedforward, n_encoder_layers, n_vae_encoder_layers),
+    extra_args, num_workers, device; save_freq is policy.checkpoint_every. Decided by the caller: the dataset and
+    its episodes, the output dir, the (matched) steps and batch, the seed, and W&B (a non-empty wandb_project
+    makes lerobot-train log there in wandb_mode). log_freq: steps between lerobot-train's log lines."""
+
+    SECTION: ClassVar[str] = "peer"
+    YAML: ClassVar[dict[str, str]] = {"save_freq": "policy.checkpoint_every"}
+    GIVEN: ClassVar[dict[str, Any]] = {"dataset_root": Path("dataset"), "output_dir": Path("out"), "episodes": [0],
+                                       "steps": 1, "batch": 1, "seed": 0, "wandb_project": "",
+                                       "wandb_mode": "offline"}
 
     dataset_root: Path
     output_dir: Path
     episodes: list[int]
     steps: int
     batch: int
-    seed: int = 0
-    policy: str = "act"
-    lr: float = 1e-4
-    chunk_size: int = 20
-    n_action_steps: int = 10
-    dim_model: int = 512
-    n_heads: int = 8
-    dim_feedforward: int = 3200
-    n_encoder_layers: int = 4
-    n_vae_encoder_layers: int = 4
-    save_freq: int = 500
+    seed: int
+    policy: str
+    lr: float
+    chunk_size: int
+    n_action_steps: int
+    dim_model: int
+    n_heads: int
+    dim_feedforward: int
+    n_encoder_layers: int
+    n_vae_encoder_layers: int
+    save_freq: int
+    num_workers: int
+    device: str
+    extra_args: list[str]
+    wandb_project: str
+    wandb_mode: str
     log_freq: int = 50
-    num_workers: int = 1
-    device: str = "cpu"
-    extra_args: list[str] = field(default_factory=list)
-    wandb_project: str = ""     # non-empty: lerobot-train logs to Weights & Biases (wandb_mode), else it does not
-    wandb_mode: str = "offline"
+
+    def __post_init__(self) -> None:
+        if self.n_action_steps > self.chunk_size:
+            raise ConfigValueError(f"peer.n_action_steps={self.n_action_steps} must be at most peer.chunk_size="
+                                   f"{self.chunk_size} (ACT executes at most one chunk per prediction)")
+        if self.dim_model % self.n_heads:
+            raise ConfigValueError(f"peer.dim_model={self.dim_model} must be divisible by peer.n_heads="
+                                   f"{self.n_heads}")
+        object.__setattr__(self, "extra_args", [str(a) for a in self.extra_args])
 
     def args(self) -> list[str]:
         if self.policy not in SUPPORTED:
             raise LeRobotTrainError(f"peer.policy={self.policy!r} is not supported; valid: {list(SUPPORTED)}")
-        if self.n_action_steps > self.chunk_size:
-            raise LeRobotTrainError(f"peer.n_action_steps={self.n_action_steps} exceeds peer.chunk_size="
-                                    f"{self.chunk_size}; ACT executes at most one chunk per prediction")
         return [
             f"--dataset.repo_id=local/{self.dataset_root.name}", f"--dataset.root={self.dataset_root}",
             f"--dataset.episodes={json.dumps(sorted(self.episodes), separators=(',', ':'))}",

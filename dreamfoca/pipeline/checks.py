@@ -1,8 +1,9 @@
 """Value checks for every config key, run when the config loads, before anything is planned or written.
 
 `VALUE_CHECKS` maps a key to a check that returns None for a good value or a short phrase saying what is wrong
-("must be positive"); `CROSS_CHECKS` relate keys (a policy's width divisible by its heads, the regime among the demo
-regimes). Stages add checks of their own through `Rule.check` (ablate: method names), run by `check_config`.
+("must be positive"); `_cross` relates keys that no one config class holds (the regime among the demo regimes);
+the typed configs check their own fields' relations in `__post_init__` (`configuration.check_all`: a policy's
+width divisible by its heads). Stages add checks of their own through `Rule.check` (ablate: method names).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from typing import Any
 
 from omegaconf import DictConfig
 
+from dreamfoca.configuration import check_all
 from dreamfoca.tracking import BACKENDS
 
 Check = Callable[[Any], str | None]
@@ -48,10 +50,10 @@ def open_unit(v: Any) -> str | None:
 
 
 def _losses(v: Any) -> str | None:
-    from dreamfoca.policy.losses import LossSpecError, parse_losses
+    from dreamfoca.policy.configuration import LossSpecError, Terms
 
     try:
-        parse_losses(v)
+        Terms.parse(v)
     except LossSpecError as e:
         return "names " + str(e).split(": ", 1)[1]
     return None
@@ -156,8 +158,6 @@ VALUE_CHECKS: dict[str, Check] = {
 
 def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
     """(key, what its value must be) for every rule relating two or more keys that the config breaks."""
-    from dreamfoca.sim.env import CAMERAS
-
     bad = []
     regimes = list(cfg.demos.regimes)
     if cfg.regime not in regimes:
@@ -165,20 +165,10 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
     for g in cfg.ablate.regimes:
         if g not in regimes:
             bad.append(("ablate.regimes", f"a subset of demos.regimes {regimes} ({g} is not in it)"))
-    if cfg.policy.hidden % cfg.policy.heads:
-        bad.append(("policy.hidden", f"divisible by policy.heads={cfg.policy.heads}"))
-    if cfg.foca.exp_width % cfg.policy.heads:
-        bad.append(("foca.exp_width", f"divisible by policy.heads={cfg.policy.heads}"))
-    if cfg.foca.n_exp % len(CAMERAS):
-        bad.append(("foca.n_exp", f"a multiple of the {len(CAMERAS)} camera views"))
     if cfg.policy.execute > cfg.policy.chunk:
         bad.append(("policy.execute", f"at most policy.chunk={cfg.policy.chunk} (actions executed per chunk)"))
     if cfg.idm.horizon % cfg.worldmodel.stride:
         bad.append(("idm.horizon", f"a multiple of worldmodel.stride={cfg.worldmodel.stride}"))
-    if cfg.peer.n_action_steps > cfg.peer.chunk_size:
-        bad.append(("peer.n_action_steps", f"at most peer.chunk_size={cfg.peer.chunk_size}"))
-    if cfg.peer.dim_model % cfg.peer.n_heads:
-        bad.append(("peer.dim_model", f"divisible by peer.n_heads={cfg.peer.n_heads}"))
     return bad
 
 
@@ -189,5 +179,5 @@ def value_errors(flat: dict[str, Any], cfg: DictConfig) -> list[str]:
         if key in flat and (why := check(flat[key])) is not None:
             errors.append(f"{key}={flat[key]!r} {why}")
     if not errors:  # cross rules assume every single value is sane
-        errors = [f"{key}={flat[key]!r} must be {why}" for key, why in _cross(cfg)]
+        errors = [f"{key}={flat[key]!r} must be {why}" for key, why in _cross(cfg)] + check_all(cfg)
     return errors

@@ -34,9 +34,8 @@ def init_distributed() -> None:
 
 
 def stage_dir(args: list[str], stage: str, outputs: Path) -> Path:
-    """Where `runner.py args` puts (or found) `stage`, an upstream of the target or the target itself."""
-    import stages  # noqa: F401  (registers the rules)
-
+    """Where `runner.py args` puts (or found) `stage`, an upstream of the target or the target itself (with the
+    stages registered, as `runner.py` does)."""
     cfg, control = load_config(parse_cli(args))
     for p in plan(control["stage"], cfg, Path(outputs)):
         if p.rule.name == stage:
@@ -77,9 +76,9 @@ def print_config(rule_name: str, cfg, planned) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The runner over the registered stages (`runner.py` imports `stages`, which registers them)."""
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(message)s", stream=sys.stderr)
     logging.getLogger("dreamfoca").setLevel(logging.INFO)
-    import stages  # noqa: F401  (registers the rules)
 
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or any(a in ("-h", "--help", "help") for a in args):

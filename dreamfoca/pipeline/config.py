@@ -14,9 +14,9 @@ from typing import Any
 import yaml
 from omegaconf import DictConfig, OmegaConf
 
+from dreamfoca.configuration import CONFIG_DIR
 from dreamfoca.pipeline.checks import value_errors
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {
     "stage": None, "profile": "", "force": False, "dry_run": False, "list": False, "print_config": False,

@@ -63,7 +63,17 @@ class StageContext:
     inputs: dict[str, Path]
     workers: int = 1
     logger: logging.Logger = field(default_factory=lambda: log)
-    tracker: Tracker = field(default_factory=Tracker)  # experiment logger (runtime `tracking:` keys)
+    tracker: Tracker = field(default_factory=Tracker.off)  # experiment logger (runtime `tracking:` keys)
+
+    @property
+    def outputs(self) -> Path:
+        """The outputs root holding every `<stage>/<hash>/` dir."""
+        return self.out_dir.parents[1]
+
+    @property
+    def feature_cache(self) -> Path:
+        """V features of the datasets, keyed by V's and the dataset's hashes: shared by every stage."""
+        return self.outputs / "_cache" / "features"
 
 
 RULES: dict[str, Rule] = {}
@@ -125,6 +135,11 @@ class PlannedStage:
     @property
     def needs_run(self) -> bool:
         return self.status != "done"
+
+
+def done_record(out_dir: Path) -> dict:
+    """What `done.json` recorded of a finished stage run: its hash, config, upstream, wall seconds, finish time."""
+    return json.loads((out_dir / "done.json").read_text())
 
 
 def is_complete(rule: Rule, out_dir: Path) -> bool:

@@ -17,6 +17,7 @@ import torch
 
 from dreamfoca.data.frames import episode_slices
 from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, DatasetError, open_dataset
+from dreamfoca.policy.configuration import FocaConfig
 from dreamfoca.policy.foca import future_indices, sample_future_offsets
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.vision.encoder import FrozenVision
@@ -52,7 +53,7 @@ class PolicyData:
     def episodes(self) -> int:
         return len(self.starts)
 
-    def sample(self, batch: int, rng: np.random.Generator, chunk: int, future: FutureSpec | None = None) -> Batch:
+    def sample(self, batch: int, rng: np.random.Generator, chunk: int, future: FocaConfig | None = None) -> Batch:
         return sample_batch(self, batch, rng, chunk, future)
 
 
@@ -103,13 +104,6 @@ def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_d
         row_steps=max(1, round(CONTROL_HZ / ds.fps)), sample_stride=sample_stride)
 
 
-@dataclass(frozen=True)
-class FutureSpec:
-    gamma: float = 0.9      # k ~ truncated Geometric(1 - gamma) on 1..k_max
-    k_max: int = 20
-    frames: int = 1         # 1: the single future frame t+k; >1: t+k, t+2k, ... (the multi-frame variant)
-
-
 @dataclass
 class Batch:
     grids: torch.Tensor                    # (B, views, C, h, w) at t
@@ -137,7 +131,7 @@ def sample_frames(data: PolicyData, batch: int, rng: np.random.Generator, need_f
 
 
 def sample_batch(data: PolicyData, batch: int, rng: np.random.Generator, chunk: int,
-                 future: FutureSpec | None = None) -> Batch:
+                 future: FocaConfig | None = None) -> Batch:
     """Uniform over frames; the action chunk a_t..a_{t+H-1} (masked past the end) and, for FOCA, futures."""
     ep, t = sample_frames(data, batch, rng, need_future=future is not None)
     out = Batch(grids=data.grids[t], texts=[data.instructions[e] for e in ep],
@@ -153,9 +147,9 @@ def sample_batch(data: PolicyData, batch: int, rng: np.random.Generator, chunk: 
         # k counts control steps whatever the dataset's frame rate; in rows that is k / row_steps, at least 1
         k = sample_future_offsets(rng, batch, future.gamma, future.k_max)
         rows = np.maximum(1, np.rint(k / data.row_steps).astype(np.int64))
-        fidx = future_indices(t, rows, data.ends[ep] - 1, future.frames)
+        fidx = future_indices(t, rows, data.ends[ep] - 1, future.future_frames)
         out.future_grids = data.grids[fidx]
-        out.future_boxes = data.roi[fidx] if data.roi is not None else torch.zeros(batch, future.frames,
+        out.future_boxes = data.roi[fidx] if data.roi is not None else torch.zeros(batch, future.future_frames,
                                                                                     data.grids.shape[1], 4)
     return out
 
@@ -194,7 +188,7 @@ class Mixture:
         tasks = {t for p in self.parts for t in p.instructions}
         self._ids = {t: j for j, t in enumerate(sorted(tasks))}  # one id space across the parts, built once
 
-    def sample(self, batch: int, rng: np.random.Generator, chunk: int, future: FutureSpec | None = None) -> Batch:
+    def sample(self, batch: int, rng: np.random.Generator, chunk: int, future: FocaConfig | None = None) -> Batch:
         counts = np.floor(np.array(self.fractions) / sum(self.fractions) * batch).astype(int)
         counts[0] += batch - counts.sum()
         batches = [sample_batch(p, int(n), rng, chunk, future) for p, n in zip(self.parts, counts, strict=True) if n]
@@ -216,3 +210,13 @@ class Mixture:
     @property
     def episodes(self) -> int:
         return sum(p.episodes for p in self.parts)
+
+
+def episodes_data(episodes: list, grids: list[torch.Tensor]) -> PolicyData:
+    """Recorded episodes (`data.recording.Episode`, with actions) on their V features, one grid tensor each."""
+    lengths = np.array([len(e) for e in episodes])
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]]).astype(np.int64)
+    names = [e.instruction for e in episodes]
+    return PolicyData(grids=torch.cat(grids), state=torch.from_numpy(np.concatenate([e.state for e in episodes])),
+                      action=torch.from_numpy(np.concatenate([e.action for e in episodes])), roi=None, starts=starts,
+                      ends=starts + lengths, instructions=names, task_ids=instruction_ids(names))

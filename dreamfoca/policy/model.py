@@ -14,41 +14,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dreamfoca.policy.configuration import PolicyConfig
 from dreamfoca.policy.flow import euler_sample
 from dreamfoca.policy.text import tokenize
 from dreamfoca.worldmodel.model import timestep_embedding
-
-
-@dataclass(frozen=True)
-class PolicyConfig:
-    channels: int = 32      # V's feature dim C
-    grid: int = 8           # V's patch grid (grid x grid)
-    views: int = 2
-    state_dim: int = 4
-    action_dim: int = 4
-    chunk: int = 8          # actions predicted per call (H)
-    hidden: int = 128
-    heads: int = 4
-    layers: int = 4         # F
-    expert_layers: int = 3  # action expert A
-    text_len: int = 16
-    vocab: int = 1024
-    n_exp: int = 0          # explicit tokens in total (0 = none); n_exp / views per view
-    implicit: bool = False  # one r_imp token per view
-    exp_init: str = "adaptive"  # adaptive: e_j + W_exp(Pool(V(I_t^i))) | random: learnable e_j only
-    roi_grid: int = 2       # N_p = roi_grid² future patch features predicted per view
-    exp_blocks: int = 2     # P_exp depth
-    exp_width: int = 32     # P_exp width (a narrow decoder keeps FOCA's step-time overhead small)
-    keypoints: int = 16     # spatial-softmax keypoints per view (0 = none): explicit image coordinates
-
-    @property
-    def image_tokens(self) -> int:
-        return self.views * ((self.grid // 2) ** 2 + (1 if self.keypoints else 0))
-
-    @property
-    def sequence_length(self) -> int:
-        """F's tokens: text + image prefix, then r_exp, then one r_imp per view."""
-        return self.text_len + self.image_tokens + self.n_exp + (self.views if self.implicit else 0)
 
 
 class Attention(nn.Module):
@@ -135,8 +104,6 @@ class VLA(nn.Module):
         """r_exp / r_imp initialisers and the P_exp / P_imp heads: new parameters on top of a base VLA."""
         cfg, d = self.cfg, self.cfg.hidden
         if cfg.n_exp:
-            if cfg.n_exp % cfg.views:
-                raise ValueError(f"n_exp={cfg.n_exp} must be a multiple of the {cfg.views} views")
             self.exp_tokens = nn.Parameter(torch.randn(cfg.n_exp, d) * 0.02)
             self.exp_from_v = nn.Linear(cfg.channels, d) if cfg.exp_init == "adaptive" else None
             n_p, w = cfg.roi_grid ** 2, cfg.exp_width

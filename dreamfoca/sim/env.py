@@ -18,12 +18,10 @@ import numpy as np  # noqa: E402
 
 from dreamfoca.sim import predicates  # noqa: E402
 from dreamfoca.sim.regions import geom_ids_of_bodies, interaction_box  # noqa: E402
-from dreamfoca.sim.scene import CUBE_HALF, FINGER_MAX_OPEN, HAND_START, build_mjcf  # noqa: E402
+from dreamfoca.sim.scene import CAMERAS, CUBE_HALF, FINGER_MAX_OPEN, HAND_START, build_mjcf  # noqa: E402, F401
 from dreamfoca.sim.tasks import REGIONS, SCENE_SLOTS, SCENES, SLOT_JITTER, SubGoal, Task, get_task  # noqa: E402
 
-CAMERAS = ("agentview", "wrist")
 CONTROL_HZ = 10
-PHYSICS_DT = 0.002
 HAND_LOW = np.array([-0.25, -0.25, 0.062])
 HAND_HIGH = np.array([0.25, 0.25, 0.30])
 LAYOUT_BOX = ((-0.16, 0.16), (-0.2, 0.2))

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+CAMERAS = ("agentview", "wrist")  # every rendered view, in the order datasets, V and the policy stack them
+PHYSICS_DT = 0.002  # MuJoCo timestep (s); the env steps physics 1 / (CONTROL_HZ * PHYSICS_DT) times per action
 CUBE_HALF = 0.02
 PLATE_RADIUS = 0.06
 PLATE_TOP = 0.01
@@ -119,7 +121,7 @@ def build_mjcf(objects: list[SceneObject], image_size: int = 64) -> str:
     return f"""
 <mujoco model="dreamfoca_tabletop">
   <compiler angle="radian" autolimits="true"/>
-  <option timestep="0.002" cone="elliptic" impratio="10" integrator="implicitfast"/>
+  <option timestep="{PHYSICS_DT}" cone="elliptic" impratio="10" integrator="implicitfast"/>
   <visual>
     <quality shadowsize="0" offsamples="0"/>
     <global offwidth="{max(image_size, 64)}" offheight="{max(image_size, 64)}"/>

@@ -13,20 +13,28 @@ import io
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 import torch
 from torch import nn
 
 from dreamfoca.atomic import write_bytes_atomic
+from dreamfoca.configuration import FromConfig
 from dreamfoca.errors import UserFacingError
 
 
 @dataclass(frozen=True)
-class VisionConfig:
-    image_size: int = 64
-    channels: int = 32  # C, the patch feature dimension
-    width: int = 32     # hidden conv width (kept small: this trains on 2 CPU cores)
+class VisionConfig(FromConfig):
+    """image_size: both cameras' frame size (sim.image_size). channels: C, the patch feature dimension. width: the
+    hidden conv width (vision.*)."""
+
+    YAML: ClassVar[dict[str, str]] = {"image_size": "sim.image_size", "channels": "vision.channels",
+                                      "width": "vision.width"}
+
+    image_size: int
+    channels: int
+    width: int
 
 
 def _conv(cin: int, cout: int, stride: int) -> nn.Sequential:

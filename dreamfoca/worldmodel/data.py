@@ -7,7 +7,6 @@ same dataset with the same V, never re-encodes. Prompts come from the one condit
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
@@ -42,10 +41,6 @@ def encoded_dataset(root: Path, vision: FrozenVision, vision_hash: str, cache_di
     with atomic_path(path) as tmp:
         torch.save(episodes, tmp)
     return episodes
-
-
-def read_rows(path: Path) -> list[dict]:
-    return [json.loads(line) for line in Path(path).read_text().splitlines() if line.strip()]
 
 
 def suite_prompts(rows: list[dict], states: list[np.ndarray], actions: list[np.ndarray]) -> list[str]:

@@ -19,12 +19,11 @@ import torch
 
 from dreamfoca.data import grounder
 from dreamfoca.sim.instructions import parse_instruction
-from dreamfoca.sim.scene import CUBE_HALF, SceneObject
-from dreamfoca.sim.tasks import REGIONS
+from dreamfoca.sim.scene import CAMERAS, CUBE_HALF, SceneObject
+from dreamfoca.sim.tasks import REGIONS, SCENES, TARGET_TASKS
 
 MAX_SUBGOALS = 2
 CHANNELS = 2 * MAX_SUBGOALS  # (object, target) per sub-goal
-VIEWS = ("agentview", "wrist")
 
 
 def box_coverage(box: np.ndarray, grid: int) -> np.ndarray:
@@ -63,8 +62,8 @@ def instruction_maps(first: dict[str, np.ndarray], instruction: str, scene: tupl
     Raises `InstructionError` (naming the instruction and the suite's grammar) for text it cannot read.
     """
     goals = parse_instruction(instruction, scene)[:MAX_SUBGOALS]
-    out = np.zeros((len(VIEWS), CHANNELS, grid, grid), np.float32)
-    for v, cam in enumerate(VIEWS):
+    out = np.zeros((len(CAMERAS), CHANNELS, grid, grid), np.float32)
+    for v, cam in enumerate(CAMERAS):
         frame = first[cam]
         for g, goal in enumerate(goals):
             out[v, 2 * g] = _object_map(frame, goal.obj, cam, grid)
@@ -74,3 +73,9 @@ def instruction_maps(first: dict[str, np.ndarray], instruction: str, scene: tupl
             else:
                 out[v, 2 * g + 1] = _object_map(frame, goal.target, cam, grid)
     return torch.from_numpy(out)
+
+
+def episode_maps(ep, instruction: str, grid: int) -> torch.Tensor:
+    """Grounding maps of a recorded target-task episode's first frame for `instruction` (its own or another)."""
+    return instruction_maps({c: ep.images[c][0] for c in CAMERAS}, instruction,
+                            SCENES[TARGET_TASKS[ep.task_name].scene], grid)

@@ -13,26 +13,37 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
+from typing import ClassVar
 
 import torch
 from torch import nn
 
+from dreamfoca.configuration import FromConfig
 from dreamfoca.worldmodel.text import make_text_encoder
 
 
-@dataclass(frozen=True)
-class VideoModelConfig:
-    latent_channels: int = 32  # C of V's patch grid
+@dataclass(frozen=True, kw_only=True)
+class VideoModelConfig(FromConfig):
+    """latent_channels: C of V's patch grid (vision.channels). keyframes: K keyframes predicted per chunk. stride:
+    dataset frames between keyframes. hidden, blocks: the denoiser's width and depth (all worldmodel.*). The
+    rest are constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on every conv,
+    grounding_channels > 0 reads per-view instruction grounding maps as extra input channels."""
+
+    YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
+                                      "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
+                                      "blocks": "worldmodel.blocks"}
+
+    latent_channels: int
     grid: int = 8
-    keyframes: int = 8         # K frames predicted per chunk
-    stride: int = 2            # dataset frames between keyframes
-    hidden: int = 128
-    blocks: int = 4
+    keyframes: int
+    stride: int
+    hidden: int
+    blocks: int
     text_dim: int = 64
     text_encoder: str = "hashed_bag"
     cond_dim: int = 128
-    lora_rank: int = 0         # > 0: LoRA adapters on every conv (fine-tuning variant)
-    grounding_channels: int = 0  # > 0: per-view instruction grounding maps as extra input channels
+    lora_rank: int = 0
+    grounding_channels: int = 0
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:

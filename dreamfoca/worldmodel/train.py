@@ -2,15 +2,14 @@
 
 from __future__ import annotations
 
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from dreamfoca.tracking import Track
+from dreamfoca.training import Optimisation, fit
 from dreamfoca.worldmodel.model import VideoModel
 
 
@@ -80,34 +79,21 @@ def flow_loss(model: VideoModel, z0, residual, prompts, sigma, grounding=None,
     return torch.nn.functional.mse_loss(pred, residual)
 
 
-def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int = 32,
-                      lr: float = 1e-3, seed: int = 0, log: Callable[[str], None] | None = None,
+def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int, lr: float,
+                      seed: int, log: Callable[[str], None] | None = None,
                       desc: str = "video model", track: Track | None = None) -> list[float]:
+    """Train the video model's trainable parameters in place (flow matching on keyframe residuals)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    params = [p for p in model.parameters() if p.requires_grad]
-    opt = torch.optim.AdamW(params, lr=lr, weight_decay=1e-4)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=max(steps, 1), pct_start=0.1)
-    losses: list[float] = []
-    start = time.time()
-    model.train()
-    bar = tqdm(range(steps), desc=desc)
-    for step in bar:
-        loss = flow_loss(model, *make_batch(episodes, model, batch, rng))
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        torch.nn.utils.clip_grad_norm_(params, 1.0)
-        opt.step()
-        sched.step()
-        losses.append(loss.item())
-        if track is not None:
-            track(step, {"loss": losses[-1], "lr": sched.get_last_lr()[0]})
-        if step % 100 == 0 or step == steps - 1:
-            bar.set_postfix_str(f"loss {np.mean(losses[-50:]):.4f}", refresh=False)
-        if log and (step % 100 == 0 or step == steps - 1):
-            log(f"{desc} step {step} loss {np.mean(losses[-50:]):.4f} ({time.time() - start:.0f}s)")
-    model.eval()
-    return losses
+
+    def objective(b) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        loss = flow_loss(model, *b)
+        return loss, {"loss": loss}
+
+    opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False)
+    history = fit(model, objective, lambda r: make_batch(episodes, model, batch, r), opt, rng, desc=desc, log=log,
+                  track=track, hint="lower the video model's learning rate")
+    return history["loss"]
 
 
 @torch.no_grad()

@@ -1,0 +1,103 @@
+"""Held-out evaluation of a video model: metrics per horizon against real episodes, and the instruction swap test.
+
+Episodes are fresh expert runs (`data.heldout`), each conditioned on its real first frame and prompt.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dreamfoca.annotate.caption import conditioning_prompt
+from dreamfoca.sim.env import CAMERAS
+from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
+from dreamfoca.vision.encoder import FrozenVision, to_tensor, to_uint8
+from dreamfoca.worldmodel.critic import Critic
+from dreamfoca.worldmodel.grounding import episode_maps
+from dreamfoca.worldmodel.metrics import horizon_metrics
+from dreamfoca.worldmodel.model import VideoModel
+from dreamfoca.worldmodel.train import rollout
+
+
+@torch.no_grad()
+def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episodes, keyframes: int, stride: int,
+                     steps: int, guidance: float, seed: int) -> tuple[dict, dict]:
+    """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0."""
+    per_model: dict[str, dict[str, list[list[float]]]] = {m: {} for m in [*models, "copy_first_frame"]}
+    previews: dict[str, np.ndarray] = {}
+    for i, (ep, prompt, _) in enumerate(episodes):
+        k = min(keyframes, (len(ep) - 1) // stride)
+        if k < 1:
+            continue
+        idx = np.arange(k + 1) * stride
+        real = torch.stack([to_tensor(ep.images[c][idx]) for c in CAMERAS], dim=1)  # (K+1, 2, 3, H, W)
+        z0 = torch.stack([vision.encode(real[:1, v]) for v in range(2)], dim=1)  # (1, 2, C, h, w)
+        preds = {"copy_first_frame": real[:1].expand(k + 1, -1, -1, -1, -1)}
+        maps = episode_maps(ep, ep.instruction, z0.shape[-1])[None]
+        for name, model in models.items():
+            lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i,
+                          grounding=maps)[0]
+            decoded = torch.stack([vision.decode(lat[v]) for v in range(2)], dim=1)
+            decoded[0] = real[0]  # frame 0 is the given real frame
+            preds[name] = decoded
+        for name, pred in preds.items():
+            for v in range(2):
+                m = horizon_metrics(pred[None, :, v], real[None, :, v])
+                for key, values in m.items():
+                    per_model[name].setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
+            if i == 0:
+                previews[name] = to_uint8(pred[:, 0])
+        if i == 0:
+            previews["real"] = to_uint8(real[:, 0])
+    summary = {name: {key: np.nanmean(np.array(v), axis=0).round(3).tolist() for key, v in mets.items()}
+               for name, mets in per_model.items()}
+    return summary, previews
+
+
+SWAP_MAX_KEYFRAMES = 64  # the swap test rolls out whole episodes (long tasks: ~50 keyframes)
+
+
+def swap_alternative(task_name: str) -> str | None:
+    """Another target task in the same scene (same first frame, different instruction) for the swap test."""
+    task = TARGET_TASKS[task_name]
+    others = [t for t in TARGET_TASKS.values() if t.scene == task.scene and t.name != task_name]
+    return others[0].instruction if others else None
+
+
+@torch.no_grad()
+def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic, keyframes: int, stride: int,
+              steps: int, guidance: float, seed: int) -> dict:
+    """Same real first frame, own vs another instruction: do the videos differ and follow their own text?
+
+    Each video is judged on both instructions; `instruction_margin` is the mean, over both videos of every
+    pair, of (score on the instruction it was given - score on the other one): > 0 when the text decides."""
+    own_scores, alt_scores, cross_scores, alt_cross_scores, diffs = [], [], [], [], []
+    for i, (ep, prompt, sections) in enumerate(episodes):
+        alt = swap_alternative(ep.task_name)
+        if alt is None:
+            continue
+        horizon = min(keyframes, -(-(len(ep) - 1) // stride))  # the whole episode: goals are judged at its end
+        scene = SCENES[TARGET_TASKS[ep.task_name].scene]
+        real0 = torch.stack([to_tensor(ep.images[c][:1]) for c in CAMERAS], dim=1)
+        z0 = torch.stack([vision.encode(real0[:, v]) for v in range(2)], dim=1)
+        videos = {}
+        for name, instruction in (("own", ep.instruction), ("alt", alt)):
+            text = prompt if name == "own" else conditioning_prompt(alt, sections)
+            maps = episode_maps(ep, instruction, z0.shape[-1])[None]
+            lat = rollout(model, z0, [text], keyframes=horizon, steps=steps, guidance=guidance, seed=seed + i,
+                          grounding=maps)[0]
+            videos[name] = to_uint8(vision.decode(lat[0]))
+        own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
+        alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))
+        cross_scores.append(critic.instruction_score(videos["own"], alt, scene))
+        alt_cross_scores.append(critic.instruction_score(videos["alt"], ep.instruction, scene))
+        diffs.append(float(np.abs(videos["own"][-1].astype(float) - videos["alt"][-1].astype(float)).mean()))
+    def mean(values: list[float]) -> float | None:
+        return float(np.mean(values)) if values else None
+
+    margins = [o - c for o, c in zip(own_scores, cross_scores, strict=True)] + \
+              [a - c for a, c in zip(alt_scores, alt_cross_scores, strict=True)]
+    return {"pairs": len(own_scores), "own_instruction_score": mean(own_scores),
+            "swapped_instruction_score": mean(alt_scores), "own_video_on_swapped_instruction": mean(cross_scores),
+            "swapped_video_on_own_instruction": mean(alt_cross_scores), "instruction_margin": mean(margins),
+            "final_frame_mean_abs_diff": mean(diffs)}
