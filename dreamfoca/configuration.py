@@ -26,7 +26,8 @@ CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 REGISTRY: list[type[FromConfig]] = []
 # the modules that define a FromConfig, imported by `check_all` so every config is registered
 CONFIG_MODULES = ("dreamfoca.policy.configuration", "dreamfoca.idm.model", "dreamfoca.vision.encoder",
-                  "dreamfoca.worldmodel.model", "dreamfoca.interop.lerobot_train", "dreamfoca.annotate.openai_backend")
+                  "dreamfoca.worldmodel.model", "dreamfoca.interop.lerobot_train", "dreamfoca.annotate.openai_backend",
+                  "dreamfoca.eval.trials")
 
 
 class ConfigValueError(UserFacingError, ValueError):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dreamfoca.artifacts import Demos, PolicyArtifact, Pretrain, Suite
 from dreamfoca.eval.rollout import run_trials
-from dreamfoca.eval.trials import plan_trials, write_evaluation
+from dreamfoca.eval.trials import TrialsConfig, plan_trials, write_evaluation
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.tasks import EXPLORE_TASK, PLAY_TASKS, TARGET_TASKS
@@ -23,7 +23,7 @@ def run(ctx: StageContext) -> None:
     demos = Demos(ctx.inputs["demos"])
     suite = demos if e.suite == "target" else Suite(ctx.inputs["play"])
     tasks = TARGET_TASKS if e.suite == "target" else {k: v for k, v in PLAY_TASKS.items() if k != EXPLORE_TASK}
-    plan = plan_trials(suite, demos, tasks, c.eval.n_seeds, e.horizon_factor, c.sim.max_steps, e.videos)
+    plan = plan_trials(suite, demos, tasks, TrialsConfig.from_cfg(c))
     ctx.logger.info("evaluate %s (%s) on %d tasks x %d seeds %s..%s", e.policy, policy_dir, len(plan.horizons),
                     len(plan.seeds), plan.seeds[0], plan.seeds[-1])
     run_trials(policy, pre.vision, plan.trials, plan.horizons, c.sim.image_size, c.policy.execute,
@@ -41,8 +41,8 @@ def _needs(cfg) -> tuple[str, ...]:
 register(Rule(
     name="evaluate", run=run, needs=("pretrain", "demos"), dynamic_needs=_needs, version="2",
     doc="closed-loop success of evaluate.policy on held-out initial states, per task with Wilson 95% CIs",
-    keys=("seed", "train_seed", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.policy", "evaluate.suite",
-          "evaluate.horizon_factor", "evaluate.videos", "policy.execute", "policy.flow_steps"),
+    keys=("seed", "train_seed", "sim.image_size", *TrialsConfig.keys(), "evaluate.policy", "evaluate.suite",
+          "policy.execute", "policy.flow_steps"),
     runtime_keys=("evaluate.envs",),
     outputs=("metrics.json", "trials.csv", "success.png", "videos"),
 ))

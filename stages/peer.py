@@ -20,7 +20,7 @@ import numpy as np
 from dreamfoca.artifacts import Demos
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.eval.rollout import run_lockstep
-from dreamfoca.eval.trials import plan_trials, write_evaluation
+from dreamfoca.eval.trials import TrialsConfig, plan_trials, write_evaluation
 from dreamfoca.interop.lerobot_train import PeerSpec, matched_budget, parse_update_seconds, train
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register
@@ -73,8 +73,7 @@ def run(ctx: StageContext) -> None:
     spec = peer_spec(ctx)
     policy_dir, train_stats = train_peer(ctx, spec)
     demos = Demos(ctx.inputs["demos"])
-    plan = plan_trials(demos, demos, TARGET_TASKS, c.eval.n_seeds, c.evaluate.horizon_factor, c.sim.max_steps,
-                       c.evaluate.videos)
+    plan = plan_trials(demos, demos, TARGET_TASKS, TrialsConfig.from_cfg(c))
     from dreamfoca.interop.lerobot_policy import LeRobotPlanner  # lerobot's policy stack: import when used
 
     planner = LeRobotPlanner(policy_dir, c.sim.image_size)
@@ -93,8 +92,8 @@ register(Rule(
     name="peer", run=run, needs=("demos",), version="1",
     doc="LeRobot ACT trained by lerobot-train on the regime's demos (budget matched in samples), evaluated "
         "on evaluate's held-out seeds and horizons",
-    keys=("seed", "train_seed", "regime", "sim.image_size", "sim.max_steps", "eval.n_seeds", "evaluate.horizon_factor",
-          "evaluate.videos", "policy.steps", "policy.batch", *PEER_KEYS),
+    keys=("seed", "train_seed", "regime", "sim.image_size", *TrialsConfig.keys(), "policy.steps", "policy.batch",
+          *PEER_KEYS),
     runtime_keys=("evaluate.envs", *RUNTIME),
     outputs=("pretrained_model", "metrics.json", "trials.csv", "success.png", "videos", "train_log.txt",
              "train_stats.json"),

@@ -12,11 +12,13 @@ import io
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
 from dreamfoca.artifacts import Demos, Suite
 from dreamfoca.atomic import write_json_atomic, write_text_atomic
+from dreamfoca.configuration import FromConfig
 from dreamfoca.data.preview import write_preview_mp4
 from dreamfoca.eval.plots import success_bars
 from dreamfoca.eval.rollout import Trial
@@ -59,16 +61,30 @@ class TrialPlan:
     record: set[int]  # trial indices whose frames become mp4s: the first seed of evenly spaced tasks
 
 
-def plan_trials(suite: Suite, demos: Demos, tasks: dict, n_seeds: int, horizon_factor: float, max_steps: int,
-                videos: int) -> TrialPlan:
+@dataclass(frozen=True)
+class TrialsConfig(FromConfig):
+    """Which trials a closed-loop evaluation runs: the first n_seeds (eval.n_seeds) held-out initial states per
+    task, each limited to horizon_factor (evaluate.horizon_factor) x the task's longest expert demo and at most
+    max_steps (sim.max_steps); the first seed of `videos` (evaluate.videos) evenly spaced tasks is recorded."""
+
+    YAML: ClassVar[dict[str, str]] = {"n_seeds": "eval.n_seeds", "horizon_factor": "evaluate.horizon_factor",
+                                      "max_steps": "sim.max_steps", "videos": "evaluate.videos"}
+
+    n_seeds: int
+    horizon_factor: float
+    max_steps: int
+    videos: int
+
+
+def plan_trials(suite: Suite, demos: Demos, tasks: dict, cfg: TrialsConfig) -> TrialPlan:
     """Every task of `suite` in `tasks` x the first n_seeds held-out seeds, limited by its longest expert demo."""
-    horizons = {t: h for t, h in task_horizons(suite.rows, horizon_factor, max_steps).items() if t in tasks}
-    seeds = demos.eval_seeds(n_seeds)
+    horizons = {t: h for t, h in task_horizons(suite.rows, cfg.horizon_factor, cfg.max_steps).items() if t in tasks}
+    seeds = demos.eval_seeds(cfg.n_seeds)
     trials = [Trial(task, s) for task in horizons for s in seeds]
-    every = max(1, len(horizons) // max(1, videos))
+    every = max(1, len(horizons) // max(1, cfg.videos))
     names = list(horizons)
     first_seed = [i for i, t in enumerate(trials) if t.seed == seeds[0] and names.index(t.task) % every == 0]
-    return TrialPlan(trials, horizons, seeds, set(first_seed[:videos]))
+    return TrialPlan(trials, horizons, seeds, set(first_seed[: cfg.videos]))
 
 
 def write_evaluation(out_dir: Path, plan: TrialPlan, title: str, fields: dict) -> dict:
