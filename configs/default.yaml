@@ -151,6 +151,14 @@ seeds: 1               # ablate: training seeds seed, seed+1, ... per cell
 ablate:
   methods: [baseline, igm, foca_imp, foca_dg, foca_full]
   regimes: []          # empty: just `regime`
+  executor: local      # runtime: local (cells in turn, in this process) | ray (shared stages here, then every cell
+                       # as a Ray task; pip install -e ".[ray]")
+  cpus_per_cell: 1     # runtime, ray: CPUs a cell's task reserves, and its torch threads
+  gpus_per_cell: 0     # runtime, ray: GPUs a cell's task reserves (fractions share one)
+
+ray:
+  address: ""          # runtime: empty = a Ray started for this run on this machine; HOST:PORT joins a running cluster
+                       # whose workers see the same outputs directory
 
 peer:                  # stage peer: LeRobot's ACT trained by lerobot-train on the regime's demos (offline, CPU)
   policy: act          # the LeRobot policy type (act)

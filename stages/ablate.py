@@ -16,12 +16,14 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
+from tqdm import tqdm
 
 from dreamfoca.artifacts import Evaluation
 from dreamfoca.atomic import write_json_atomic, write_text_atomic
 from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
 from dreamfoca.pipeline.config import ConfigError, closest, training_seed
-from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, done_record, execute, plan, register
+from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, done_record, plan, register
+from dreamfoca.pipeline.executor import Cell, run_cells
 
 ORACLE = {"synthesize.source": "oracle"}  # the same synthesis plan, rolled out by the simulator
 DG = {"evaluate.policy": "phase2", "phase1.losses": "imp", "phase2.losses": "fm+imp"}
@@ -47,7 +49,9 @@ PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "fo
 CELL_STAGE = {"act": "peer"}
 SECTIONS = ("seed", "train_seed", "regime", "seeds", "sim", "demos", "play", "eval", "annotate", "vision",
             "worldmodel", "synthesize", "synth", "critic", "policy", "foca", "phase1", "phase2", "evaluate", "idm",
-            "igm", "peer", "ablate")
+            "igm", "peer", "ablate.methods", "ablate.regimes")
+# how the cells are run, never what they compute: not hashed
+RUNTIME = ("ablate.executor", "ablate.cpus_per_cell", "ablate.gpus_per_cell", "ray.address")
 
 
 def check_methods(c: DictConfig) -> None:
@@ -102,9 +106,19 @@ def run(ctx: StageContext) -> None:
     rows, cells = [], []
     trials: dict[tuple[str, int], dict] = {}
     outputs = ctx.outputs
-    for m, g, seed, overrides, cfg, planned in grid(c, outputs):
+    grid_cells = list(grid(c, outputs))
+    for m, g, seed, _, _, planned in grid_cells:
         ctx.logger.info("cell %s regime %s seed %s: %s", m, g, seed, _statuses(planned))
-        execute(planned, cfg)
+    a = c.ablate
+
+    def report(line: str) -> None:
+        ctx.logger.info(line)
+        tqdm.write(line)
+
+    run_cells([Cell(f"{m} regime {g} seed {seed}", planned[-1].rule.name, cfg, planned)
+               for m, g, seed, _, cfg, planned in grid_cells], a.executor, report, register="stages",
+              cpus_per_cell=a.cpus_per_cell, gpus_per_cell=a.gpus_per_cell, address=c.ray.address)
+    for m, g, seed, overrides, _, planned in grid_cells:
         ev = planned[-1].out_dir
         evaluation = Evaluation(ev)
         metrics = evaluation.metrics
@@ -130,6 +144,6 @@ def run(ctx: StageContext) -> None:
 register(Rule(
     name="ablate", run=run, version="2",
     doc="methods x regimes x seeds (each cell a cached evaluate): results.csv, report.md, bar plots",
-    keys=SECTIONS, dry_run_lines=dry_run_lines, check=check_methods,
+    keys=SECTIONS, runtime_keys=RUNTIME, dry_run_lines=dry_run_lines, check=check_methods,
     outputs=("results.csv", "report.md", "cells.json", "success_by_method.png"),
 ))

@@ -147,6 +147,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "igm.synthetic_fraction": fraction, "igm.pseudo_source": one_of("synthetic", "real"),
     "seeds": POS,
     "ablate.regimes": lambda v: None if v == [] else _regimes(v),
+    "ablate.executor": one_of("local", "ray"), "ablate.cpus_per_cell": POS, "ablate.gpus_per_cell": NONNEG,
     "peer.steps": NONNEG, "peer.batch": NONNEG, "peer.lr": positive, "peer.chunk_size": POS,
     "peer.n_action_steps": POS, "peer.dim_model": POS, "peer.n_heads": POS, "peer.dim_feedforward": POS,
     "peer.n_encoder_layers": POS, "peer.n_vae_encoder_layers": POS, "peer.num_workers": NONNEG,

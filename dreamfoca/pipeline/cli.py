@@ -55,6 +55,8 @@ runner flags (not hashed):
   force=true          rerun the named stage from scratch
   outputs=DIR         where DIR/<stage>/<hash>/ live (default outputs)
   workers=N           episode-generation processes (default 2)
+  threads=N           torch threads of this process (default 0: the cores, shared among torchrun's local ranks);
+                      results are bitwise reproducible at a fixed thread count
 """
 
 
@@ -119,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     local = int(os.environ.get("LOCAL_WORLD_SIZE", "1"))
-    torch.set_num_threads(max(1, (os.cpu_count() or 1) // local))
+    torch.set_num_threads(control["threads"] or max(1, (os.cpu_count() or 1) // local))
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         init_distributed()
     try:

@@ -20,7 +20,7 @@ from dreamfoca.pipeline.checks import value_errors
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {
     "stage": None, "profile": "", "force": False, "dry_run": False, "list": False, "print_config": False,
-    "outputs": "outputs", "workers": 2,
+    "outputs": "outputs", "workers": 2, "threads": 0,
 }
 
 

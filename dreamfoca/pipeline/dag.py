@@ -13,7 +13,8 @@ import logging
 import re
 import shutil
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -192,25 +193,63 @@ def _file_logger(out_dir: Path, name: str) -> logging.Logger:
     return logger
 
 
-def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1) -> None:
-    """Run the planned stages in order. Under torchrun, rank 0 owns the files; `distributed` rules train on
-    every rank, the others run on rank 0 while the remaining ranks wait at a barrier."""
-    rank, _ = world()
+def execute(planned: list[PlannedStage], cfg: DictConfig, workers: int = 1, only: set[Path] | None = None) -> None:
+    """Run the planned stages in order (those whose dir is in `only`, when given), one builder per stage dir
+    (`stage_lock`): a stage another process finished meanwhile is skipped. Under torchrun, rank 0 owns the
+    files; `distributed` rules train on every rank, the others run on rank 0 while the remaining ranks wait at
+    a barrier."""
+    rank, size = world()
     dirs = {p.rule.name: p.out_dir for p in planned}
     for p in planned:
+        if only is not None and p.out_dir not in only:
+            continue
         if not p.needs_run:
             if rank == 0:
                 log.info("skip %s (done: %s)", p.rule.name, p.out_dir)
             continue
+        if size == 1:
+            with stage_lock(p.out_dir):
+                if p.status != "forced" and is_complete(p.rule, p.out_dir):
+                    log.info("skip %s (built meanwhile by another process: %s)", p.rule.name, p.out_dir)
+                    continue
+                _prepare(p)
+                _run_stage(p, cfg, dirs, workers, rank)
+            continue
         if rank == 0:
-            if p.status in ("forced", "stale") and p.out_dir.exists():
-                shutil.rmtree(p.out_dir)
-            p.out_dir.mkdir(parents=True, exist_ok=True)
-            sweep_temporaries(p.out_dir)
+            _prepare(p)
         barrier()
         if rank == 0 or p.rule.distributed:
             _run_stage(p, cfg, dirs, workers, rank)
         barrier()
+
+
+def _prepare(p: PlannedStage) -> None:
+    if p.status in ("forced", "stale") and p.out_dir.exists():
+        shutil.rmtree(p.out_dir)
+    p.out_dir.mkdir(parents=True, exist_ok=True)
+    sweep_temporaries(p.out_dir)
+
+
+@contextmanager
+def stage_lock(out_dir: Path) -> Iterator[None]:
+    """Exclusive right to build one stage dir, across the processes (and machines) sharing the outputs root.
+
+    An flock on `<outputs>/_locks/<stage>-<hash>.lock`: the kernel drops it when its holder dies, so a crashed
+    builder never blocks a rerun, and the rerun resumes what the crashed one left."""
+    from filelock import FileLock, Timeout
+
+    locks = out_dir.parents[1] / "_locks"
+    locks.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(str(locks / f"{out_dir.parent.name}-{out_dir.name}.lock"))
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        log.info("waiting for another process building %s", out_dir)
+        lock.acquire()
+    try:
+        yield
+    finally:
+        lock.release()
 
 
 # `atomic.atomic_path` temp files (`.NAME.tmpPID[.suffix]`) and the old copy of a dataset being replaced

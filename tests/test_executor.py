@@ -1,0 +1,109 @@
+"""Executors: one builder per stage dir across processes, grid progress, and the ablation on a Ray cluster."""
+
+from __future__ import annotations
+
+import csv
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from dreamfoca.pipeline.cli import main, stage_dir
+from dreamfoca.pipeline.dag import stage_lock
+from dreamfoca.pipeline.executor import Progress
+
+GRID = ["stage=ablate", "profile=smoke", "ablate.methods=[baseline,foca_imp,foca_full]"]
+
+
+def test_a_stage_dir_has_one_builder_and_a_dead_builders_lock_is_free(tmp_path):
+    out = tmp_path / "outputs" / "baseline" / "abc123"
+    holder = subprocess.Popen([sys.executable, "-c", (
+        "import sys, time; from pathlib import Path; from dreamfoca.pipeline.dag import stage_lock\n"
+        f"with stage_lock(Path({str(out)!r})):\n    print('held', flush=True); time.sleep(600)")],
+        stdout=subprocess.PIPE, text=True)
+    assert holder.stdout.readline().strip() == "held"
+    from filelock import FileLock, Timeout
+
+    lock = FileLock(str(tmp_path / "outputs" / "_locks" / "baseline-abc123.lock"))
+    with pytest.raises(Timeout):
+        lock.acquire(timeout=0.5)  # another process is building it
+    holder.send_signal(signal.SIGKILL)  # the builder dies without releasing
+    holder.wait()
+    start = time.time()
+    with stage_lock(out):
+        assert time.time() - start < 5  # the kernel dropped the dead holder's lock
+
+
+def test_grid_progress_counts_cells_and_estimates_the_rest():
+    lines = []
+    p = Progress(total=5, parallel=2, report=lines.append)
+    p.start(2)
+    p.finish("a", 60.0)
+    assert "cells done 1 / running 1 / left 3 of 5" in lines[-1]
+    assert "ETA 2m00s" in lines[-1]  # 4 cells left at 60 s each, 2 at a time
+    p.start()
+    p.finish("b", 120.0)
+    assert "cells done 2 / running 1 / left 2 of 5" in lines[-1] and "ETA 2m15s" in lines[-1]
+
+
+def _rows(path: Path) -> list[dict]:
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def _cells_removed(src: Path, dst: Path) -> Path:
+    """A copy of an outputs tree without the grid cells' own stages (the shared upstream stays built)."""
+    shutil.copytree(src, dst, ignore=shutil.ignore_patterns("_locks"))
+    for stage in ("baseline", "foca", "evaluate", "ablate"):
+        shutil.rmtree(dst / stage, ignore_errors=True)
+    return dst
+
+
+def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth, tmp_path):
+    """A local 2-CPU Ray cluster runs three cells of the smoke grid (shared stages reused, the cells' own stages
+    rebuilt) while one worker is killed mid-training: Ray retries the cell, training resumes from its state,
+    and results.csv equals the local executor's at the same torch thread count, every stage dir done."""
+    ray = pytest.importorskip("ray")
+    local = _cells_removed(smoke_synth, tmp_path / "local")
+    assert main([*GRID, "threads=1", f"outputs={local}"]) == 0  # the local executor, one thread like a Ray cell
+    reference = _rows(stage_dir(GRID, "ablate", local) / "results.csv")
+    outputs = _cells_removed(smoke_synth, tmp_path / "ray")
+    killed: list[int] = []
+    stop = threading.Event()
+
+    def kill_one_worker_mid_training() -> None:
+        import psutil
+
+        while not stop.is_set() and not killed:
+            if any(outputs.glob("*/*/train_state.pt")):
+                for proc in psutil.process_iter(["pid", "cmdline"]):
+                    if "_build_cell" in " ".join(proc.info["cmdline"] or []):
+                        os.kill(proc.info["pid"], signal.SIGKILL)
+                        killed.append(proc.info["pid"])
+                        break
+            time.sleep(0.01)
+
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    watcher = threading.Thread(target=kill_one_worker_mid_training, daemon=True)
+    watcher.start()
+    try:
+        # checkpoint every step (a runtime key): the kill finds a resume state, whenever it lands
+        assert main([*GRID, "ablate.executor=ray", "ablate.cpus_per_cell=1", "policy.checkpoint_every=1",
+                     f"outputs={outputs}"]) == 0
+    finally:
+        stop.set()
+        ray.shutdown()
+    assert killed, "no worker was caught mid-training"
+    ablate = stage_dir([*GRID, "policy.checkpoint_every=1"], "ablate", outputs)  # ablate hashes every section
+    got = _rows(ablate / "results.csv")
+    assert got == reference
+    for d in [p for stage in ("baseline", "foca", "evaluate") for p in (outputs / stage).iterdir()]:
+        assert (d / "done.json").exists() and not (d / "train_state.pt").exists(), d
+    log = (ablate / "log.txt").read_text()
+    assert "3 cells on Ray" in log and "cells done 3 / running 0 / left 0 of 3" in log
