@@ -126,6 +126,9 @@ def _run_on_ray(cells: list[Cell], report: Callable[[str], None], register: str,
     if not pending_cells:
         return
     env = {k: os.environ[k] for k in _WORKER_ENV if k in os.environ}
+    # workers import this very checkout (a worktree, say), not whatever copy the interpreter would find first
+    here = str(Path(__file__).resolve().parents[2])
+    env["PYTHONPATH"] = os.pathsep.join([here, *filter(None, [os.environ.get("PYTHONPATH")])])
     if not ray.is_initialized():
         ray.init(address=address or None, include_dashboard=False, log_to_driver=False,
                  runtime_env={"env_vars": env})
