@@ -43,13 +43,15 @@ def test_a_stage_dir_has_one_builder_and_a_dead_builders_lock_is_free(tmp_path):
 def test_grid_progress_counts_cells_and_estimates_the_rest():
     lines = []
     p = Progress(total=5, parallel=2, report=lines.append)
-    p.start(2)
+    p.start(5)  # all five submitted, two run at a time
     p.finish("a", 60.0)
-    assert "cells done 1 / running 1 / left 3 of 5" in lines[-1]
+    assert "cells done 1 / running 2 / left 2 of 5" in lines[-1]
     assert "ETA 2m00s" in lines[-1]  # 4 cells left at 60 s each, 2 at a time
-    p.start()
     p.finish("b", 120.0)
-    assert "cells done 2 / running 1 / left 2 of 5" in lines[-1] and "ETA 2m15s" in lines[-1]
+    assert "cells done 2 / running 2 / left 1 of 5" in lines[-1] and "ETA 2m15s" in lines[-1]
+    p.finish("c", 90.0)
+    p.finish("d", 90.0)
+    assert "cells done 4 / running 1 / left 0 of 5" in lines[-1] and "ETA 1m30s" in lines[-1]  # one left, alone
 
 
 def _rows(path: Path) -> list[dict]:

@@ -43,29 +43,29 @@ class Cell:
 
 class Progress:
     """Cells done / running / left, and an ETA from the cells finished so far (wall time per finished cell,
-    divided over the cells that run at once)."""
+    divided over the cells that run at once). Of the cells started and not finished, at most `parallel` run."""
 
     def __init__(self, total: int, parallel: int, report: Callable[[str], None]):
         self.total, self.parallel, self.report = total, max(1, parallel), report
-        self.done, self.running, self.started = 0, 0, time.time()
+        self.done, self.in_flight, self.started = 0, 0, time.time()
         self.finished_work: list[float] = []
 
     def start(self, n: int = 1) -> None:
-        self.running += n
+        self.in_flight += n
 
     def finish(self, label: str, seconds: float | None = None) -> str:
-        self.running -= 1
+        self.in_flight -= 1
         self.done += 1
         if seconds is not None:
             self.finished_work.append(seconds)
+        running = min(self.in_flight, self.parallel)
         left = self.total - self.done
-        elapsed = time.time() - self.started
         eta = ""
         if self.finished_work and left:
             per_cell = sum(self.finished_work) / len(self.finished_work)
             eta = f", ETA {_clock(per_cell * left / min(self.parallel, left))}"
-        line = (f"grid: {label} finished; cells done {self.done} / running {self.running} / left "
-                f"{left - self.running} of {self.total} ({_clock(elapsed)} elapsed{eta})")
+        line = (f"grid: {label} finished; cells done {self.done} / running {running} / left {left - running} of "
+                f"{self.total} ({_clock(time.time() - self.started)} elapsed{eta})")
         self.report(line)
         return line
 
