@@ -129,9 +129,22 @@ def _run_on_ray(cells: list[Cell], report: Callable[[str], None], register: str,
     # workers import this very checkout (a worktree, say), not whatever copy the interpreter would find first
     here = str(Path(__file__).resolve().parents[2])
     env["PYTHONPATH"] = os.pathsep.join([here, *filter(None, [os.environ.get("PYTHONPATH")])])
-    if not ray.is_initialized():
+    started_here = not ray.is_initialized()
+    if started_here:
         ray.init(address=address or None, include_dashboard=False, log_to_driver=False,
                  runtime_env={"env_vars": env})
+    try:
+        _submit(pending_cells, progress, report, register, cpus_per_cell, gpus_per_cell)
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
+def _submit(pending_cells: list[Cell], progress: Progress, report: Callable[[str], None], register: str,
+            cpus_per_cell: int, gpus_per_cell: float) -> None:
+    """Every pending cell as a Ray task; waits for all, reporting each as it finishes."""
+    import ray
+
     total_cpus = int(ray.cluster_resources().get("CPU", 1))
     progress.parallel = max(1, total_cpus // cpus_per_cell)
     task = ray.remote(_build_cell).options(num_cpus=cpus_per_cell, num_gpus=gpus_per_cell, max_retries=3,
