@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -120,15 +121,21 @@ def test_dataset_writing_shows_progress_and_no_encoder_log(tmp_path):
     assert "Svt[" not in done.stderr and "Map:" not in done.stderr and "[mp4 @" not in done.stderr
 
 
-def test_wandb_backend_writes_an_offline_run(tmp_path, monkeypatch):
-    monkeypatch.setenv("WANDB_SILENT", "true")
-    tracker = Tracker(backend="wandb", log_dir=tmp_path / "wb", run_name="idm-abc", project="dreamfoca",
-                      wandb_mode="offline", config={"idm": {"steps": 3}})
-    track = tracker.writer("idm")
-    for step in range(3):
-        track(step, {"loss": 1.0 / (step + 1)})
-    tracker.close()
+def test_wandb_backend_writes_an_offline_run(tmp_path):
+    """A stage's tracker as a fresh process uses it (the runner's processes are separate from the other tests')."""
+    code = ("from pathlib import Path; from dreamfoca.tracking import Tracker\n"
+            f"t = Tracker(backend='wandb', log_dir=Path({str(tmp_path / 'wb')!r}), run_name='idm-abc', "
+            "project='dreamfoca', wandb_mode='offline', config={'idm': {'steps': 3}})\n"
+            "track = t.writer('idm')\n"
+            "for step in range(3):\n    track(step, {'loss': 1.0 / (step + 1)})\n"
+            "t.close()\n")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300,
+                   env={**os.environ, "WANDB_SILENT": "true"})
     (run,) = (tmp_path / "wb" / "wandb").glob("offline-run-*/run-*.wandb")  # offline: nothing left the machine
+    # wandb's service process writes the run file; under load its records can land just after finish() returns
+    deadline = time.time() + 60
+    while b"idm/loss" not in run.read_bytes() and time.time() < deadline:
+        time.sleep(0.5)
     blob = run.read_bytes()
     assert b"idm/loss" in blob and b"idm-abc" in blob
 
