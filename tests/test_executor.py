@@ -15,8 +15,9 @@ from pathlib import Path
 import pytest
 
 from dreamfoca.pipeline.cli import main, stage_dir
+from dreamfoca.pipeline.config import load_config
 from dreamfoca.pipeline.dag import stage_lock
-from dreamfoca.pipeline.executor import Progress
+from dreamfoca.pipeline.executor import Cell, Progress, ready_stages, stage_graph
 
 GRID = ["stage=ablate", "profile=smoke", "ablate.methods=[baseline,foca_imp,foca_full]"]
 
@@ -54,6 +55,38 @@ def test_grid_progress_counts_cells_and_estimates_the_rest():
     assert "cells done 4 / running 1 / left 0 of 5" in lines[-1] and "ETA 1m30s" in lines[-1]  # one left, alone
 
 
+def test_the_ray_grid_builds_each_missing_stage_once_when_its_needs_are_built(tmp_path):
+    """The grid's stage graph for two seeds of baseline, IGM and FOCA(D.G.) from nothing: shared upstream stages
+    are one node listing every cell that plans them, a node needs exactly the missing stages its rule reads, and
+    the ready stage with the most stages waiting on it goes first (IDM and phase 1 before a cell's own training)."""
+    from stages.ablate import grid
+
+    cfg, _ = load_config({"profile": "smoke", "seeds": "2", "ablate.methods": "[baseline,igm,foca_dg]"})
+    cells = [Cell(f"{m} {seed}", planned[-1].rule.name, c, planned)
+             for m, _, seed, _, c, planned in grid(cfg, tmp_path)]
+    nodes = stage_graph(cells)
+    planned_dirs = [p.out_dir for c in cells for p in c.planned]
+    assert sorted(nodes) == sorted(set(planned_dirs))  # nothing is built yet: every planned dir, once
+    demos = next(n for n in nodes.values() if n.stage.rule.name == "demos")
+    assert len(demos.cells) == 6 and demos.owner is cells[0]  # every cell needs the demos; the first one builds
+    idms = [n for n in nodes.values() if n.stage.rule.name == "idm"]
+    assert len(idms) == 2 and all(len(n.cells) == 1 for n in idms)  # one IDM per training seed, for IGM only
+    for node in nodes.values():
+        dirs = {p.rule.name: p.out_dir for p in node.owner.planned}
+        assert node.needs == {dirs[n] for n in node.stage.rule.needs_for(node.owner.cfg)}
+    built: set = set()
+    order = []
+    while len(built) < len(nodes):  # build in the order the scheduler picks, one at a time
+        ready = ready_stages(nodes, built, built)
+        assert ready, "a DAG always has a ready stage"
+        assert all(n.needs <= built for n in ready)
+        order.append(ready[0].stage.out_dir)
+        built.add(ready[0].stage.out_dir)
+    names = [nodes[d].stage.rule.name for d in order]
+    assert names.index("idm") < names.index("baseline") and names.index("phase1") < names.index("baseline")
+    assert names[-1] == "evaluate"
+
+
 def _rows(path: Path) -> list[dict]:
     with open(path) as f:
         return list(csv.DictReader(f))
@@ -85,7 +118,7 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
         while not stop.is_set() and not killed:
             if any(outputs.glob("*/*/train_state.pt")):
                 for proc in psutil.process_iter(["pid", "cmdline"]):
-                    if "_build_cell" in " ".join(proc.info["cmdline"] or []):
+                    if "_build_stage" in " ".join(proc.info["cmdline"] or []):
                         os.kill(proc.info["pid"], signal.SIGKILL)
                         killed.append(proc.info["pid"])
                         break
@@ -108,4 +141,4 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
     for d in [p for stage in ("baseline", "foca", "evaluate") for p in (outputs / stage).iterdir()]:
         assert (d / "done.json").exists() and not (d / "train_state.pt").exists(), d
     log = (ablate / "log.txt").read_text()
-    assert "3 cells on Ray" in log and "cells done 3 / running 0 / left 0 of 3" in log
+    assert "3 cells, " in log and "stages to build on Ray" in log and "cells done 3 / running 0 / left 0 of 3" in log

@@ -1,11 +1,12 @@
 """Running many planned targets (an ablation's cells): in this process, or as Ray tasks on a laptop or a cluster.
 
 Both executors build exactly the stages the plans name, through `dag.execute`, so results and hashes do not
-depend on the executor. With Ray, the stages that two or more cells share are built first, here, in DAG order;
-then each cell's remaining stages run as one Ray task with `cpus_per_cell` CPUs (and torch threads) and
-`gpus_per_cell` GPUs. Workers must see the same outputs directory (one machine, or a shared filesystem on a
-cluster). A worker that dies mid-cell is retried by Ray; its stages resume from their checkpoints, and the
-stage lock keeps any stage dir to one builder at a time.
+depend on the executor. With Ray, every missing stage of the grid becomes one node (a stage two cells share is
+built once) and one Ray task with `cpus_per_cell` CPUs (and torch threads) and `gpus_per_cell` GPUs, submitted
+when the stages it needs are built; no more tasks are in flight than the cluster has slots, and the ready stage
+with the most stages waiting on it goes first. Workers must see the same outputs directory (one machine, or a
+shared filesystem on a cluster). A worker that dies mid-stage is retried by Ray; the stage resumes from its
+checkpoints, and the stage lock keeps any stage dir to one builder at a time.
 """
 
 from __future__ import annotations
@@ -93,37 +94,57 @@ def run_cells(cells: list[Cell], executor: str, report: Callable[[str], None], r
     _run_on_ray(cells, report, register, cpus_per_cell, gpus_per_cell, address)
 
 
-def shared_stages(cells: list[Cell]) -> dict[Path, Cell]:
-    """The missing stages that two or more cells plan (dir -> the first cell planning it), in plan order."""
-    count: dict[Path, int] = {}
+@dataclass(eq=False)
+class StageNode:
+    """One missing stage dir of the grid: the first cell planning it (whose config builds it), every cell
+    planning it, and the missing stage dirs it needs."""
+
+    stage: PlannedStage
+    owner: Cell
+    cells: list[Cell]
+    needs: set[Path]
+
+
+def stage_graph(cells: list[Cell]) -> dict[Path, StageNode]:
+    """The grid's missing stages, once each (two cells planning the same dir share one node), in plan order."""
+    nodes: dict[Path, StageNode] = {}
     for cell in cells:
+        todo = {p.out_dir for p in cell.todo}
+        dirs = {p.rule.name: p.out_dir for p in cell.planned}
         for p in cell.todo:
-            count[p.out_dir] = count.get(p.out_dir, 0) + 1
-    shared: dict[Path, Cell] = {}
-    for cell in cells:
-        for p in cell.todo:
-            if count[p.out_dir] > 1:
-                shared.setdefault(p.out_dir, cell)
-    return shared
+            needs = {dirs[n] for n in p.rule.needs_for(cell.cfg) if dirs[n] in todo}
+            nodes.setdefault(p.out_dir, StageNode(p, cell, [], needs)).cells.append(cell)
+    return nodes
+
+
+def ready_stages(nodes: dict[Path, StageNode], built: set[Path], submitted: set[Path]) -> list[StageNode]:
+    """The nodes not yet submitted whose needed stages are all built: those with the most stages waiting on
+    them first (the IDM and phase 1 that whole families of cells need), then in plan order."""
+    below: dict[Path, set[Path]] = {}
+
+    def downstream(d: Path) -> set[Path]:
+        if d not in below:
+            below[d] = set()
+            for other, n in nodes.items():
+                if d in n.needs:
+                    below[d] |= {other} | downstream(other)
+        return below[d]
+
+    ready = [n for d, n in nodes.items() if d not in submitted and n.needs <= built]
+    return sorted(ready, key=lambda n: -len(downstream(n.stage.out_dir)))
 
 
 def _run_on_ray(cells: list[Cell], report: Callable[[str], None], register: str, cpus_per_cell: int,
                 gpus_per_cell: float, address: str) -> None:
     import ray
 
-    shared = shared_stages(cells)
-    for cell in dict.fromkeys(shared.values()):  # once, here, in DAG order, before any cell needs them
-        mine = {d for d, c in shared.items() if c is cell}
-        report(f"grid: {len(mine)} shared stage(s) with {cell.label}: "
-               f"{', '.join(p.rule.name for p in cell.planned if p.out_dir in mine)}")
-        execute(cell.planned, cell.cfg, only=mine)
-    pending_cells = [c for c in cells if any(p.needs_run for p in _replan(c))]
+    nodes = stage_graph(cells)
     progress = Progress(len(cells), 1, report)
     for c in cells:
-        if c not in pending_cells:
+        if not c.todo:
             progress.start()
             progress.finish(f"{c.label} (already done)")
-    if not pending_cells:
+    if not nodes:
         return
     env = {k: os.environ[k] for k in _WORKER_ENV if k in os.environ}
     # workers import this very checkout (a worktree, say), not whatever copy the interpreter would find first
@@ -134,39 +155,59 @@ def _run_on_ray(cells: list[Cell], report: Callable[[str], None], register: str,
         ray.init(address=address or None, include_dashboard=False, log_to_driver=False,
                  runtime_env={"env_vars": env})
     try:
-        _submit(pending_cells, progress, report, register, cpus_per_cell, gpus_per_cell)
+        _submit(nodes, [c for c in cells if c.todo], progress, report, register, cpus_per_cell, gpus_per_cell)
     finally:
         if started_here:
             ray.shutdown()
 
 
-def _submit(pending_cells: list[Cell], progress: Progress, report: Callable[[str], None], register: str,
-            cpus_per_cell: int, gpus_per_cell: float) -> None:
-    """Every pending cell as a Ray task; waits for all, reporting each as it finishes."""
+def _submit(nodes: dict[Path, StageNode], pending_cells: list[Cell], progress: Progress,
+            report: Callable[[str], None], register: str, cpus_per_cell: int, gpus_per_cell: float) -> None:
+    """Every missing stage as a Ray task, submitted as soon as the stages it needs are built, so independent
+    stages (two seeds' IDMs, one cell's training beside another's phase 1) run side by side. A cell is finished
+    when its last stage is; its seconds are those of the stages it was the first to plan."""
     import ray
 
     total_cpus = int(ray.cluster_resources().get("CPU", 1))
     progress.parallel = max(1, total_cpus // cpus_per_cell)
-    task = ray.remote(_build_cell).options(num_cpus=cpus_per_cell, num_gpus=gpus_per_cell, max_retries=3,
-                                           retry_exceptions=False)
+    task = ray.remote(_build_stage).options(num_cpus=cpus_per_cell, num_gpus=gpus_per_cell, max_retries=3,
+                                            retry_exceptions=False)
     outputs = str(pending_cells[0].planned[-1].out_dir.parents[1])
-    refs = {task.remote(register, c.target, OmegaConf.to_container(c.cfg, resolve=True), outputs, cpus_per_cell): c
-            for c in pending_cells}
-    progress.start(len(refs))
-    report(f"grid: {len(refs)} cells on Ray ({total_cpus} CPUs, {cpus_per_cell} per cell)")
-    waiting = list(refs)
+    report(f"grid: {len(pending_cells)} cells, {len(nodes)} stages to build on Ray ({total_cpus} CPUs, "
+           f"{cpus_per_cell} per stage)")
+    progress.start(len(pending_cells))
+    built: set[Path] = set()
+    refs: dict = {}
+    work = {id(c): 0.0 for c in pending_cells}
+    left = {id(c): {p.out_dir for p in c.todo} for c in pending_cells}
+
+    def submit_ready() -> None:  # no more at once than the cluster runs, so the order above holds
+        free = progress.parallel - len(waiting)
+        for node in ready_stages(nodes, built, {refs[r].stage.out_dir for r in refs})[:max(0, free)]:
+            cfg = OmegaConf.to_container(node.owner.cfg, resolve=True)
+            ref = task.remote(register, node.stage.rule.name, cfg, outputs, cpus_per_cell)
+            refs[ref] = node
+            waiting.append(ref)
+
+    waiting: list = []
+    submit_ready()
     while waiting:
         ready, waiting = ray.wait(waiting, num_returns=1)
-        seconds = ray.get(ready[0])  # a cell that failed for good raises here, with its stage's error
-        progress.finish(refs[ready[0]].label, seconds)
+        node = refs[ready[0]]
+        seconds = ray.get(ready[0])  # a stage that failed for good raises here, with its error
+        built.add(node.stage.out_dir)
+        work[id(node.owner)] += seconds
+        for cell in node.cells:
+            left[id(cell)].discard(node.stage.out_dir)
+            if not left[id(cell)]:
+                progress.finish(cell.label, work[id(cell)])
+        submit_ready()
+    if len(built) < len(nodes):  # cannot happen for a DAG; a scheduling bug must not pass as a finished grid
+        raise RuntimeError(f"grid stopped with {len(nodes) - len(built)} stage(s) unbuilt")
 
 
-def _replan(cell: Cell) -> list[PlannedStage]:
-    return plan(cell.target, cell.cfg, cell.planned[-1].out_dir.parents[1])
-
-
-def _build_cell(register: str, target: str, cfg: dict, outputs: str, threads: int) -> float:
-    """A Ray task: plan `target` afresh (what is done is skipped) and build the rest; wall seconds."""
+def _build_stage(register: str, target: str, cfg: dict, outputs: str, threads: int) -> float:
+    """A Ray task: plan `target` afresh (what is done is skipped) and build what is missing; wall seconds."""
     import importlib
 
     import torch
