@@ -176,6 +176,11 @@ peer:                  # stage peer: LeRobot's ACT trained by lerobot-train on t
   num_workers: 1       # dataloader workers (runtime: speed only)
   device: cpu          # lerobot-train's --policy.device, e.g. cuda (runtime); evaluation runs on the CPU
 
+device: auto           # where our trainers (V, video model, IDM, policies), encoders and evaluation compute: auto
+                       # (CUDA when torch sees a GPU, else the CPU) | cpu | cuda | cuda:N. Runtime, never hashed: a
+                       # GPU changes results only in the last bits, like a thread count. Data and saved weights
+                       # stay on the CPU. (peer.device is lerobot-train's own.)
+
 tracking:              # experiment logger for every training stage: runtime keys of the runner, never hashed (logging
                        # cannot change a result); logs go to <outputs>/tracking/<stage>/<hash>/
   backend: none        # none | tensorboard | wandb (the peer's lerobot-train gets --wandb.* for wandb)

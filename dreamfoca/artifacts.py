@@ -42,11 +42,16 @@ class Artifact:
 
 
 class Pretrain(Artifact):
-    """Stage `pretrain`: the frozen encoder V and the base video model."""
+    """Stage `pretrain`: the frozen encoder V (computing on `device`; it takes and gives tensors on any device)
+    and the base video model."""
+
+    def __init__(self, root: Path, device: str = "cpu"):
+        super().__init__(root)
+        self.device = device
 
     @cached_property
     def vision(self) -> FrozenVision:
-        return load_vision(self.root / "vision.pt")
+        return load_vision(self.root / "vision.pt").to(self.device)
 
     @cached_property
     def vision_hash(self) -> str:

@@ -9,6 +9,9 @@ progress (tqdm, log lines, an experiment tracker), checkpoint / resume and Distr
 - A non-finite loss stops training with an error naming the step; the last good state is kept.
 - Under `torchrun` (WORLD_SIZE > 1, `distributed=True`) the objective is wrapped in DistributedDataParallel;
   each rank draws its own minibatches, gradients are averaged, and only rank 0 writes or logs.
+- On a `device` (`dreamfoca.devices`): the model and each minibatch move there for training, and the model comes
+  back on the CPU. Every random draw stays on the CPU generators, so the checkpointed RNG states are the whole
+  story on any device.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from torch import nn
 from tqdm import tqdm
 
 from dreamfoca.atomic import atomic_path
+from dreamfoca.devices import resolve, to_device
 from dreamfoca.distributed import world
 from dreamfoca.errors import UserFacingError
 from dreamfoca.tracking import Track
@@ -106,11 +110,15 @@ def _save_atomic(obj: dict, path: Path) -> None:
 def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Generator], Any], opt: Optimisation,
         rng: np.random.Generator, params: list[nn.Parameter] | None = None, state_path: Path | None = None,
         desc: str = "train", log: Callable[[str], None] | None = None, track: Track | None = None,
-        hint: str = "lower the learning rate", distributed: bool = False) -> dict[str, list[float]]:
+        hint: str = "lower the learning rate", distributed: bool = False,
+        device: str | torch.device | None = "cpu") -> dict[str, list[float]]:
     """Train `params` (default: every trainable parameter of `model`) in place for `opt.steps` steps of
-    `objective(sample(rng))`; returns each logged value per step. The caller seeds torch and builds `rng`, so a
-    trainer keeps its own seeding; resume restores both. `hint` ends the divergence error (what to change)."""
+    `objective(sample(rng))` on `device`; returns each logged value per step. The caller seeds torch and builds
+    `rng`, so a trainer keeps its own seeding; resume restores both. `hint` ends the divergence error (what to
+    change)."""
     rank, size = world()
+    device = resolve(device)
+    model.to(device)  # in place: `params` stay the same Parameter objects
     params = [p for p in model.parameters() if p.requires_grad] if params is None else params
     optimizer = make_optimizer(params, opt)
     sched = make_schedule(optimizer, opt)
@@ -132,7 +140,7 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
     started = time.time()
     bar = tqdm(range(start_step, opt.steps), desc=desc, initial=start_step, total=opt.steps, disable=rank != 0)
     for step in bar:
-        loss, values = net(sample(rng))
+        loss, values = net(to_device(sample(rng), device))
         if not torch.isfinite(loss):
             kept = f"the last good state is {state_path} (step {_steps(history)})" if state_path and \
                 state_path.exists() else "no checkpoint was written yet"
@@ -153,6 +161,7 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
                                        or done == opt.steps):
             _checkpoint(model, optimizer, sched, rng, history, done, state_path, rank, size)
     model.eval()
+    model.to("cpu")
     return history
 
 

@@ -17,7 +17,7 @@ from dreamfoca.sim.tasks import EXPLORE_TASK, PLAY_TASKS, TARGET_TASKS
 def run(ctx: StageContext) -> None:
     c = ctx.cfg
     e = c.evaluate
-    pre = Pretrain(ctx.inputs["pretrain"])
+    pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
     policy_dir = ctx.inputs[e.policy]
     policy, extra = PolicyArtifact(policy_dir).load(pre.vision_hash)
     demos = Demos(ctx.inputs["demos"])
@@ -27,7 +27,8 @@ def run(ctx: StageContext) -> None:
     ctx.logger.info("evaluate %s (%s) on %d tasks x %d seeds %s..%s", e.policy, policy_dir, len(plan.horizons),
                     len(plan.seeds), plan.seeds[0], plan.seeds[-1])
     run_trials(policy, pre.vision, plan.trials, plan.horizons, c.sim.image_size, c.policy.execute,
-               c.policy.flow_steps, plan.record, seed=training_seed(c), envs_at_once=e.envs, log=ctx.logger.info)
+               c.policy.flow_steps, plan.record, seed=training_seed(c), envs_at_once=e.envs, log=ctx.logger.info,
+               device=ctx.device)
     write_evaluation(ctx.out_dir, plan, f"{e.policy} ({extra.get('losses')}, regime {extra.get('regime', '-')})",
                      {"policy_stage": e.policy, "policy_dir": str(policy_dir), "policy_extra": extra,
                       "suite": e.suite})

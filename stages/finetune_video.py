@@ -35,7 +35,7 @@ def run(ctx: StageContext) -> None:
     c = ctx.cfg
     w = c.worldmodel
     torch.manual_seed(c.seed)
-    pre = Pretrain(ctx.inputs["pretrain"])
+    pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
     vision, vision_hash, base = pre.vision, pre.vision_hash, pre.video_base()
     demos = Demos(ctx.inputs["demos"])
     regime = demos.regime(c.regime)
@@ -58,7 +58,7 @@ def run(ctx: StageContext) -> None:
     before = validation_loss(model, train_eps)
     losses = train_video_model(model, train_eps, steps=w.finetune_steps, batch=w.batch, lr=w.finetune_lr,
                                seed=c.seed, log=ctx.logger.info, desc=f"finetune video ({w.variant})",
-                               track=ctx.tracker.writer("video_finetune"))
+                               track=ctx.tracker.writer("video_finetune"), device=ctx.device)
     model_hash = save_video_model(ctx.out_dir / "video.pt", model,
                                   extra={"vision_hash": vision_hash, "regime": c.regime, "variant": w.variant})
 

@@ -51,7 +51,7 @@ def _heldout_errors(model: InverseDynamics, vision, c) -> dict:
 
 def run_idm(ctx: StageContext) -> None:
     c = ctx.cfg
-    pre = Pretrain(ctx.inputs["pretrain"])
+    pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
     inputs = PolicyInputs(pre.vision, pre.vision_hash, ctx.feature_cache)
     demos = Demos(ctx.inputs["demos"])
     play = inputs.dataset(Suite(ctx.inputs["play"]).dataset)
@@ -61,7 +61,7 @@ def run_idm(ctx: StageContext) -> None:
     model = InverseDynamics(IDMConfig.from_cfg(c))
     set_state_stats(model, data)
     losses = train_idm(model, data, idm_optimisation(c.idm.steps, c.idm.lr), c.idm.batch, training_seed(c),
-                       log=ctx.logger.info, track=ctx.tracker.writer("idm"))
+                       log=ctx.logger.info, track=ctx.tracker.writer("idm"), device=ctx.device)
     model_hash = save_checkpoint(ctx.out_dir / "idm.pt", "idm", asdict(model.cfg), model.state_dict(),
                                  {"vision_hash": pre.vision_hash, "horizon": c.idm.horizon})
     loss_curves({"idm": losses}, ctx.out_dir / "loss.png", f"idm ({c.idm.objective}, H={c.idm.horizon})")
@@ -118,7 +118,7 @@ def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
 
 def run_igm(ctx: StageContext) -> None:
     c = ctx.cfg
-    pre = Pretrain(ctx.inputs["pretrain"])
+    pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
     inputs = PolicyInputs(pre.vision, pre.vision_hash, ctx.feature_cache)
     n, label_info = pseudo_label(ctx, pre)
     # the pseudo-labelled rows hold each keyframe over `stride` control steps: a sample starts only on a keyframe,
@@ -135,7 +135,7 @@ def run_igm(ctx: StageContext) -> None:
                    training_seed(c), c.policy.checkpoint_every,
                    {"stage": "igm", "regime": c.regime, "init": c.policy.init, "vision_hash": pre.vision_hash,
                     "pseudo_episodes": n, "synthetic_fraction": frac, **label_info},
-                   ctx.logger, ctx.tracker.writer("policy"))
+                   ctx.logger, ctx.tracker.writer("policy"), device=ctx.device)
 
 
 register(Rule(

@@ -31,7 +31,7 @@ RUNTIME = ("policy.checkpoint_every",)
 
 
 def _inputs(ctx: StageContext) -> tuple[Pretrain, PolicyInputs]:
-    pre = Pretrain(ctx.inputs["pretrain"])
+    pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
     return pre, PolicyInputs(pre.vision, pre.vision_hash, ctx.feature_cache)
 
 
@@ -47,7 +47,7 @@ def _train(ctx: StageContext, model: VLA, data, terms: Terms, steps: int, extra:
     train_and_save(ctx.out_dir, ctx.rule.name, model, data, terms, FocaConfig.from_cfg(c) if terms.foca else None,
                    steps, c.policy.lr if lr is None else lr, c.policy.batch,
                    training_seed(c) if seed is None else seed, c.policy.checkpoint_every, extra, ctx.logger,
-                   ctx.tracker.writer("policy"))
+                   ctx.tracker.writer("policy"), device=ctx.device)
 
 
 def run_pretrain_policy(ctx: StageContext) -> None:

@@ -41,7 +41,7 @@ def run(ctx: StageContext) -> None:
     train_frames = np.concatenate([frames[cam][pick] for cam in CAMERAS])
     vision, v_losses = train_vision(train_frames, VisionConfig.from_cfg(c), steps=c.vision.steps,
                                     batch=c.vision.batch, lr=c.vision.lr, seed=c.seed, log=ctx.logger.info,
-                                    track=ctx.tracker.writer("vision"))
+                                    track=ctx.tracker.writer("vision"), device=ctx.device)
     vision_hash = save_vision(ctx.out_dir / "vision.pt", vision)
     psnr = {cam: reconstruction_psnr(vision, frames[cam][held]) for cam in CAMERAS}
     sample = np.concatenate([frames[cam][held[:: max(1, len(held) // 6)][:6]] for cam in CAMERAS])
@@ -56,7 +56,7 @@ def run(ctx: StageContext) -> None:
     w = c.worldmodel
     m_losses = train_video_model(model, latent_episodes(latents, prompts, train_eps), steps=w.pretrain_steps,
                                  batch=w.batch, lr=w.pretrain_lr, seed=c.seed, log=ctx.logger.info,
-                                 desc="base video model", track=ctx.tracker.writer("video_base"))
+                                 desc="base video model", track=ctx.tracker.writer("video_base"), device=ctx.device)
     val = validation_loss(model, latent_episodes(latents, prompts, val_eps))
     video_hash = save_video_model(ctx.out_dir / "video_base.pt", model, extra={"vision_hash": vision_hash})
     loss_curves({"V autoencoder": v_losses}, ctx.out_dir / "vision_loss.png", "pretrain: V")

@@ -80,7 +80,7 @@ def _save_rollout(path, frames: dict[str, np.ndarray], latents: torch.Tensor, jo
 
 def run(ctx: StageContext) -> None:
     c = ctx.cfg
-    pre, demos = Pretrain(ctx.inputs["pretrain"]), Demos(ctx.inputs["demos"])
+    pre, demos = Pretrain(ctx.inputs["pretrain"], ctx.device), Demos(ctx.inputs["demos"])
     ann = Annotations(ctx.inputs["annotate"])
     regime = demos.regime(c.regime)
     latents = encoded_dataset(demos.dataset, pre.vision, pre.vision_hash, ctx.feature_cache)
@@ -117,6 +117,7 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
     """Roll the fine-tuned video model out for every job not cached yet; returns the model's hash."""
     s, w = ctx.cfg.synth, ctx.cfg.worldmodel
     model, model_hash = FinetunedVideo(ctx.inputs["finetune_video"]).load(pre.vision_hash, w.stride)
+    model.to(ctx.device)
     vision, stride = pre.vision, w.stride
 
     def horizon(j: dict) -> int:

@@ -43,8 +43,11 @@ Planner = Callable[[list[int], list[dict], list[str]], np.ndarray]
 
 def run_trials(policy: VLA, vision: FrozenVision, trials: list[Trial], horizons: dict[str, int], image_size: int,
                execute: int, flow_steps: int, record: set[int], seed: int = 0, envs_at_once: int = 50,
-               log: Callable[[str], None] | None = None) -> list[Trial]:
-    """Our VLA through `run_lockstep`: V encodes the observations, `execute` actions of each chunk run."""
+               log: Callable[[str], None] | None = None, device: str = "cpu") -> list[Trial]:
+    """Our VLA through `run_lockstep`: V encodes the observations, `execute` actions of each chunk run. The
+    policy computes on `device`; the per-trial noise is drawn on the CPU, so a trial's actions are the same
+    draws on every device."""
+    policy.to(device)
     # one noise stream per trial: a trial's actions do not depend on which others share its policy batch
     gens = [torch.Generator().manual_seed(seed * 1_000_003 + t.seed * 1009 + zlib.crc32(t.task.encode()) % 1009)
             for t in trials]
@@ -53,7 +56,8 @@ def run_trials(policy: VLA, vision: FrozenVision, trials: list[Trial], horizons:
         grids, state = observe(vision, observations)
         shape = (policy.cfg.chunk, policy.cfg.action_dim)
         noise = torch.stack([torch.randn(shape, generator=gens[i]) for i in need])
-        chunks = policy.sample_actions(grids, instructions, state, steps=flow_steps, noise=noise).numpy()
+        chunks = policy.sample_actions(grids.to(device), instructions, state.to(device), steps=flow_steps,
+                                       noise=noise).cpu().numpy()
         return chunks[:, :execute]
 
     return run_lockstep(plan, trials, horizons, image_size, record, envs_at_once, log, desc="evaluate")

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from dreamfoca.configuration import FromConfig
-from dreamfoca.policy.flow import euler_sample, noisy_chunk, sample_rho
+from dreamfoca.policy.flow import euler_sample, noisy_chunk, training_draws
 from dreamfoca.policy.model import Block
 from dreamfoca.vision.encoder import load_module
 from dreamfoca.worldmodel.model import timestep_embedding
@@ -77,8 +77,8 @@ class InverseDynamics(nn.Module):
         if state is not None:
             state_loss = ((self.state_head(h) - (state - self.state_mean) / self.state_std) ** 2).mean()
         if self.cfg.objective == "flow":
-            rho = sample_rho(len(pair))
-            noisy, target = noisy_chunk(actions, rho, torch.randn_like(actions))
+            rho, noise = training_draws(actions)
+            noisy, target = noisy_chunk(actions, rho, noise)
             pred = self._velocity(h, noisy, rho)
         else:
             pred, target = self.head(h).view_as(actions), actions
@@ -101,7 +101,8 @@ class InverseDynamics(nn.Module):
         h = self.features(pair)
         shape = (len(pair), self.cfg.horizon, self.cfg.action_dim)
         if self.cfg.objective == "flow":
-            return euler_sample(lambda x, r: self._velocity(h, x, r), shape, steps=steps, generator=generator)
+            return euler_sample(lambda x, r: self._velocity(h, x, r), shape, steps=steps, generator=generator,
+                                device=h.device)
         return self.head(h).view(shape)
 
 

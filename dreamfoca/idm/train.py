@@ -29,7 +29,7 @@ def idm_optimisation(steps: int, lr: float) -> Optimisation:
 
 
 def train_idm(model: InverseDynamics, data: PolicyData, opt: Optimisation, batch: int, seed: int,
-              log: Callable[[str], None] = print, track: Track | None = None) -> list[float]:
+              log: Callable[[str], None] = print, track: Track | None = None, device: str = "cpu") -> list[float]:
     """Train the IDM in place on frame pairs of `data`; returns the per-step loss."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -39,7 +39,8 @@ def train_idm(model: InverseDynamics, data: PolicyData, opt: Optimisation, batch
         return loss, {"loss": loss}
 
     history = fit(model, objective, lambda r: idm_batch(data, batch, model.cfg.horizon, r), opt, rng,
-                  params=list(model.parameters()), desc="idm", log=log, track=track, hint="lower idm.lr")
+                  params=list(model.parameters()), desc="idm", log=log, track=track, hint="lower idm.lr",
+                  device=device)
     return history["loss"]
 
 

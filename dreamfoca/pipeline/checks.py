@@ -152,6 +152,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "peer.n_action_steps": POS, "peer.dim_model": POS, "peer.n_heads": POS, "peer.dim_feedforward": POS,
     "peer.n_encoder_layers": POS, "peer.n_vae_encoder_layers": POS, "peer.num_workers": NONNEG,
     "peer.device": _device,
+    "device": lambda v: None if re.fullmatch(r"auto|cpu|cuda(:\d+)?", str(v)) else "must be auto, cpu, cuda or cuda:N",
     "tracking.backend": one_of(*BACKENDS), "tracking.wandb_mode": one_of("offline", "online"),
     "tracking.project": lambda v: None if str(v).strip() else "must be a non-empty project name",
 }

@@ -125,6 +125,9 @@ def main(argv: list[str] | None = None) -> int:
     if int(os.environ.get("WORLD_SIZE", "1")) > 1:
         init_distributed()
     try:
+        from dreamfoca.devices import resolve
+
+        resolve(cfg.device)  # a GPU this machine lacks fails here, before any stage writes
         execute(planned, cfg, workers=control["workers"])
     except UserFacingError as e:
         print(f"error: {e}", file=sys.stderr)

@@ -62,6 +62,7 @@ class StageContext:
     cfg: DictConfig
     out_dir: Path
     inputs: dict[str, Path]
+    device: str  # where our trainers, encoders and policies compute: the runtime `device` key, resolved
     workers: int = 1
     logger: logging.Logger = field(default_factory=lambda: log)
     tracker: Tracker = field(default_factory=Tracker.off)  # experiment logger (runtime `tracking:` keys)
@@ -274,8 +275,10 @@ def _run_stage(p: PlannedStage, cfg: DictConfig, dirs: dict[str, Path], workers:
     view = select(cfg, [*p.rule.keys, *p.rule.runtime_keys])
     tracker = make_tracker(cfg.get("tracking") if rank == 0 else None, p.out_dir.parents[1], p.rule.name, p.hash,
                            OmegaConf.to_container(view, resolve=True))
+    from dreamfoca.devices import resolve
+
     ctx = StageContext(rule=p.rule, cfg=view, out_dir=p.out_dir, inputs={n: dirs[n] for n in needs},
-                       workers=workers, logger=logger, tracker=tracker)
+                       workers=workers, logger=logger, tracker=tracker, device=str(resolve(cfg.get("device"))))
     if rank == 0:
         log.info("run %s -> %s", p.rule.name, p.out_dir)
         ctx.logger.info("start %s %s", p.rule.name, p.hash)

@@ -22,6 +22,14 @@ def sample_rho(batch: int, alpha: float = 1.5, beta: float = 1.0) -> torch.Tenso
     return RHO_MAX * (1.0 - u)
 
 
+def training_draws(actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(ρ (B,), noise like `actions`) for one flow-matching step: drawn on the CPU's global generator (the one
+    the trainer checkpoints) in that order, then moved to the actions' device, so every device sees the same."""
+    rho = sample_rho(len(actions))
+    noise = torch.randn(actions.shape, dtype=actions.dtype)
+    return rho.to(actions.device), noise.to(actions.device)
+
+
 def noisy_chunk(actions: torch.Tensor, rho: torch.Tensor, noise: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(ã, target velocity) for clean chunks (B, H, A), ρ (B,), noise like actions."""
     r = rho.view(-1, *([1] * (actions.dim() - 1)))
@@ -30,12 +38,13 @@ def noisy_chunk(actions: torch.Tensor, rho: torch.Tensor, noise: torch.Tensor) -
 
 @torch.no_grad()
 def euler_sample(velocity: Callable[[torch.Tensor, torch.Tensor], torch.Tensor], shape: tuple[int, ...],
-                 steps: int = 10, generator: torch.Generator | None = None, noise: torch.Tensor | None = None
-                 ) -> torch.Tensor:
-    """Integrate dã/dρ = v(ã, ρ) from ρ = 0 (pure noise) to ρ = 1 in `steps` equal Euler steps."""
-    x = torch.randn(shape, generator=generator) if noise is None else noise.clone()
+                 steps: int = 10, generator: torch.Generator | None = None, noise: torch.Tensor | None = None,
+                 device: torch.device | str = "cpu") -> torch.Tensor:
+    """Integrate dã/dρ = v(ã, ρ) from ρ = 0 (pure noise) to ρ = 1 in `steps` equal Euler steps on `device`
+    (the noise is drawn on the CPU generator, so it is the same on every device)."""
+    x = (torch.randn(shape, generator=generator) if noise is None else noise.clone()).to(device)
     dt = 1.0 / steps
     for i in range(steps):
-        rho = torch.full((shape[0],), i * dt)
+        rho = torch.full((shape[0],), i * dt, device=device)
         x = x + dt * velocity(x, rho)
     return x

@@ -40,8 +40,8 @@ def roi_align(grid: torch.Tensor, boxes: torch.Tensor, size: int) -> torch.Tenso
     One sample at the centre of each of the size×size bins; an empty box samples the whole image.
     """
     b = grid.shape[0]
-    boxes = torch.where(valid_boxes(boxes)[:, None], boxes, torch.tensor([0.0, 0.0, 1.0, 1.0]))
-    centres = (torch.arange(size, dtype=grid.dtype) + 0.5) / size  # bin centres in [0, 1]
+    boxes = torch.where(valid_boxes(boxes)[:, None], boxes, boxes.new_tensor([0.0, 0.0, 1.0, 1.0]))
+    centres = (torch.arange(size, dtype=grid.dtype, device=grid.device) + 0.5) / size  # bin centres in [0, 1]
     x = boxes[:, 0:1] + (boxes[:, 2:3] - boxes[:, 0:1]) * centres[None]  # (B, size)
     y = boxes[:, 1:2] + (boxes[:, 3:4] - boxes[:, 1:2]) * centres[None]
     gx = x[:, None, :].expand(b, size, size)
@@ -57,9 +57,9 @@ def region_pool(grid: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
     An empty box pools the whole image, the fallback for views where the region is unknown.
     """
     _, _, h, w = grid.shape
-    boxes = torch.where(valid_boxes(boxes)[:, None], boxes, torch.tensor([0.0, 0.0, 1.0, 1.0]))
-    cells_x = torch.arange(w, dtype=grid.dtype)
-    cells_y = torch.arange(h, dtype=grid.dtype)
+    boxes = torch.where(valid_boxes(boxes)[:, None], boxes, boxes.new_tensor([0.0, 0.0, 1.0, 1.0]))
+    cells_x = torch.arange(w, dtype=grid.dtype, device=grid.device)
+    cells_y = torch.arange(h, dtype=grid.dtype, device=grid.device)
     ox = (torch.minimum(boxes[:, 2:3] * w, cells_x + 1) - torch.maximum(boxes[:, 0:1] * w, cells_x)).clamp_min(0)
     oy = (torch.minimum(boxes[:, 3:4] * h, cells_y + 1) - torch.maximum(boxes[:, 1:2] * h, cells_y)).clamp_min(0)
     weight = oy[:, :, None] * ox[:, None, :]  # (B, h, w)
@@ -82,7 +82,7 @@ def info_nce(z: torch.Tensor, y: torch.Tensor, task_ids: torch.Tensor, temperatu
     """
     sim = F.normalize(z, dim=-1) @ F.normalize(y, dim=-1).T / temperature  # (B, B)
     same_task = task_ids[:, None] == task_ids[None, :]
-    eye = torch.eye(len(z), dtype=torch.bool)
+    eye = torch.eye(len(z), dtype=torch.bool, device=z.device)
     allowed = ~same_task | eye
     logits = sim.masked_fill(~allowed, float("-inf"))
     has_negative = (~same_task).any(dim=1)

@@ -6,7 +6,7 @@ import torch
 
 from dreamfoca.policy.configuration import FocaConfig, Terms
 from dreamfoca.policy.data import Batch
-from dreamfoca.policy.flow import noisy_chunk, sample_rho
+from dreamfoca.policy.flow import noisy_chunk, training_draws
 from dreamfoca.policy.foca import explicit_loss, info_nce, region_pool, roi_align, valid_boxes
 from dreamfoca.policy.model import VLA
 
@@ -17,8 +17,8 @@ def policy_losses(model: VLA, batch: Batch, terms: Terms, foca: FocaConfig | Non
     ctx = model.context(batch.grids, batch.texts)
     out: dict[str, torch.Tensor] = {}
     if "fm" in terms:
-        rho = sample_rho(len(batch.texts))
-        noisy, _ = noisy_chunk(batch.actions, rho, torch.randn_like(batch.actions))
+        rho, noise = training_draws(batch.actions)
+        noisy, _ = noisy_chunk(batch.actions, rho, noise)
         err = ((model.predict_clean(ctx, noisy, rho, batch.state) - batch.actions) ** 2).mean(-1)
         m = batch.action_valid.float()
         out["fm"] = (err * m).sum() / m.sum().clamp_min(1.0)

@@ -129,19 +129,19 @@ class VLA(nn.Module):
         b = text_valid.shape[0]
         n_prefix = cfg.text_len + cfg.image_tokens
         n_exp, s = cfg.n_exp, cfg.sequence_length
-        group = torch.zeros(s, dtype=torch.long)       # 0 prefix, 1 r_exp, 2 r_imp
+        group = torch.zeros(s, dtype=torch.long, device=text_valid.device)  # 0 prefix, 1 r_exp, 2 r_imp
         group[n_prefix:n_prefix + n_exp] = 1
         group[n_prefix + n_exp:] = 2
         q, k = group[:, None], group[None, :]
         allowed = (k == 0) | (q == k)                  # everyone sees the prefix; tokens see their own group
-        key_ok = torch.cat([text_valid, torch.ones(b, s - cfg.text_len, dtype=torch.bool)], dim=1)
+        key_ok = torch.cat([text_valid, text_valid.new_ones(b, s - cfg.text_len)], dim=1)
         return allowed[None, None] & key_ok[:, None, None, :]
 
     def context(self, grids: torch.Tensor, texts: list[str]) -> ContextOutput:
         """grids: V's standardised patch features (B, views, C, h, w), cached, never with gradients."""
         cfg = self.cfg
         b = grids.shape[0]
-        ids, text_valid = tokenize(texts, cfg.vocab, cfg.text_len)
+        ids, text_valid = (t.to(grids.device) for t in tokenize(texts, cfg.vocab, cfg.text_len))
         text = self.word(ids) + self.text_pos
         flat = grids.flatten(0, 1)
         img = self.patch(flat).flatten(2).transpose(1, 2)  # (B*views, 16, d)
@@ -168,7 +168,7 @@ class VLA(nn.Module):
         n_prefix = cfg.text_len + cfg.image_tokens
         exp_out = x[:, n_prefix:n_prefix + cfg.n_exp] if cfg.n_exp else None
         imp_out = x[:, n_prefix + cfg.n_exp:] if cfg.implicit else None
-        key_valid = torch.cat([text_valid, torch.ones(b, x.shape[1] - cfg.text_len, dtype=torch.bool)], dim=1)
+        key_valid = torch.cat([text_valid, text_valid.new_ones(b, x.shape[1] - cfg.text_len)], dim=1)
         return ContextOutput(x, key_valid, exp_out, imp_out)
 
     # ------------------------------------------------------------------ FOCA heads
@@ -222,4 +222,4 @@ class VLA(nn.Module):
         ctx = self.context(grids, texts)
         shape = (grids.shape[0], self.cfg.chunk, self.cfg.action_dim)
         return euler_sample(lambda x, r: self.velocity(ctx, x, r, state), shape, steps=steps, generator=generator,
-                            noise=noise)
+                            noise=noise, device=grids.device)

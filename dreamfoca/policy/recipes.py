@@ -77,15 +77,15 @@ class PolicyInputs:
 
 def train_and_save(out_dir: Path, name: str, model: VLA, data: PolicyData | Mixture, terms: Terms,
                    foca: FocaConfig | None, steps: int, lr: float, batch: int, seed: int, checkpoint_every: int,
-                   extra: dict, logger: logging.Logger, track: Track | None) -> None:
-    """Train (resumable from `train_state.pt`), then write policy.pt, loss.png and metrics.json."""
+                   extra: dict, logger: logging.Logger, track: Track | None, device: str = "cpu") -> None:
+    """Train (resumable from `train_state.pt`) on `device`, then write policy.pt, loss.png and metrics.json."""
     rank, size = world()
     opt = policy_optimisation(steps, lr, checkpoint_every)
     state_path = out_dir / "train_state.pt"
     total = sum(p.numel() for p in model.parameters())
     start = time.time()
     history = train_policy(model, data, opt, batch, seed, terms, foca, state_path, log=logger.info,
-                           desc=f"{name} ({terms.label})", track=track)
+                           desc=f"{name} ({terms.label})", track=track, device=device)
     seconds = time.time() - start
     sync = parameter_sync_error(model)
     if rank != 0:

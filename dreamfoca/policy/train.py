@@ -31,7 +31,7 @@ def policy_optimisation(steps: int, lr: float, checkpoint_every: int | None = No
 def train_policy(model: VLA, data: PolicyData | Mixture, opt: Optimisation, batch: int, seed: int,
                  terms: Terms, foca: FocaConfig | None, state_path: Path | None,
                  log: Callable[[str], None] = print, desc: str = "policy",
-                 track: Track | None = None) -> dict[str, list[float]]:
+                 track: Track | None = None, device: str = "cpu") -> dict[str, list[float]]:
     """Train every parameter of `model` in place; returns per-step loss curves (per term and `total`). Each rank
     seeds its own minibatch stream from (seed, rank). `foca` (weights, future sampling) goes with a FOCA term."""
     rank, _ = world()
@@ -41,4 +41,4 @@ def train_policy(model: VLA, data: PolicyData | Mixture, opt: Optimisation, batc
     future = foca if terms.foca else None
     return fit(model, PolicyObjective(model, terms, foca), lambda r: data.sample(batch, r, chunk, future), opt,
                rng, state_path=state_path, desc=desc, log=log, track=track, distributed=True,
-               hint="lower the learning rate (policy.lr)")
+               hint="lower the learning rate (policy.lr)", device=device)

@@ -98,12 +98,14 @@ class FrozenVision(nn.Module):
 
     @torch.no_grad()
     def encode(self, images: torch.Tensor) -> torch.Tensor:
-        """(B, 3, H, W) in [0, 1] -> standardised patch grid (B, C, h, w)."""
-        return self._norm(self.encoder(images))
+        """(B, 3, H, W) in [0, 1] -> standardised patch grid (B, C, h, w), computed on V's device and returned on
+        the images' device."""
+        return self._norm(self.encoder(images.to(self.latent_mean.device))).to(images.device)
 
     @torch.no_grad()
     def decode(self, z: torch.Tensor) -> torch.Tensor:
-        return self.decoder(self._denorm(z))
+        """Standardised grid -> images in [0, 1], computed on V's device and returned on z's device."""
+        return self.decoder(self._denorm(z.to(self.latent_mean.device))).to(z.device)
 
     @staticmethod
     def pool(grid: torch.Tensor) -> torch.Tensor:
@@ -113,10 +115,10 @@ class FrozenVision(nn.Module):
     @torch.no_grad()
     def encode_uint8(self, frames: np.ndarray, batch: int = 512) -> torch.Tensor:
         """(N, H, W, 3) uint8 -> (N, C, h, w) standardised features, in batches (the feature cache)."""
-        out = []
-        for i in range(0, len(frames), batch):
-            x = torch.from_numpy(frames[i:i + batch]).permute(0, 3, 1, 2).float() / 255.0
-            out.append(self.encode(x))
+        out, device = [], self.latent_mean.device
+        for i in range(0, len(frames), batch):  # uint8 to the device (a quarter of the bytes), then scaled there
+            x = torch.from_numpy(frames[i:i + batch]).to(device).permute(0, 3, 1, 2).float() / 255.0
+            out.append(self.encode(x).cpu())
         return torch.cat(out) if out else torch.zeros(0, self.cfg.channels, 8, 8)
 
 

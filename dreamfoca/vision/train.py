@@ -20,7 +20,7 @@ def foreground_weight(images: torch.Tensor, mean_image: torch.Tensor) -> torch.T
 
 
 def train_vision(frames: np.ndarray, cfg: VisionConfig, steps: int, batch: int, lr: float, seed: int,
-                 log: Callable[[str], None] | None = None, track: Track | None = None
+                 log: Callable[[str], None] | None = None, track: Track | None = None, device: str = "cpu"
                  ) -> tuple[FrozenVision, list[float]]:
     """Train V (encoder + decoder) as an autoencoder on uint8 frames, foreground-weighted; then fix its latent
     statistics and freeze it."""
@@ -32,13 +32,14 @@ def train_vision(frames: np.ndarray, cfg: VisionConfig, steps: int, batch: int, 
 
     def objective(x: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         recon = model.decoder(model.encoder(x))
-        w = foreground_weight(x, mean_image)
+        w = foreground_weight(x, mean_image.to(x.device))
         loss = (w * (F.mse_loss(recon, x, reduction="none") + 0.1 * (recon - x).abs())).mean()
         return loss, {"loss": loss}
 
     opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=None, fused=False, log_every=200)
     history = fit(model, objective, lambda r: to_tensor(frames[r.integers(0, len(frames), batch)]), opt, rng,
-                  params=params, desc="pretrain V", log=log, track=track, hint="lower vision.lr")
+                  params=params, desc="pretrain V", log=log, track=track, hint="lower vision.lr",
+                  device=device)
     losses = history["loss"]
     model.eval()
     with torch.no_grad():

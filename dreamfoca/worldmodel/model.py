@@ -48,7 +48,7 @@ class VideoModelConfig(FromConfig):
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     half = dim // 2
-    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=torch.float32) / half)
+    freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
     args = t[:, None].float() * 1000.0 * freqs[None]
     return torch.cat([torch.sin(args), torch.cos(args)], dim=-1)
 
@@ -117,13 +117,14 @@ class VideoModel(nn.Module):
             return self.null_text[None].expand(batch, -1)
         return self.text.encode(prompts)
 
-    def grounding_input(self, grounding: torch.Tensor | None, b: int, h: int, w: int) -> list[torch.Tensor]:
+    def grounding_input(self, grounding: torch.Tensor | None, b: int, h: int, w: int,
+                        device: torch.device) -> list[torch.Tensor]:
         """[own view's maps, other view's maps] (B, 2, G, h, w) each, zeros when none; [] without grounding."""
         g = self.cfg.grounding_channels
         if g == 0:
             return []
         if grounding is None:
-            grounding = torch.zeros(b, 2, g, h, w)
+            grounding = torch.zeros(b, 2, g, h, w, device=device)
         return [grounding, grounding.flip(1)]
 
     def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, z0: torch.Tensor, text: torch.Tensor,
@@ -132,11 +133,12 @@ class VideoModel(nn.Module):
         grounding (B, 2, G, h, w) or None (ignored by a model without grounding channels) -> residual."""
         b, views, k, c, h, w = x_tau.shape
         other = z0.flip(1)
-        parts = [z0, other, *self.grounding_input(grounding, b, h, w), x_tau.reshape(b, views, k * c, h, w)]
+        maps = self.grounding_input(grounding, b, h, w, x_tau.device)
+        parts = [z0, other, *maps, x_tau.reshape(b, views, k * c, h, w)]
         inp = torch.cat(parts, dim=2).reshape(b * views, -1, h, w)
         base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
         cond = self.cond(base).repeat_interleave(views, dim=0)
-        cond = cond + self.view_emb(torch.arange(views).repeat(b))
+        cond = cond + self.view_emb(torch.arange(views, device=x_tau.device).repeat(b))
         hid = self.stem(inp)
         for block in self.blocks:
             hid = block(hid, cond)
@@ -145,14 +147,15 @@ class VideoModel(nn.Module):
     @torch.no_grad()
     def sample(self, z0: torch.Tensor, prompts: list[str], steps: int = 8, guidance: float = 1.0,
                generator: torch.Generator | None = None, grounding: torch.Tensor | None = None) -> torch.Tensor:
-        """Euler integration of the flow from noise to a residual chunk; returns absolute latents (B,2,K,C,h,w)."""
-        b = z0.shape[0]
+        """Euler integration of the flow from noise to a residual chunk; returns absolute latents (B,2,K,C,h,w).
+        Runs on z0's device; the noise comes from the CPU `generator`, the same on every device."""
+        b, device = z0.shape[0], z0.device
         cfg = self.cfg
-        x = torch.randn(b, 2, cfg.keyframes, cfg.latent_channels, cfg.grid, cfg.grid, generator=generator)
+        x = torch.randn(b, 2, cfg.keyframes, cfg.latent_channels, cfg.grid, cfg.grid, generator=generator).to(device)
         text = self.text_embedding(prompts, b)
         null = self.text_embedding(None, b)
-        sigma = torch.zeros(b)
-        taus = torch.linspace(0.0, 1.0, steps + 1)
+        sigma = torch.zeros(b, device=device)
+        taus = torch.linspace(0.0, 1.0, steps + 1, device=device)
         for i in range(steps):
             tau = taus[i].expand(b)
             pred = self(x, tau, z0, text, sigma, grounding)

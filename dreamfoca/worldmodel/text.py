@@ -46,7 +46,9 @@ class HashedBagTextEncoder(nn.Module):
         for t in texts:
             offsets.append(len(ids))
             ids.extend(self.token_ids(t))
-        return torch.tensor(ids, dtype=torch.long), torch.tensor(offsets, dtype=torch.long)
+        device = self.bag.weight.device
+        return (torch.tensor(ids, dtype=torch.long, device=device),
+                torch.tensor(offsets, dtype=torch.long, device=device))
 
     def forward(self, texts: list[str]) -> torch.Tensor:
         heads, rests = zip(*(self.split(t) for t in texts), strict=True)

@@ -71,8 +71,8 @@ def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor
 def flow_loss(model: VideoModel, z0, residual, prompts, sigma, grounding=None,
               gen: torch.Generator | None = None) -> torch.Tensor:
     b = z0.shape[0]
-    tau = torch.rand(b, generator=gen)
-    eps = torch.randn(residual.shape, generator=gen)
+    tau = torch.rand(b, generator=gen).to(z0.device)  # drawn on the CPU (the checkpointed generator)
+    eps = torch.randn(residual.shape, generator=gen).to(z0.device)
     t = tau[:, None, None, None, None, None]
     x_tau = t * residual + (1 - t) * eps
     pred = model(x_tau, tau, z0, encode_prompts(model, prompts), sigma, grounding)
@@ -81,7 +81,7 @@ def flow_loss(model: VideoModel, z0, residual, prompts, sigma, grounding=None,
 
 def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int, lr: float,
                       seed: int, log: Callable[[str], None] | None = None,
-                      desc: str = "video model", track: Track | None = None) -> list[float]:
+                      desc: str = "video model", track: Track | None = None, device: str = "cpu") -> list[float]:
     """Train the video model's trainable parameters in place (flow matching on keyframe residuals)."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -92,7 +92,7 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
 
     opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False)
     history = fit(model, objective, lambda r: make_batch(episodes, model, batch, r), opt, rng, desc=desc, log=log,
-                  track=track, hint="lower the video model's learning rate")
+                  track=track, hint="lower the video model's learning rate", device=device)
     return history["loss"]
 
 
@@ -112,10 +112,14 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
             guidance: float = 1.0, seed: int = 0, grounding: torch.Tensor | None = None) -> torch.Tensor:
     """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first.
 
-    `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk."""
+    `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. Computed on the
+    model's device, returned on z0's; the noise comes from a CPU generator, the same on every device."""
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
     gen = torch.Generator().manual_seed(seed)
+    device, back = next(model.parameters()).device, z0.device
+    z0 = z0.to(device)
+    grounding = None if grounding is None else grounding.to(device)
     frames = [z0[:, :, None]]
     current, have = z0, 0
     while have < keyframes:
@@ -123,4 +127,4 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
         frames.append(chunk)
         have += chunk.shape[2]
         current = chunk[:, :, -1]
-    return torch.cat(frames, dim=2)[:, :, : 1 + keyframes]
+    return torch.cat(frames, dim=2)[:, :, : 1 + keyframes].to(back)
