@@ -1,6 +1,9 @@
 """Scripted-expert success per task over many seeds (the paper drops failed expert episodes).
 
-    python bench/expert_success.py [--seeds 50] [--suite target|play] [--out expert_success.json]
+    python bench/expert_success.py [--seeds 50] [--suite target|play|multitask|novel] [--out expert_success.json]
+
+`play` is the primitive play skills, `multitask` the pretraining suite's target-scene tasks (`SCENE_TASKS`),
+`novel` the tasks that exist only as prompts (`NOVEL_TASKS`).
 """
 
 from __future__ import annotations
@@ -16,7 +19,10 @@ from tqdm import tqdm  # noqa: E402
 
 from dreamfoca.sim.env import TabletopEnv  # noqa: E402
 from dreamfoca.sim.experts import ScriptedExpert  # noqa: E402
-from dreamfoca.sim.tasks import EXPLORE_TASK, PLAY_TASKS, TARGET_TASKS  # noqa: E402
+from dreamfoca.sim.tasks import EXPLORE_TASK, NOVEL_TASKS, PLAY_TASKS, SCENE_TASKS, TARGET_TASKS  # noqa: E402
+
+SUITES = {"target": TARGET_TASKS, "play": {k: v for k, v in PLAY_TASKS.items() if k != EXPLORE_TASK},
+          "multitask": SCENE_TASKS, "novel": NOVEL_TASKS}
 
 
 def expert_success(task: str, seeds: range) -> tuple[list[bool], list[int]]:
@@ -42,10 +48,13 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=50)
     ap.add_argument("--seed-start", type=int, default=0)
-    ap.add_argument("--suite", choices=["target", "play"], default="target")
+    ap.add_argument("--suite", choices=list(SUITES), default="target")
+    ap.add_argument("--tasks", default="", help="comma-separated task names of the suite (default: all)")
     ap.add_argument("--out", default="")
     args = ap.parse_args()
-    suite = TARGET_TASKS if args.suite == "target" else {k: v for k, v in PLAY_TASKS.items() if k != EXPLORE_TASK}
+    suite = SUITES[args.suite]
+    if args.tasks:
+        suite = {n: suite[n] for n in args.tasks.split(",")}
     seeds = range(args.seed_start, args.seed_start + args.seeds)
     table = {}
     for name in tqdm(suite, desc="tasks"):

@@ -17,7 +17,10 @@ demos:
   regimes: [10, 40, 100]
 
 play:
-  tasks: all           # play skills (never a target task)
+  tasks: all           # all: the primitive play skills (reach / lift / push / place, exploration) in the play
+                       # scene; multitask: those + every other one- and two-step task of the target scenes
+                       # (sim.tasks.SCENE_TASKS, never a target task); or a family (play, pretrain_object,
+                       # pretrain_spatial, pretrain_goal, pretrain_long) or a list of task names
   episodes_per_task: 30
   explore_episodes: 40 # exploratory random-waypoint episodes
   seed_start: 500000

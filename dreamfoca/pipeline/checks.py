@@ -61,11 +61,11 @@ def _losses(v: Any) -> str | None:
 
 def _tasks(suite_name: str) -> Check:
     def check(v: Any) -> str | None:
-        from dreamfoca.sim.tasks import PLAY_TASKS, TARGET_TASKS, resolve_tasks
+        from dreamfoca.sim.tasks import TARGET_TASKS, pretraining_tasks, resolve_tasks
 
         try:
-            suite = TARGET_TASKS if suite_name == "target" else PLAY_TASKS
-            resolve_tasks(v if isinstance(v, str) else list(v), suite)
+            spec = v if isinstance(v, str) else list(v)
+            resolve_tasks(spec, TARGET_TASKS) if suite_name == "target" else pretraining_tasks(spec)
         except ValueError as e:
             return f"names {e}"
         return None

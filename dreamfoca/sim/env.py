@@ -19,7 +19,16 @@ import numpy as np  # noqa: E402
 from dreamfoca.sim import predicates  # noqa: E402
 from dreamfoca.sim.regions import geom_ids_of_bodies, interaction_box  # noqa: E402
 from dreamfoca.sim.scene import CAMERAS, CUBE_HALF, FINGER_MAX_OPEN, HAND_START, build_mjcf  # noqa: E402, F401
-from dreamfoca.sim.tasks import REGIONS, SCENE_SLOTS, SCENES, SLOT_JITTER, SubGoal, Task, get_task  # noqa: E402
+from dreamfoca.sim.tasks import (  # noqa: E402
+    REGIONS,
+    SCENE_SLOTS,
+    SCENES,
+    SLOT_JITTER,
+    SubGoal,
+    Task,
+    get_task,
+    push_path_is_clear,
+)
 
 CONTROL_HZ = 10
 HAND_LOW = np.array([-0.25, -0.25, 0.062])
@@ -31,6 +40,16 @@ GRIPPER_BODIES = ["hand"]
 def gripper_to_finger_target(command: float) -> float:
     """-1 -> fully open; +1 -> a target past closed, so a grasped cube is squeezed."""
     return FINGER_MAX_OPEN - (np.clip(command, -1.0, 1.0) + 1.0) / 2.0 * (FINGER_MAX_OPEN + 0.01)
+
+
+def _aliases(positions: dict[str, np.ndarray]) -> dict[str, str]:
+    """'@left_yellow' / '@right_yellow' -> the yellow cube instance on that side of the image (smaller y is
+    left), for a scene with two; {} otherwise."""
+    if "yellow_cube_a" not in positions or "yellow_cube_b" not in positions:
+        return {}
+    ya, yb = positions["yellow_cube_a"][1], positions["yellow_cube_b"][1]
+    left, right = ("yellow_cube_a", "yellow_cube_b") if ya < yb else ("yellow_cube_b", "yellow_cube_a")
+    return {"@left_yellow": left, "@right_yellow": right}
 
 
 class TabletopEnv(gym.Env):
@@ -105,31 +124,13 @@ class TabletopEnv(gym.Env):
             ya, yb = placed["yellow_cube_a"][1], placed["yellow_cube_b"][1]
             if abs(ya - yb) < 0.1:
                 return False
-        return all(self._push_path_is_clear(g, placed) for g in self.task.subgoals if g.kind == "push")
-
-    def _push_path_is_clear(self, goal: SubGoal, placed: dict[str, np.ndarray]) -> bool:
-        """No other object in the corridor the pushed cube (and the hand behind it) sweeps."""
-        start = placed[goal.obj]
-        axis = 0 if goal.target in ("front", "back") else 1
-        (x0, x1), (y0, y1) = REGIONS[goal.target]
-        lo, hi = ((x0, x1), (y0, y1))[axis]
-        end = hi if start[axis] < lo else lo
-        span = sorted((start[axis] - 0.08 * np.sign(end - start[axis]), end))
-        for obj in self.scene_objects:
-            if obj.name == goal.obj:
-                continue
-            q = placed[obj.name]
-            if span[0] - obj.footprint < q[axis] < span[1] + obj.footprint and \
-                    abs(q[1 - axis] - start[1 - axis]) < obj.footprint + 0.025:
-                return False
-        return True
+        alias = _aliases(placed)
+        return all(push_path_is_clear(replace(g, obj=alias.get(g.obj, g.obj)), placed, self.scene_objects)
+                   for g in self.task.subgoals if g.kind == "push")
 
     def _resolve_aliases(self) -> None:
         """Bind '@left_yellow' style names to the instance at that location for this episode."""
-        ya = self.body_pos("yellow_cube_a")[1] if "yellow_cube_a" in self._body_ids else 0.0
-        yb = self.body_pos("yellow_cube_b")[1] if "yellow_cube_b" in self._body_ids else 0.0
-        left, right = ("yellow_cube_a", "yellow_cube_b") if ya < yb else ("yellow_cube_b", "yellow_cube_a")
-        alias = {"@left_yellow": left, "@right_yellow": right}
+        alias = _aliases({n: self.body_pos(n) for n in self._body_ids})
         self.subgoals = tuple(replace(g, obj=alias.get(g.obj, g.obj), target=alias.get(g.target, g.target))
                               for g in self.task.subgoals)
         self.named_bodies = [alias.get(n, n) for n in self.task.named_objects]

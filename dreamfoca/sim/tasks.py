@@ -10,6 +10,8 @@ from __future__ import annotations
 import difflib
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from dreamfoca.sim.scene import SceneObject
 
 
@@ -75,6 +77,24 @@ REGIONS: dict[str, tuple[tuple[float, float], tuple[float, float]]] = {
 }
 
 
+def push_path_is_clear(goal: SubGoal, placed: dict[str, np.ndarray], objects: tuple[SceneObject, ...]) -> bool:
+    """No other object in the corridor that a pushed cube (and the hand behind it) sweeps to its region."""
+    start = placed[goal.obj]
+    axis = 0 if goal.target in ("front", "back") else 1
+    (x0, x1), (y0, y1) = REGIONS[goal.target]
+    lo, hi = ((x0, x1), (y0, y1))[axis]
+    end = hi if start[axis] < lo else lo
+    span = sorted((start[axis] - 0.08 * np.sign(end - start[axis]), end))
+    for obj in objects:
+        if obj.name == goal.obj:
+            continue
+        q = placed[obj.name]
+        if span[0] - obj.footprint < q[axis] < span[1] + obj.footprint and \
+                abs(q[1 - axis] - start[1 - axis]) < obj.footprint + 0.025:
+            return False
+    return True
+
+
 def _t(name: str, family: str, instruction: str, subgoals: list[SubGoal], named: list[str],
        layout: dict[str, str] | None = None, scene: str | None = None) -> Task:
     return Task(name, family, instruction, scene or family, tuple(subgoals), tuple(named), layout or {})
@@ -136,7 +156,114 @@ def _play_tasks() -> dict[str, Task]:
 
 
 PLAY_TASKS: dict[str, Task] = _play_tasks()
-ALL_TASKS: dict[str, Task] = {**TARGET_TASKS, **PLAY_TASKS}
+
+
+def semantics(subgoals: tuple[SubGoal, ...] | list[SubGoal]) -> frozenset[SubGoal]:
+    """What a task asks for, order aside: two sub-goal lists with the same end state are the same task."""
+    return frozenset(subgoals)
+
+
+_PUSH_DIRECTIONS = ("back", "front")  # along the camera axis: the target scenes' slots leave these lanes open
+
+
+def _colour(obj: str) -> str:
+    return {"@left_yellow": "yellow cube on the left", "@right_yellow": "yellow cube on the right"}.get(
+        obj, obj.replace("_cube", " cube"))
+
+
+def _clause(goal: SubGoal, verb: bool = True) -> str:
+    """A sub-goal in the target suite's grammar (`sim.instructions.parse_instruction` reads it back)."""
+    put = "put " if verb else ""
+    if goal.kind == "on":
+        return f"{put}the {_colour(goal.obj)} on the plate"
+    if goal.kind == "in":
+        return f"{put}the {_colour(goal.obj)} in the basket"
+    if goal.kind == "stack":
+        return f"stack the {_colour(goal.obj)} on the {_colour(goal.target)}"
+    return f"push the {_colour(goal.obj)} to the {goal.target} of the table"
+
+
+def _short(name: str) -> str:
+    return name.lstrip("@").replace("_cube", "").replace("_yellow", "")
+
+
+# New behaviours that exist only as prompts: in the target scenes and grammar, with success predicates and
+# experts like every task, but demonstrated nowhere (no demos, not in the pretraining suite, by words or
+# meaning), so a method can learn them only from synthetic videos of them.
+NOVEL_TASKS: dict[str, Task] = {t.name: t for t in [
+    _t("novel_goal_blue_basket", "novel_goal", "put the blue cube in the basket",
+       [SubGoal("in", "blue_cube", "basket")], ["blue_cube", "basket"], scene="goal"),  # another object, same goal
+    _t("novel_goal_stack_blue_red", "novel_goal", "stack the blue cube on the red cube",
+       [SubGoal("stack", "blue_cube", "red_cube")], ["blue_cube", "red_cube"], scene="goal"),  # the stack reversed
+    _t("novel_goal_push_red_back", "novel_goal", "push the red cube to the back of the table",
+       [SubGoal("push", "red_cube", "back")], ["red_cube"], scene="goal"),  # another object, another direction
+    _t("novel_object_stack_green_red", "novel_object", "stack the green cube on the red cube",
+       [SubGoal("stack", "green_cube", "red_cube")], ["green_cube", "red_cube"], scene="object"),
+    _t("novel_spatial_stack_left_right", "novel_spatial",
+       "stack the yellow cube on the left on the yellow cube on the right",
+       [SubGoal("stack", "@left_yellow", "@right_yellow")], ["@left_yellow", "@right_yellow"], scene="spatial"),
+]}
+
+
+def _scene_tasks() -> dict[str, Task]:
+    """The multitask pretraining suite (LIBERO-90's idea on our scenes): every one- and two-step task that the
+    target scenes' objects and the target grammar allow (put on the plate / in the basket, stack, push to the
+    front / back, and pairs of those), minus every target and every novel task, by instruction and by sub-goal
+    semantics."""
+    held_out = [*TARGET_TASKS.values(), *NOVEL_TASKS.values()]
+    targets = {semantics(t.subgoals) for t in held_out}
+    target_text = {t.instruction for t in held_out}
+    tasks: dict[str, Task] = {}
+    for scene in ("object", "spatial", "goal", "long"):
+        names = {o.name: o for o in SCENES[scene]}
+        cubes = [n for n, o in names.items() if o.kind == "cube"]
+        if scene == "spatial":
+            cubes = ["@left_yellow", "@right_yellow"]
+        steps = [SubGoal(k, c, r) for k, r in (("on", "plate"), ("in", "basket")) if r in names for c in cubes]
+        steps += [SubGoal("stack", a, b) for a in cubes for b in cubes if a != b]
+        nominal = {n: np.array(xy) for n, xy in SCENE_SLOTS[scene].items()}
+        slot_of = {"@left_yellow": "yellow_cube_a", "@right_yellow": "yellow_cube_b"}  # where the slots put them
+        steps += [SubGoal("push", c, d) for c in cubes for d in _PUSH_DIRECTIONS  # lanes the slots leave open
+                  if push_path_is_clear(SubGoal("push", slot_of.get(c, c), d), nominal, SCENES[scene])]
+        plans = [[g] for g in steps]
+        placing = [g for g in steps if g.kind in ("on", "in", "stack")]
+        for a in placing:  # two placements of two different cubes onto different receptacles
+            for b in placing:
+                moved = {a.obj, b.obj}
+                if len(moved) == 2 and a.target != b.target and a.target not in moved and b.target not in moved \
+                        and not (a.kind == "stack" and b.kind == "stack"):
+                    plans.append([a, b])
+        seen: set[frozenset[SubGoal]] = set()
+        for plan in plans:
+            meaning = semantics(plan)
+            second = _clause(plan[1], verb=plan[1].kind != plan[0].kind) if len(plan) > 1 else ""
+            if plan[1:] and plan[1].kind == "in" and plan[0].kind == "on":
+                second = _clause(plan[1], verb=False)
+            instruction = _clause(plan[0]) + (f" and {second}" if second else "")
+            if meaning in targets or meaning in seen or instruction in target_text:
+                continue
+            seen.add(meaning)
+            slug = "_".join(f"{g.kind}_{_short(g.obj)}_{_short(g.target)}" for g in plan)
+            named = list(dict.fromkeys(n for g in plan for n in (g.obj, g.target) if n in names or n[0] == "@"))
+            tasks[f"pre_{scene}_{slug}"] = _t(f"pre_{scene}_{slug}", f"pretrain_{scene}", instruction, plan, named,
+                                              scene=scene)
+    return tasks
+
+
+# The multitask suite in the target scenes, and the whole pretraining suite (it plus the play primitives)
+SCENE_TASKS: dict[str, Task] = _scene_tasks()
+PRETRAIN_TASKS: dict[str, Task] = {**PLAY_TASKS, **SCENE_TASKS}
+ALL_TASKS: dict[str, Task] = {**TARGET_TASKS, **PRETRAIN_TASKS, **NOVEL_TASKS}
+
+
+def pretraining_tasks(spec: str | list[str]) -> list[Task]:
+    """The `play.tasks` value: `all` (the primitive play skills in the play scene), `multitask` (those plus
+    every target-scene task of `SCENE_TASKS`), a family (`play`, `pretrain_object`, ...) or task names."""
+    if spec == "all":
+        return list(PLAY_TASKS.values())
+    if spec == "multitask":
+        return list(PRETRAIN_TASKS.values())
+    return resolve_tasks(spec, PRETRAIN_TASKS)
 
 
 def get_task(name: str) -> Task:
