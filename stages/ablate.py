@@ -24,6 +24,7 @@ from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
 from dreamfoca.pipeline.config import ConfigError, closest, training_seed
 from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, done_record, plan, register
 from dreamfoca.pipeline.executor import Cell, run_cells
+from dreamfoca.sim.tasks import novel_tasks
 
 ORACLE = {"synthesize.source": "oracle"}  # the same synthesis plan, rolled out by the simulator
 DG = {"evaluate.policy": "phase2", "phase1.losses": "imp", "phase2.losses": "fm+imp"}
@@ -45,6 +46,8 @@ METHODS: dict[str, tuple[str, dict]] = {
 # paired comparisons in report.md (A against B), where the grid has both
 PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp"),
          ("foca_dg", "foca_dg_oracle"), ("foca_cotrain", "foca_dg"), ("igm", "igm_oracle")]
+NOVEL_TITLE = ("# Novel tasks: instructions demonstrated nowhere (synth.novel_tasks), known to a method only through "
+               "the synthetic videos of them")
 # methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)
 CELL_STAGE = {"act": "peer"}
 SECTIONS = ("seed", "train_seed", "regime", "seeds", "sim", "demos", "play", "eval", "annotate", "vision",
@@ -79,6 +82,40 @@ def grid(c: DictConfig, outputs: Path) -> Iterator[tuple[str, int, int, dict, Di
                 yield m, g, seed, overrides, cfg, plan(CELL_STAGE.get(m, "evaluate"), cfg, outputs)
 
 
+def novel_grid(cells: list[tuple], outputs: Path) -> Iterator[tuple[str, int, int, dict, DictConfig,
+                                                                       list[PlannedStage]]]:
+    """With `synth.novel_tasks` set: each cell of `grid` again, evaluated on the novel tasks (the same policy,
+    `evaluate.suite=novel`). The peer (its own evaluation stage) has no novel row."""
+    for m, g, seed, overrides, cfg, _ in cells:
+        if m in CELL_STAGE or not novel_tasks(cfg.synth.novel_tasks):
+            continue
+        novel = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+        OmegaConf.update(novel, "evaluate.suite", "novel", merge=False)
+        yield m, g, seed, {**overrides, "evaluate.suite": "novel"}, novel, plan("evaluate", novel, outputs)
+
+
+def _collect(cells: list[tuple], outputs: Path) -> tuple[list[dict], list[dict], dict[tuple[str, int], dict]]:
+    """(results.csv rows, cells.json entries, (method, regime) -> per-trial successes) of finished cells."""
+    rows, entries = [], []
+    trials: dict[tuple[str, int], dict] = {}
+    for m, g, seed, overrides, _, planned in cells:
+        ev = planned[-1].out_dir
+        evaluation = Evaluation(ev)
+        metrics = evaluation.metrics
+        trials.setdefault((m, g), {}).update({(seed, *k): v for k, v in evaluation.trials().items()})
+        entries.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
+                        "evaluate_dir": _relative(ev, outputs), "policy_dir": _relative(metrics["policy_dir"], outputs),
+                        "trials": metrics["trials"], "successes": metrics["successes"],
+                        "stages": [_stage_time(p, outputs) for p in planned]})
+        for task, r in metrics["per_task"].items():
+            rows.append({"method": m, "regime": g, "seed": seed, "task": task,
+                         "successes": r["successes"], "trials": r["trials"],
+                         "success_rate": r["success_rate"], "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
+                         "evaluate_dir": _relative(ev, outputs),
+                         "policy_dir": _relative(metrics["policy_dir"], outputs)})
+    return rows, entries, trials
+
+
 def _statuses(planned: list[PlannedStage]) -> str:
     return ", ".join(f"{p.rule.name}={p.status}" for p in planned)
 
@@ -103,10 +140,9 @@ def run(ctx: StageContext) -> None:
     c = ctx.cfg
     methods = list(c.ablate.methods)
     regimes = list(c.ablate.regimes) or [c.regime]
-    rows, cells = [], []
-    trials: dict[tuple[str, int], dict] = {}
     outputs = ctx.outputs
     grid_cells = list(grid(c, outputs))
+    novel_cells = list(novel_grid(grid_cells, outputs))
     for m, g, seed, _, _, planned in grid_cells:
         ctx.logger.info("cell %s regime %s seed %s: %s", m, g, seed, _statuses(planned))
     a = c.ablate
@@ -115,29 +151,24 @@ def run(ctx: StageContext) -> None:
         ctx.logger.info(line)
         tqdm.write(line)
 
-    run_cells([Cell(f"{m} regime {g} seed {seed}", planned[-1].rule.name, cfg, planned)
-               for m, g, seed, _, cfg, planned in grid_cells], a.executor, report, register="stages",
-              cpus_per_cell=a.cpus_per_cell, gpus_per_cell=a.gpus_per_cell, address=c.ray.address)
-    for m, g, seed, overrides, _, planned in grid_cells:
-        ev = planned[-1].out_dir
-        evaluation = Evaluation(ev)
-        metrics = evaluation.metrics
-        trials.setdefault((m, g), {}).update({(seed, *k): v for k, v in evaluation.trials().items()})
-        cells.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
-                      "evaluate_dir": _relative(ev, outputs), "policy_dir": _relative(metrics["policy_dir"], outputs),
-                      "trials": metrics["trials"], "successes": metrics["successes"],
-                      "stages": [_stage_time(p, outputs) for p in planned]})
-        for task, r in metrics["per_task"].items():
-            rows.append({"method": m, "regime": g, "seed": seed, "task": task,
-                         "successes": r["successes"], "trials": r["trials"],
-                         "success_rate": r["success_rate"], "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
-                         "evaluate_dir": _relative(ev, outputs),
-                         "policy_dir": _relative(metrics["policy_dir"], outputs)})
+    run_cells([Cell(f"{m} regime {g} seed {seed}{' novel' if cells is novel_cells else ''}", planned[-1].rule.name,
+                    cfg, planned)
+               for cells in (grid_cells, novel_cells) for m, g, seed, _, cfg, planned in cells],
+              a.executor, report, register="stages", cpus_per_cell=a.cpus_per_cell, gpus_per_cell=a.gpus_per_cell,
+              address=c.ray.address)
+    rows, cells, trials = _collect(grid_cells, outputs)
     labels = {m: METHODS[m][0] for m in methods}
     write_results_csv(rows, ctx.out_dir / "results.csv")
     bar_plots(rows, methods, labels, regimes, ctx.out_dir)
-    write_text_atomic(ctx.out_dir / "report.md", render_report(rows, methods, labels, regimes, cells,
-                                                                    trials, PAIRS))
+    text = render_report(rows, methods, labels, regimes, cells, trials, PAIRS)
+    if novel_cells:  # the same policies on the prompt-only tasks: their own table, paired stats included
+        n_rows, n_cells, n_trials = _collect(novel_cells, outputs)
+        write_results_csv(n_rows, ctx.out_dir / "results_novel.csv")
+        novel_methods = [m for m in methods if m not in CELL_STAGE]
+        text += "\n" + render_report(n_rows, novel_methods, labels, regimes, n_cells, n_trials, PAIRS,
+                                     title=NOVEL_TITLE)
+        cells += n_cells
+    write_text_atomic(ctx.out_dir / "report.md", text)
     write_json_atomic(ctx.out_dir / "cells.json", cells)
 
 

@@ -31,7 +31,7 @@ from dreamfoca.data.recording import Episode
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.instructions import parse_instruction
-from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
+from dreamfoca.sim.tasks import SCENES, TARGET_TASKS, novel_tasks, novel_variations
 from dreamfoca.vision.encoder import to_tensor, to_uint8
 from dreamfoca.worldmodel.critic import Critic
 from dreamfoca.worldmodel.data import encoded_dataset, first_frames
@@ -40,22 +40,22 @@ from dreamfoca.worldmodel.oracle import oracle_video
 from dreamfoca.worldmodel.train import rollout
 
 
-def plan_jobs(rows: dict[int, dict], regime: list[int], variations: list[dict], n: int, seed: int,
-              use_variations: bool) -> list[dict]:
-    """Deterministic list of rollouts: (source episode, instruction, prompt, sample index, seed)."""
+def plan_jobs(rows: dict[int, dict], regime: list[int], variations: list[dict], n: int, seed: int) -> list[dict]:
+    """Deterministic list of rollouts: (source episode, instruction, prompt, sample index, seed). Each regime demo
+    is rolled out with its own instruction, then with every variation of its task, in the given order (a
+    variation marked `novel` names the novel task it is)."""
     jobs = []
     for ep in regime:
         row = rows[ep]
-        prompts = [(row["task"], synthesis_prompt(row))]
-        if use_variations:
-            prompts += [(v["instruction"], synthesis_prompt(row, v["instruction"]))
-                        for v in variations if v["source"] == row["task_name"]]
-        for p_idx, (instruction, prompt) in enumerate(prompts):
+        prompts = [(row["task"], synthesis_prompt(row), None)]
+        prompts += [(v["instruction"], synthesis_prompt(row, v["instruction"]), v.get("novel"))
+                    for v in variations if v["source"] == row["task_name"]]
+        for p_idx, (instruction, prompt, novel) in enumerate(prompts):
             for k in range(n):
                 job_seed = seed * 1_000_003 + ep * 1009 + p_idx * 101 + k
                 jobs.append({"id": f"ep{ep:05d}_p{p_idx}_s{k}", "source_episode": ep, "source_task": row["task_name"],
                              "instruction": instruction, "prompt": prompt, "sample": k, "seed": job_seed,
-                             "is_variation": p_idx > 0})
+                             "is_variation": p_idx > 0, **({"novel_task": novel} if novel else {})})
     return jobs
 
 
@@ -85,7 +85,10 @@ def run(ctx: StageContext) -> None:
     regime = demos.regime(c.regime)
     latents = encoded_dataset(demos.dataset, pre.vision, pre.vision_hash, ctx.feature_cache)
     critic = Critic(Critic.calibrate([latents[i] for i in regime], c.worldmodel.stride))
-    jobs = plan_jobs(ann.rows, regime, ann.variations, c.synth.rollouts_per_episode, c.seed, c.synth.use_variations)
+    # novel tasks come after the annotated variations, so adding them leaves every other job's id and seed as is
+    novel = novel_variations(novel_tasks(c.synth.novel_tasks))
+    variations = [*(ann.variations if c.synth.use_variations else []), *novel]
+    jobs = plan_jobs(ann.rows, regime, variations, c.synth.rollouts_per_episode, c.seed)
     cache = ctx.out_dir / "rollouts"
     cache.mkdir(exist_ok=True)
     todo = [j for j in jobs if not (cache / f"{j['id']}.npz").exists()]
@@ -193,7 +196,8 @@ def _write_dataset(ctx: StageContext, kept: list[dict], cache: Path, fps: int) -
     fields = ("source_episode", "source_task", "instruction", "prompt", "source", "video_model_hash", "seed", "critic",
               "is_variation")
     write_jsonl_atomic(ctx.out_dir / "episodes.jsonl",
-                       [{"episode_index": i, **{k: r[k] for k in fields}} for i, r in enumerate(kept)])
+                       [{"episode_index": i, **{k: r[k] for k in (*fields, "novel_task") if k in r}}
+                        for i, r in enumerate(kept)])
 
 
 def _write_previews(out_dir: Path, records: list[dict], cache: Path, fps: int) -> None:
@@ -218,6 +222,7 @@ def _write_previews(out_dir: Path, records: list[dict], cache: Path, fps: int) -
 
 def _write_stats(ctx: StageContext, records: list[dict], kept: list[dict], model_hash: str | None, fps: int,
                  critic_limit: float) -> None:
+    novel = list(dict.fromkeys(r["novel_task"] for r in records if "novel_task" in r))
     def mean(key: str) -> float:
         return float(np.mean([r["critic"][key] for r in records])) if records else 0.0
 
@@ -227,6 +232,8 @@ def _write_stats(ctx: StageContext, records: list[dict], kept: list[dict], model
         "mean_consistency": mean("consistency"), "variation_rollouts": sum(r["is_variation"] for r in records),
         "fps": fps, "source": ctx.cfg.synthesize.source, "video_model_hash": model_hash,
         "critic_step_limit": critic_limit,
+        **({"novel": {t: {"rollouts": sum(r.get("novel_task") == t for r in records),
+                          "kept": sum(r.get("novel_task") == t for r in kept)} for t in novel}} if novel else {}),
     })
 
 
@@ -242,8 +249,8 @@ register(Rule(
     doc="action-free synthetic rollouts (the video model's, or the simulator's for synthesize.source=oracle) from "
         "real first frames and prompts, critic-filtered, as a LeRobot dataset",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "synthesize.source", "synth.rollouts_per_episode",
-          "synth.use_variations", "synth.max_keyframes", "worldmodel.stride", "worldmodel.sample_steps",
-          "worldmodel.guidance", "critic.threshold"),
+          "synth.use_variations", "synth.novel_tasks", "synth.max_keyframes", "worldmodel.stride",
+          "worldmodel.sample_steps", "worldmodel.guidance", "critic.threshold"),
     runtime_keys=("synth.batch", "synth.previews"),
     outputs=("dataset", "episodes.jsonl", "all_rollouts.jsonl", "synth_stats.json", "contact_sheet.png", "previews"),
 ))

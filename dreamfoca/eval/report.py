@@ -40,11 +40,11 @@ def seed_std(values: list[float]) -> float:
 
 def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], regimes: list[int],
                   cells: list[dict], trials: dict[tuple[str, int], Trials] | None = None,
-                  pairs: list[tuple[str, str]] = ()) -> str:
+                  pairs: list[tuple[str, str]] = (), title: str = "# dreamfoca ablation") -> str:
     """`trials` ((method, regime) -> per-trial successes) and `pairs` ((a, b): a against b) add the paired
     differences; pairs naming a method the grid lacks are left out."""
     means = cell_means(rows)
-    lines = ["# dreamfoca ablation", "",
+    lines = [title, "",
              "Closed-loop success on held-out initial states (disjoint from every demo and play seed). Each number is "
              "the mean over tasks of per-task success; ± is the sample std over training seeds (ddof = 1, every "
              "seed listed); the Wilson 95% interval pools all trials of a cell.", "",

@@ -76,9 +76,21 @@ class TrialsConfig(FromConfig):
     videos: int
 
 
-def plan_trials(suite: Suite, demos: Demos, tasks: dict, cfg: TrialsConfig) -> TrialPlan:
-    """Every task of `suite` in `tasks` x the first n_seeds held-out seeds, limited by its longest expert demo."""
-    horizons = {t: h for t, h in task_horizons(suite.rows, cfg.horizon_factor, cfg.max_steps).items() if t in tasks}
+def scene_rows(rows: list[dict], tasks: dict) -> list[dict]:
+    """Length rows for tasks without demos (the novel ones): every demo of a task in the same scene counts as
+    theirs, so a novel task gets its scene's longest expert demo as its step limit."""
+    from dreamfoca.sim.tasks import ALL_TASKS
+
+    return [{"task_name": name, "length": r["length"]} for name, t in tasks.items() for r in rows
+            if ALL_TASKS[r["task_name"]].scene == t.scene]
+
+
+def plan_trials(suite: Suite, demos: Demos, tasks: dict, cfg: TrialsConfig, rows: list[dict] | None = None
+                ) -> TrialPlan:
+    """Every task of `suite` in `tasks` x the first n_seeds held-out seeds, limited by its longest expert demo
+    (in `rows`, default the suite's)."""
+    rows = suite.rows if rows is None else rows
+    horizons = {t: h for t, h in task_horizons(rows, cfg.horizon_factor, cfg.max_steps).items() if t in tasks}
     seeds = demos.eval_seeds(cfg.n_seeds)
     trials = [Trial(task, s) for task in horizons for s in seeds]
     every = max(1, len(horizons) // max(1, cfg.videos))

@@ -72,6 +72,18 @@ def _tasks(suite_name: str) -> Check:
     return check
 
 
+def _novel(v: Any) -> str | None:
+    from dreamfoca.sim.tasks import novel_tasks
+
+    if v is not None and not isinstance(v, (str, list)):
+        return "must be null, all or a list of novel task names"
+    try:
+        novel_tasks(v if v is None or isinstance(v, str) else list(v))
+    except ValueError as e:
+        return f"names {e}"
+    return None
+
+
 def _percent(v: Any) -> str | None:
     return None if isinstance(v, int) and not isinstance(v, bool) and 0 < v <= 100 else "must be a percentage in 1..100"
 
@@ -128,6 +140,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.guidance": NONNEG, "worldmodel.heldout_per_task": POS, "worldmodel.heldout_seed_start": NONNEG,
     "worldmodel.eval_keyframes": POS,
     "synthesize.source": one_of("worldmodel", "oracle"),
+    "synth.novel_tasks": _novel,
     "synth.rollouts_per_episode": POS, "synth.max_keyframes": POS, "synth.batch": POS, "synth.previews": NONNEG,
     "critic.threshold": fraction,
     "policy.hidden": POS, "policy.heads": POS, "policy.layers": POS, "policy.expert_layers": POS, "policy.chunk": POS,
@@ -140,7 +153,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "phase1.losses": _losses, "phase1.steps": POS, "phase2.losses": _losses,
     "phase2.synthetic_fraction": lambda v: None if _number(v) and 0 <= v < 1 else "must be in [0, 1)",
     "evaluate.policy": one_of("pretrain_policy", "baseline", "foca", "phase1", "phase2", "igm"),
-    "evaluate.suite": one_of("target", "play"), "evaluate.horizon_factor": positive, "evaluate.videos": NONNEG,
+    "evaluate.suite": one_of("target", "play", "novel"), "evaluate.horizon_factor": positive, "evaluate.videos": NONNEG,
     "evaluate.envs": POS,
     "idm.horizon": POS, "idm.objective": one_of("regression", "flow"), "idm.steps": POS, "idm.batch": POS,
     "idm.lr": positive, "idm.heldout_per_task": POS,

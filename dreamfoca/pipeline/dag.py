@@ -112,8 +112,10 @@ def file_digest(relpath: str) -> str:
 
 
 def _drop_nulls(values: Any) -> Any:
+    """Without null keys, and without sections that held only null keys (so they hash like absent ones)."""
     if isinstance(values, dict):
-        return {k: _drop_nulls(v) for k, v in values.items() if v is not None}
+        kept = {k: _drop_nulls(v) for k, v in values.items() if v is not None}
+        return {k: v for k, v in kept.items() if not (isinstance(v, dict) and not v and values[k])}
     return values
 
 

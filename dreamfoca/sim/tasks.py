@@ -256,6 +256,20 @@ PRETRAIN_TASKS: dict[str, Task] = {**PLAY_TASKS, **SCENE_TASKS}
 ALL_TASKS: dict[str, Task] = {**TARGET_TASKS, **PRETRAIN_TASKS, **NOVEL_TASKS}
 
 
+def novel_tasks(spec: str | list[str] | None) -> list[Task]:
+    """The `synth.novel_tasks` value: null (none), `all`, or names from `NOVEL_TASKS`."""
+    if spec is None:
+        return []
+    return list(NOVEL_TASKS.values()) if spec == "all" else resolve_tasks(list(spec), NOVEL_TASKS)
+
+
+def novel_variations(tasks: list[Task]) -> list[dict]:
+    """Each novel task as a prompt variation of every target task in its scene: rolled out on their real demos'
+    first frames (`{source, instruction, novel}`)."""
+    return [{"source": t.name, "instruction": n.instruction, "novel": n.name}
+            for n in tasks for t in TARGET_TASKS.values() if t.scene == n.scene]
+
+
 def pretraining_tasks(spec: str | list[str]) -> list[Task]:
     """The `play.tasks` value: `all` (the primitive play skills in the play scene), `multitask` (those plus
     every target-scene task of `SCENE_TASKS`), a family (`play`, `pretrain_object`, ...) or task names."""

@@ -1,0 +1,54 @@
+"""New behaviours from prompts alone: novel tasks in the synthesis plan, and every ablation cell scored on them."""
+
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+
+from dreamfoca.artifacts import Evaluation, Synthetic
+from dreamfoca.data.lerobot_io import open_dataset
+from dreamfoca.pipeline.cli import main
+from dreamfoca.sim.tasks import NOVEL_TASKS, TARGET_TASKS
+from stages.ablate import NOVEL_TITLE
+
+METHODS = "[baseline,igm,foca_dg,foca_dg_oracle]"
+
+
+def test_a_smoke_ablation_learns_novel_tasks_from_their_videos_only(smoke_synth, tmp_path):
+    """`stage=ablate profile=smoke synth.novel_tasks=all`: every novel instruction is rolled out on its scene's
+    regime demos (world model and oracle), kept videos carry it as their LeRobot task, each cell is evaluated on
+    the target tasks and again on the novel ones, and report.md has the novel section with paired rows."""
+    outputs = tmp_path / "outputs"
+    shutil.copytree(smoke_synth, outputs, ignore=shutil.ignore_patterns("_locks"))
+    args = ["stage=ablate", "profile=smoke", "synth.novel_tasks=all", f"ablate.methods={METHODS}"]
+    assert main([*args, f"outputs={outputs}"]) == 0
+    novel_sets = [Synthetic(d) for d in (outputs / "synthesize").iterdir() if "novel" in Synthetic(d).stats]
+    assert {s.stats["source"] for s in novel_sets} == {"worldmodel", "oracle"}
+    for syn in novel_sets:
+        planned = [json.loads(line) for line in (syn.root / "all_rollouts.jsonl").read_text().splitlines()]
+        for name, t in NOVEL_TASKS.items():
+            mine = [r for r in planned if r.get("novel_task") == name]
+            assert mine and all(r["instruction"] == t.instruction for r in mine), name
+            assert all(TARGET_TASKS[r["source_task"]].scene == t.scene for r in mine)  # its scene's first frames
+            assert syn.stats["novel"][name]["rollouts"] == len(mine)
+        kept = [r for r in syn.rows if "novel_task" in r]
+        if kept:  # the dataset's task strings are the videos' instructions
+            ds = open_dataset(syn.dataset)
+            assert {r["instruction"] for r in kept} <= set(map(str, ds.meta.tasks.index))
+    oracle = next(s for s in novel_sets if s.stats["source"] == "oracle")
+    assert sum(v["kept"] for v in oracle.stats["novel"].values()) > 0  # the expert's videos of them pass the critic
+    (ablate,) = (outputs / "ablate").iterdir()
+    cells = json.loads((ablate / "cells.json").read_text())
+    novel_cells = [c for c in cells if c["overrides"].get("evaluate.suite") == "novel"]
+    assert len(novel_cells) == 4 and len(cells) == 8
+    for c in novel_cells:
+        metrics = Evaluation(outputs / c["evaluate_dir"]).metrics
+        assert metrics["suite"] == "novel" and set(metrics["per_task"]) == set(NOVEL_TASKS)
+        target = next(t for t in cells if t["method"] == c["method"] and t is not c)
+        assert target["policy_dir"] == c["policy_dir"]  # the same policy, scored on other tasks
+    with open(ablate / "results_novel.csv") as f:
+        assert {r["task"] for r in csv.DictReader(f)} == set(NOVEL_TASKS)
+    report = (ablate / "report.md").read_text()
+    novel = report[report.index(NOVEL_TITLE):]
+    assert "| FOCA(D.G.) | baseline | " in novel and "| FOCA(D.G.) | FOCA(D.G.) oracle videos | " in novel
