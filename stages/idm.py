@@ -14,7 +14,7 @@ from dataclasses import asdict
 import numpy as np
 import torch
 
-from dreamfoca.artifacts import Demos, IDMArtifact, PolicyArtifact, Pretrain, Suite, Synthetic
+from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Suite, Synthetic
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import write_dataset
@@ -27,7 +27,14 @@ from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.policy.configuration import FM, PolicyConfig
 from dreamfoca.policy.data import Mixture, concat_data, episodes_data
-from dreamfoca.policy.recipes import PolicyInputs, adaptation_needs, initial_model, set_state_stats, train_and_save
+from dreamfoca.policy.recipes import (
+    PolicyInputs,
+    adaptation_needs,
+    base_policy,
+    initial_model,
+    set_state_stats,
+    train_and_save,
+)
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.vision.encoder import save_checkpoint, to_tensor, to_uint8
@@ -129,8 +136,7 @@ def run_igm(ctx: StageContext) -> None:
     frac = c.igm.synthetic_fraction
     mixture = Mixture([real, pseudo], [1.0 - frac, frac])
     torch.manual_seed(training_seed(c))
-    base = PolicyArtifact(ctx.inputs["pretrain_policy"]).path if c.policy.init == "pretrained" else None
-    model = initial_model(PolicyConfig.for_terms(c, FM), base, real)
+    model = initial_model(PolicyConfig.for_terms(c, FM), base_policy(ctx.inputs, c.policy.init), real)
     train_and_save(ctx.out_dir, "igm", model, mixture, FM, None, c.policy.steps, c.policy.lr, c.policy.batch,
                    training_seed(c), c.policy.checkpoint_every,
                    {"stage": "igm", "regime": c.regime, "init": c.policy.init, "vision_hash": pre.vision_hash,

@@ -18,6 +18,7 @@ from dreamfoca.policy.recipes import (
     OUTPUTS,
     PolicyInputs,
     adaptation_needs,
+    base_policy,
     initial_model,
     set_state_stats,
     train_and_save,
@@ -33,11 +34,6 @@ RUNTIME = ("policy.checkpoint_every",)
 def _inputs(ctx: StageContext) -> tuple[Pretrain, PolicyInputs]:
     pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
     return pre, PolicyInputs(pre.vision, pre.vision_hash, ctx.feature_cache)
-
-
-def _base(ctx: StageContext):
-    """The base VLA's checkpoint when adapting from it (policy.init=pretrained), else None (scratch)."""
-    return PolicyArtifact(ctx.inputs["pretrain_policy"]).path if ctx.cfg.policy.init == "pretrained" else None
 
 
 def _train(ctx: StageContext, model: VLA, data, terms: Terms, steps: int, extra: dict, lr: float | None = None,
@@ -68,7 +64,7 @@ def train_on_demos(ctx: StageContext, terms: Terms) -> None:
     pre, inputs = _inputs(ctx)
     data = inputs.demos(Demos(ctx.inputs["demos"]), c.regime, terms)
     torch.manual_seed(training_seed(c))
-    model = initial_model(PolicyConfig.for_terms(c, terms), _base(ctx), data)
+    model = initial_model(PolicyConfig.for_terms(c, terms), base_policy(ctx.inputs, c.policy.init), data)
     _train(ctx, model, data, terms, c.policy.steps,
            {"stage": ctx.rule.name, "regime": c.regime, "init": c.policy.init, "vision_hash": pre.vision_hash})
 
@@ -92,7 +88,7 @@ def run_phase1(ctx: StageContext) -> None:
     # from scratch, proprio statistics come from the real demos phase 2 will train on (videos carry no state)
     stats_from = inputs.demos(Demos(ctx.inputs["demos"]), c.regime, FM) if c.policy.init == "scratch" else None
     torch.manual_seed(training_seed(c))
-    model = initial_model(PolicyConfig.for_terms(c, terms), _base(ctx), stats_from)
+    model = initial_model(PolicyConfig.for_terms(c, terms), base_policy(ctx.inputs, c.policy.init), stats_from)
     _train(ctx, model, data, terms, c.phase1.steps,
            {"stage": "phase1", "regime": c.regime, "init": c.policy.init, "vision_hash": pre.vision_hash})
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamfoca.artifacts import Demos, Synthetic
+from dreamfoca.artifacts import Demos, PolicyArtifact, Synthetic
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.distributed import world
 from dreamfoca.eval.plots import loss_curves
@@ -29,6 +29,12 @@ from dreamfoca.training import parameter_sync_error
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision
 
 OUTPUTS = ("policy.pt", "metrics.json", "loss.png")
+
+
+def base_policy(inputs: dict[str, Path], init: str) -> Path | None:
+    """The base VLA's checkpoint (stage `pretrain_policy`) when adapting from it (`policy.init=pretrained`), else
+    None (random init)."""
+    return PolicyArtifact(inputs["pretrain_policy"]).path if init == "pretrained" else None
 
 
 def set_state_stats(model: torch.nn.Module, data: PolicyData) -> None:
