@@ -163,6 +163,12 @@ def _write_outputs(ctx: StageContext, jobs: list[dict], cache: Path, model_hash:
     write_jsonl_atomic(ctx.out_dir / "all_rollouts.jsonl", records)
     _write_dataset(ctx, kept, cache, fps)
     _write_previews(ctx.out_dir, records[: ctx.cfg.synth.previews], cache, fps)
+    novel = {}
+    for r in records:  # the first two rollouts of each novel task, kept or not
+        if "novel_task" in r and len(novel.setdefault(r["novel_task"], [])) < 2:
+            novel[r["novel_task"]].append(r)
+    if novel:
+        _contact_sheet([r for rs in novel.values() for r in rs], cache, ctx.out_dir / "contact_sheet_novel.png")
     _write_stats(ctx, records, kept, model_hash, fps, critic_limit)
 
 
@@ -201,14 +207,21 @@ def _write_dataset(ctx: StageContext, kept: list[dict], cache: Path, fps: int) -
 
 
 def _write_previews(out_dir: Path, records: list[dict], cache: Path, fps: int) -> None:
-    """An mp4 per previewed rollout and `contact_sheet.png`: each row agentview over wrist, 8 frames."""
+    """An mp4 per previewed rollout and their `contact_sheet.png`."""
     previews = out_dir / "previews"
     previews.mkdir(exist_ok=True)
+    for r in records:
+        with np.load(cache / f"{r['id']}.npz") as z:
+            write_preview_mp4({cam: z[f"img_{cam}"] for cam in CAMERAS}, previews / f"{r['id']}.mp4", fps)
+    _contact_sheet(records, cache, out_dir / "contact_sheet.png")
+
+
+def _contact_sheet(records: list[dict], cache: Path, path: Path) -> None:
+    """One row per rollout, agentview over wrist, 8 frames evenly spaced; nothing for no records."""
     sheet_rows = []
     for r in records:
         with np.load(cache / f"{r['id']}.npz") as z:
             frames = {cam: z[f"img_{cam}"] for cam in CAMERAS}
-        write_preview_mp4(frames, previews / f"{r['id']}.mp4", fps)
         cols = min(8, len(frames["agentview"]))
         pick = np.linspace(0, len(frames["agentview"]) - 1, cols).round().astype(int)
         sheet_rows.append(np.concatenate([frames["agentview"][pick], frames["wrist"][pick]], axis=1))
@@ -216,8 +229,7 @@ def _write_previews(out_dir: Path, records: list[dict], cache: Path, fps: int) -
         width = max(len(r) for r in sheet_rows)
         tiles = [t for r in sheet_rows for t in list(r) + [np.zeros_like(r[0])] * (width - len(r))]
         grid = frame_grid(tiles, width)
-        Image.fromarray(grid).resize((grid.shape[1] * 2, grid.shape[0] * 2), Image.NEAREST).save(
-            out_dir / "contact_sheet.png")
+        Image.fromarray(grid).resize((grid.shape[1] * 2, grid.shape[0] * 2), Image.NEAREST).save(path)
 
 
 def _write_stats(ctx: StageContext, records: list[dict], kept: list[dict], model_hash: str | None, fps: int,

@@ -32,6 +32,7 @@ def test_a_smoke_ablation_learns_novel_tasks_from_their_videos_only(smoke_synth,
             assert mine and all(r["instruction"] == t.instruction for r in mine), name
             assert all(TARGET_TASKS[r["source_task"]].scene == t.scene for r in mine)  # its scene's first frames
             assert syn.stats["novel"][name]["rollouts"] == len(mine)
+        assert (syn.root / "contact_sheet_novel.png").exists()
         kept = [r for r in syn.rows if "novel_task" in r]
         if kept:  # the dataset's task strings are the videos' instructions
             ds = open_dataset(syn.dataset)
