@@ -137,11 +137,12 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
                                              SCENES[TARGET_TASKS[j["source_task"]].scene], model.cfg.grid)
                             for j in batch])
 
-    groups: dict[int, list[dict]] = {}
+    groups: dict[tuple[int, bool], list[dict]] = {}
     for j in todo:
-        groups.setdefault(horizon(j), []).append(j)
+        # a batch shares one noise generator: novel jobs batch apart, so adding them leaves the other videos alone
+        groups.setdefault((horizon(j), "novel_task" in j), []).append(j)
     bar = tqdm(total=len(todo), desc="synthesize")
-    for k, group in sorted(groups.items()):
+    for (k, _), group in sorted(groups.items()):
         for i in range(0, len(group), s.batch):
             batch = group[i:i + s.batch]
             z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])

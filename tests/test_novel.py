@@ -37,6 +37,16 @@ def test_a_smoke_ablation_learns_novel_tasks_from_their_videos_only(smoke_synth,
         if kept:  # the dataset's task strings are the videos' instructions
             ds = open_dataset(syn.dataset)
             assert {r["instruction"] for r in kept} <= set(map(str, ds.meta.tasks.index))
+    plain = next(Synthetic(d) for d in (outputs / "synthesize").iterdir() if "novel" not in Synthetic(d).stats
+                 and Synthetic(d).stats["source"] == "worldmodel")
+    with_novel = next(s for s in novel_sets if s.stats["source"] == "worldmodel")
+
+    def scores(syn: Synthetic) -> dict[str, dict]:
+        lines = (syn.root / "all_rollouts.jsonl").read_text().splitlines()
+        return {r["id"]: r["critic"] for r in map(json.loads, lines)}
+
+    before, after = scores(plain), scores(with_novel)
+    assert before and all(after[i] == c for i, c in before.items())  # adding novel tasks changed no other video
     oracle = next(s for s in novel_sets if s.stats["source"] == "oracle")
     assert sum(v["kept"] for v in oracle.stats["novel"].values()) > 0  # the expert's videos of them pass the critic
     (ablate,) = (outputs / "ablate").iterdir()
