@@ -98,7 +98,7 @@ def run(ctx: StageContext) -> None:
         model_hash = None
         _oracle_rollouts(ctx, pre, demos, todo, critic, cache)
     else:
-        model_hash = _worldmodel_rollouts(ctx, pre, demos, latents, todo, critic, cache)
+        model_hash = _worldmodel_rollouts(ctx, pre, demos, latents, jobs, critic, cache)
     _write_outputs(ctx, jobs, cache, model_hash, CONTROL_HZ // c.worldmodel.stride, critic.limit)
 
 
@@ -115,9 +115,12 @@ def _oracle_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, todo: list[
         _save_rollout(cache / f"{j['id']}.npz", frames, lat, j, critic, expert_success=np.array(success))
 
 
-def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents, todo: list[dict], critic: Critic,
+def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents, jobs: list[dict], critic: Critic,
                          cache: Path) -> str:
-    """Roll the fine-tuned video model out for every job not cached yet; returns the model's hash."""
+    """Roll the fine-tuned video model out for every job not cached yet; returns the model's hash.
+
+    A batch shares one noise generator, so the batches are cut from the whole plan, never from what is left: a
+    resumed run regenerates a partly cached batch whole and gives every video an uninterrupted run would."""
     s, w = ctx.cfg.synth, ctx.cfg.worldmodel
     model, model_hash = FinetunedVideo(ctx.inputs["finetune_video"]).load(pre.vision_hash, w.stride)
     model.to(ctx.device)
@@ -127,6 +130,14 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
         length = len(latents[j["source_episode"]])
         return max(1, min(s.max_keyframes, math.ceil((length - 1) / stride)))
 
+    groups: dict[tuple[int, bool], list[dict]] = {}
+    for j in jobs:  # novel jobs batch apart, so adding them leaves the other videos alone
+        groups.setdefault((horizon(j), "novel_task" in j), []).append(j)
+    batches = [(k, group[i:i + s.batch]) for (k, _), group in sorted(groups.items())
+               for i in range(0, len(group), s.batch)]
+    missing = {j["id"] for j in jobs if not (cache / f"{j['id']}.npz").exists()}
+    batches = [(k, b) for k, b in batches if any(j["id"] in missing for j in b)]
+    todo = [j for _, b in batches for j in b]
     firsts = first_frames(demos.dataset, sorted({j["source_episode"] for j in todo})) \
         if model.cfg.grounding_channels and todo else {}
 
@@ -137,18 +148,13 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
                                              SCENES[TARGET_TASKS[j["source_task"]].scene], model.cfg.grid)
                             for j in batch])
 
-    groups: dict[tuple[int, bool], list[dict]] = {}
-    for j in todo:
-        # a batch shares one noise generator: novel jobs batch apart, so adding them leaves the other videos alone
-        groups.setdefault((horizon(j), "novel_task" in j), []).append(j)
-    bar = tqdm(total=len(todo), desc="synthesize")
-    for (k, _), group in sorted(groups.items()):
-        for i in range(0, len(group), s.batch):
-            batch = group[i:i + s.batch]
-            z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
-            lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, steps=w.sample_steps,
-                          guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch))
-            for j, lj in zip(batch, lat, strict=True):
+    bar = tqdm(total=len(missing), desc="synthesize")
+    for k, batch in batches:
+        z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
+        lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, steps=w.sample_steps,
+                      guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch))
+        for j, lj in zip(batch, lat, strict=True):
+            if j["id"] in missing:
                 frames = {cam: to_uint8(vision.decode(lj[v])) for v, cam in enumerate(CAMERAS)}
                 _save_rollout(cache / f"{j['id']}.npz", frames, lj.transpose(0, 1), j, critic)
                 bar.update(1)

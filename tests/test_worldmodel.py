@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -179,3 +180,20 @@ def test_interrupted_synthesize_resumes_without_duplicates(smoke_synth, tmp_path
     kept = [json.loads(line) for line in (target / "episodes.jsonl").read_text().splitlines()]
     if kept:
         assert open_dataset(target / "dataset").num_episodes == len(kept)
+
+
+def test_a_resumed_synthesize_gives_the_videos_of_an_uninterrupted_run(smoke_synth, tmp_path):
+    """Every other rollout of a finished smoke synthesis removed (and done.json): the rerun regenerates the
+    partly cached batches whole (a batch shares one noise generator) and every critic score is as before."""
+    outputs = tmp_path / "outputs"
+    shutil.copytree(smoke_synth, outputs, ignore=shutil.ignore_patterns("_locks"))
+    args = ["stage=synthesize", "profile=smoke", f"outputs={outputs}"]
+    target = stage_dir(args, "synthesize", outputs)
+    before = {r["id"]: r["critic"] for r in map(json.loads, (target / "all_rollouts.jsonl").read_text().splitlines())}
+    removed = sorted(target.glob("rollouts/*.npz"))[::2]
+    assert len(removed) >= 2
+    for p in [*removed, target / "done.json"]:
+        p.unlink()
+    assert main(args) == 0
+    after = {r["id"]: r["critic"] for r in map(json.loads, (target / "all_rollouts.jsonl").read_text().splitlines())}
+    assert after == before
