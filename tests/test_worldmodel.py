@@ -197,3 +197,21 @@ def test_a_resumed_synthesize_gives_the_videos_of_an_uninterrupted_run(smoke_syn
     assert main(args) == 0
     after = {r["id"]: r["critic"] for r in map(json.loads, (target / "all_rollouts.jsonl").read_text().splitlines())}
     assert after == before
+
+
+@pytest.mark.parametrize("task", ["novel_goal_push_red_back", "novel_spatial_stack_left_right"])
+def test_critic_reads_a_push_to_the_back_and_a_stack_of_identical_cubes(task):
+    """The expert's own episodes of the two goal kinds the target suite lacks: judged done at the end, not at the
+    start, over several seeds (the yellow tower is one tall detection or two aligned ones)."""
+    from dreamfoca.sim.tasks import ALL_TASKS
+
+    t = ALL_TASKS[task]
+    critic = Critic(real_step_p99=1.0)
+    ends = []
+    for seed in range(4):
+        ep = record_episode(TabletopEnv(task), seed=seed)
+        assert ep.success
+        frames = ep.images["agentview"]
+        assert critic.instruction_score(frames[:1], t.instruction, SCENES[t.scene]) == 0.0
+        ends.append(critic.instruction_score(frames[-2:], t.instruction, SCENES[t.scene]))
+    assert np.mean(ends) >= 0.75, ends

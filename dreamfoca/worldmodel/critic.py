@@ -3,7 +3,8 @@
 Few-shot video models hallucinate (the paper's appendix shows it), so synthetic rollouts are scored before
 anyone trains on them:
 - instruction: the colour grounder reads the last keyframes (agentview) and checks each sub-goal parsed from
-  the prompt's instruction (cube inside the plate's / basket's box, cube above cube, cube in the front band);
+  the prompt's instruction (cube inside the plate's / basket's box, cube above cube, two same-colour cubes as
+  one tower, cube past the front / back band);
 - consistency: the share of keyframe steps whose latent change stays within what real demos show (the 99th
   percentile of real step sizes, x1.5), times the share of objects seen in the first frame that are still
   seen later (vanishing objects).
@@ -12,7 +13,7 @@ anyone trains on them:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 import numpy as np
 import torch
@@ -26,17 +27,33 @@ from dreamfoca.sim.tasks import REGIONS, SubGoal
 PERSISTENT_CLASSES = ("red_cube", "green_cube", "blue_cube", "yellow_cube", "plate", "basket")
 
 
-@lru_cache(maxsize=1)
-def _front_band_v() -> float:
-    """Image row (normalised) of the table's 'front' region edge in the agentview camera."""
+@cache
+def _band_v(region: str) -> float:
+    """Image row (normalised) in the agentview camera of the inner edge of the table's 'front' or 'back' region
+    (a cube past it, seen from the camera, is in the region)."""
     from dreamfoca.sim.env import TabletopEnv
 
     env = TabletopEnv("goal_push_blue_front")
     env.reset(seed=0)
-    x0 = REGIONS["front"][0][0]
-    uv, _ = project_points(env.model, env.data, "agentview", np.array([[x0, 0.0, CUBE_HALF]]), 64, 64)
+    (x0, x1), _ = REGIONS[region]
+    edge = x0 if region == "front" else x1
+    uv, _ = project_points(env.model, env.data, "agentview", np.array([[edge, 0.0, CUBE_HALF]]), 64, 64)
     env.close()
     return float(uv[0, 1])
+
+
+def _tower(frame_dets: dict, cls: str) -> bool:
+    """Two cubes of one colour stacked: they merge into one detection about twice as tall as it is wide, or stay
+    two detections one above the other."""
+    cubes = frame_dets.get(cls, [])
+    if len(cubes) == 1:
+        b = cubes[0].box
+        return bool(b[3] - b[1] >= 1.5 * (b[2] - b[0]))
+    if len(cubes) == 2:
+        top, base = sorted(cubes, key=lambda d: d.centroid[1])
+        width = max(base.box[2] - base.box[0], 1e-3)
+        return bool(abs(top.centroid[0] - base.centroid[0]) < 0.7 * width)
+    return False
 
 
 def _inside(point: tuple[float, float], box: np.ndarray, margin: float = 0.02) -> bool:
@@ -46,6 +63,8 @@ def _inside(point: tuple[float, float], box: np.ndarray, margin: float = 0.02) -
 def subgoal_visible_done(goal: SubGoal, frame: np.ndarray) -> bool:
     """Whether an agentview frame shows the sub-goal achieved, judged by colour detection alone."""
     dets = grounder.detect(frame, "agentview")
+    if goal.kind == "stack" and grounder.body_class(goal.obj) == grounder.body_class(goal.target):
+        return _tower(dets, grounder.body_class(goal.obj))  # identical cubes: the tower, not which is on top
     obj = grounder.locate(frame, goal.obj, "agentview", detections=dets)
     if obj is None:
         return False
@@ -59,7 +78,9 @@ def subgoal_visible_done(goal: SubGoal, frame: np.ndarray) -> bool:
         width = max(base.box[2] - base.box[0], 1e-3)
         return bool(abs(obj.centroid[0] - base.centroid[0]) < 0.7 * width and obj.centroid[1] < base.centroid[1])
     if goal.kind == "push" and goal.target == "front":
-        return obj.centroid[1] >= _front_band_v()
+        return obj.centroid[1] >= _band_v("front")
+    if goal.kind == "push" and goal.target == "back":
+        return obj.centroid[1] <= _band_v("back")
     return False
 
 
