@@ -8,7 +8,7 @@ import shutil
 
 from dreamfoca.artifacts import Evaluation, Synthetic
 from dreamfoca.data.lerobot_io import open_dataset
-from dreamfoca.pipeline.cli import main
+from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.sim.tasks import NOVEL_TASKS, TARGET_TASKS
 from stages.ablate import NOVEL_TITLE
 
@@ -37,9 +37,11 @@ def test_a_smoke_ablation_learns_novel_tasks_from_their_videos_only(smoke_synth,
         if kept:  # the dataset's task strings are the videos' instructions
             ds = open_dataset(syn.dataset)
             assert {r["instruction"] for r in kept} <= set(map(str, ds.meta.tasks.index))
-    plain = next(Synthetic(d) for d in (outputs / "synthesize").iterdir() if "novel" not in Synthetic(d).stats
-                 and Synthetic(d).stats["source"] == "worldmodel")
-    with_novel = next(s for s in novel_sets if s.stats["source"] == "worldmodel")
+    plain_args = ["stage=synthesize", "profile=smoke"]
+    assert main([*plain_args, f"outputs={outputs}"]) == 0  # done already, unless another test changed the tree
+    plain = Synthetic(stage_dir(plain_args, "synthesize", outputs))
+    with_novel = Synthetic(stage_dir(["stage=synthesize", "profile=smoke", "synth.novel_tasks=all"], "synthesize",
+                                     outputs))
 
     def scores(syn: Synthetic) -> dict[str, dict]:
         lines = (syn.root / "all_rollouts.jsonl").read_text().splitlines()
@@ -49,7 +51,7 @@ def test_a_smoke_ablation_learns_novel_tasks_from_their_videos_only(smoke_synth,
     assert before and all(after[i] == c for i, c in before.items())  # adding novel tasks changed no other video
     oracle = next(s for s in novel_sets if s.stats["source"] == "oracle")
     assert sum(v["kept"] for v in oracle.stats["novel"].values()) > 0  # the expert's videos of them pass the critic
-    (ablate,) = (outputs / "ablate").iterdir()
+    ablate = stage_dir(args, "ablate", outputs)
     cells = json.loads((ablate / "cells.json").read_text())
     novel_cells = [c for c in cells if c["overrides"].get("evaluate.suite") == "novel"]
     assert len(novel_cells) == 4 and len(cells) == 8

@@ -188,6 +188,7 @@ def test_a_resumed_synthesize_gives_the_videos_of_an_uninterrupted_run(smoke_syn
     outputs = tmp_path / "outputs"
     shutil.copytree(smoke_synth, outputs, ignore=shutil.ignore_patterns("_locks"))
     args = ["stage=synthesize", "profile=smoke", f"outputs={outputs}"]
+    assert main(args) == 0  # done already, unless another test changed the session's tree
     target = stage_dir(args, "synthesize", outputs)
     before = {r["id"]: r["critic"] for r in map(json.loads, (target / "all_rollouts.jsonl").read_text().splitlines())}
     removed = sorted(target.glob("rollouts/*.npz"))[::2]
