@@ -163,6 +163,7 @@ def semantics(subgoals: tuple[SubGoal, ...] | list[SubGoal]) -> frozenset[SubGoa
     return frozenset(subgoals)
 
 
+_VERB = {"on": "put", "in": "put", "stack": "stack", "push": "push"}  # each sub-goal kind's verb in the grammar
 _PUSH_DIRECTIONS = ("back", "front")  # along the camera axis: the target scenes' slots leave these lanes open
 
 
@@ -236,10 +237,9 @@ def _scene_tasks() -> dict[str, Task]:
         seen: set[frozenset[SubGoal]] = set()
         for plan in plans:
             meaning = semantics(plan)
-            second = _clause(plan[1], verb=plan[1].kind != plan[0].kind) if len(plan) > 1 else ""
-            if plan[1:] and plan[1].kind == "in" and plan[0].kind == "on":
-                second = _clause(plan[1], verb=False)
-            instruction = _clause(plan[0]) + (f" and {second}" if second else "")
+            instruction = _clause(plan[0])
+            if plan[1:]:  # a second clause with the first one's verb leaves it out, as the target suite does
+                instruction += f" and {_clause(plan[1], verb=_VERB[plan[1].kind] != _VERB[plan[0].kind])}"
             if meaning in targets or meaning in seen or instruction in target_text:
                 continue
             seen.add(meaning)
