@@ -17,7 +17,7 @@ import pytest
 from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.pipeline.config import load_config
 from dreamfoca.pipeline.dag import stage_lock
-from dreamfoca.pipeline.executor import Cell, Progress, ready_stages, stage_graph
+from dreamfoca.pipeline.executor import Cell, Progress, StageProgress, ready_stages, stage_graph
 
 GRID = ["stage=ablate", "profile=smoke", "ablate.methods=[baseline,foca_imp,foca_full]"]
 
@@ -53,6 +53,24 @@ def test_grid_progress_counts_cells_and_estimates_the_rest():
     p.finish("c", 90.0)
     p.finish("d", 90.0)
     assert "cells done 4 / running 1 / left 0 of 5" in lines[-1] and "ETA 1m30s" in lines[-1]  # one left, alone
+
+
+def test_stage_progress_estimates_each_stage_left_from_the_built_ones_of_its_kind():
+    lines = []
+    p = StageProgress(["idm", "idm", "policy", "policy", "policy", "evaluate"], parallel=2, report=lines.append)
+    assert p.eta() is None  # nothing built: no estimate
+    p.built("idm", "igm 0", 100.0, running=2)
+    # left: idm 100 + 3 policies and an evaluate at the only mean there is (100 s) = 500 s over 2 slots
+    assert "stages built 1 / running 2 / left 3 of 6, ETA 4m10s" in lines[-1]
+    p.built("policy", "baseline 0", 400.0, running=2)
+    # left: idm 100 + 2 policies at 400 + evaluate at the mean of all (250) = 1150 s over 2 slots
+    assert "built policy of baseline 0 in 6m40s" in lines[-1] and "ETA 9m35s" in lines[-1]
+    for kind in ("idm", "policy", "policy"):
+        p.built(kind, "x", 300.0, running=1)
+    # the evaluate at the mean of all five built (280 s), on its own
+    assert "stages built 5 / running 1 / left 0 of 6" in lines[-1] and "ETA 4m40s" in lines[-1]
+    p.built("evaluate", "x", 60.0, running=0)
+    assert lines[-1].endswith("left 0 of 6")  # done: no ETA
 
 
 def test_the_ray_grid_builds_each_missing_stage_once_when_its_needs_are_built(tmp_path):

@@ -71,6 +71,39 @@ class Progress:
         return line
 
 
+class StageProgress:
+    """Stages built / running / left of a stage-level grid, and an ETA: an unbuilt stage is expected to take the
+    mean wall time of the built stages of its kind (of every built stage while none of its kind is), and the
+    stages left share `parallel` slots. Cells finish late on such a grid (their evaluations wait for the
+    trainings most cells need), so this is the line that shows how far it is."""
+
+    def __init__(self, kinds: list[str], parallel: int, report: Callable[[str], None]):
+        self.left = {k: kinds.count(k) for k in dict.fromkeys(kinds)}
+        self.total, self.parallel, self.report = len(kinds), max(1, parallel), report
+        self.seconds: dict[str, list[float]] = {}
+
+    def eta(self) -> float | None:
+        """Seconds until every stage is built, or None before the first one is."""
+        times = [t for ts in self.seconds.values() for t in ts]
+        if not times:
+            return None
+        mean = sum(times) / len(times)
+        work = sum(n * (sum(self.seconds[k]) / len(self.seconds[k]) if self.seconds.get(k) else mean)
+                   for k, n in self.left.items())
+        return work / min(self.parallel, max(1, sum(self.left.values())))
+
+    def built(self, kind: str, label: str, seconds: float, running: int) -> str:
+        self.left[kind] -= 1
+        self.seconds.setdefault(kind, []).append(seconds)
+        done = self.total - sum(self.left.values())
+        eta = self.eta()
+        line = (f"grid: built {kind} of {label} in {_clock(seconds)}; stages built {done} / running {running} / "
+                f"left {self.total - done - running} of {self.total}"
+                + (f", ETA {_clock(eta)}" if eta and done < self.total else ""))
+        self.report(line)
+        return line
+
+
 def _clock(seconds: float) -> str:
     m, s = divmod(int(round(seconds)), 60)
     h, m = divmod(m, 60)
@@ -176,6 +209,7 @@ def _submit(nodes: dict[Path, StageNode], pending_cells: list[Cell], progress: P
     report(f"grid: {len(pending_cells)} cells, {len(nodes)} stages to build on Ray ({total_cpus} CPUs, "
            f"{cpus_per_cell} per stage)")
     progress.start(len(pending_cells))
+    stages = StageProgress([n.stage.rule.name for n in nodes.values()], progress.parallel, report)
     built: set[Path] = set()
     refs: dict = {}
     work = {id(c): 0.0 for c in pending_cells}
@@ -196,6 +230,7 @@ def _submit(nodes: dict[Path, StageNode], pending_cells: list[Cell], progress: P
         node = refs[ready[0]]
         seconds = ray.get(ready[0])  # a stage that failed for good raises here, with its error
         built.add(node.stage.out_dir)
+        stages.built(node.stage.rule.name, node.owner.label, seconds, len(waiting))
         work[id(node.owner)] += seconds
         for cell in node.cells:
             left[id(cell)].discard(node.stage.out_dir)
