@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -160,3 +161,4 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
         assert (d / "done.json").exists() and not (d / "train_state.pt").exists(), d
     log = (ablate / "log.txt").read_text()
     assert "3 cells, " in log and "stages to build on Ray" in log and "cells done 3 / running 0 / left 0 of 3" in log
+    assert re.search(r"stages built (\d+) / running 0 / left 0 of \1\n", log)  # the last stage's line
