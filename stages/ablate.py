@@ -70,16 +70,23 @@ def grid(c: DictConfig, outputs: Path) -> Iterator[tuple[str, int, int, dict, Di
     """Every cell (method, regime, training seed, overrides, its config, its planned stages), in run order."""
     methods = list(c.ablate.methods)
     check_methods(c)
-    base = OmegaConf.to_container(c, resolve=True)
     for g in list(c.ablate.regimes) or [c.regime]:
         for seed in [training_seed(c) + k for k in range(c.seeds)]:  # training seeds; upstream is shared
             for m in methods:
-                # train_seed equal to seed is left null, so a seeds=1 grid reuses the plain stages' results
-                overrides = {**METHODS[m][1], "regime": g, "train_seed": None if seed == c.seed else seed}
-                cfg = OmegaConf.create(base)
-                for k, v in overrides.items():
-                    OmegaConf.update(cfg, k, v, merge=False)
-                yield m, g, seed, overrides, cfg, plan(CELL_STAGE.get(m, "evaluate"), cfg, outputs)
+                yield m, g, seed, *cell(c, m, g, seed, outputs)
+
+
+def cell(c: DictConfig, method: str, regime: int, seed: int, outputs: Path,
+         extra: dict | None = None) -> tuple[dict, DictConfig, list[PlannedStage]]:
+    """One cell of the grid over `c`: (its overrides, its config, its planned stages). `extra` overrides go on top
+    of the method's (a sweep of one of its knobs)."""
+    # train_seed equal to seed is left null, so a seeds=1 grid reuses the plain stages' results
+    overrides = {**METHODS[method][1], **(extra or {}), "regime": regime,
+                 "train_seed": None if seed == c.seed else seed}
+    cfg = OmegaConf.create(OmegaConf.to_container(c, resolve=True))
+    for k, v in overrides.items():
+        OmegaConf.update(cfg, k, v, merge=False)
+    return overrides, cfg, plan(CELL_STAGE.get(method, "evaluate"), cfg, outputs)
 
 
 def novel_grid(cells: list[tuple], outputs: Path) -> Iterator[tuple[str, int, int, dict, DictConfig,
