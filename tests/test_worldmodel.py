@@ -79,6 +79,37 @@ def test_image_metrics_against_hand_values():
     assert np.isnan(psnr(b, a, mask & False))
 
 
+def test_gripper_found_in_a_simulator_video_and_not_once_it_is_erased():
+    """The gripper-presence metric on a video whose answer is known: the simulator's own frames keep the gripper
+    wherever the real frame shows it (1.0); the same frames with the gripper's pixels (from the simulator's
+    segmentation) painted over in the table's colour lose it everywhere (0.0)."""
+    import mujoco
+
+    from dreamfoca.sim.experts import ScriptedExpert
+    from dreamfoca.worldmodel.evaluation import gripper_found
+
+    env = TabletopEnv("object_red_plate")
+    env.reset(seed=3)
+    grip_bodies = {mujoco.mj_name2id(env.model, mujoco.mjtObj.mjOBJ_BODY, n) for n in
+                   ("hand", "finger_left", "finger_right")}
+    grip_geoms = [g for g in range(env.model.ngeom) if env.model.geom_bodyid[g] in grip_bodies]
+    agent = ScriptedExpert(env, 3)
+    frames, erased = [], []
+    for _ in range(60):
+        frame = env.render_camera("agentview")
+        seg = env.segment_camera("agentview")
+        mask = (seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM)) & np.isin(seg[..., 0], grip_geoms)
+        frames.append(frame)
+        erased.append(np.where(mask[..., None], np.array([153, 128, 97], np.uint8), frame))
+        env.advance(agent.act())
+    env.close()
+    real = np.stack(frames)
+    same = gripper_found(real, real)
+    assert np.isnan(same).mean() < 0.1 and np.nanmean(same) == 1.0  # shown nearly always, found wherever shown
+    gone = gripper_found(np.stack(erased), real)
+    assert np.array_equal(np.isnan(gone), np.isnan(same)) and np.nansum(gone) == 0.0
+
+
 def test_critic_reads_the_goal_from_real_final_frames():
     env = TabletopEnv("object_red_plate")
     ep = record_episode(env, seed=5)
@@ -107,7 +138,8 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
     assert set(pm["vision_recon_psnr_heldout"]) == {"agentview", "wrist"}
     fm = json.loads((ft / "metrics.json").read_text())
     assert set(fm["heldout"]) == {"finetuned", "base", "copy_first_frame"}
-    assert all(len(v["psnr_moving"]) == 4 for v in fm["heldout"].values())
+    assert all(len(v["psnr_moving"]) == len(v["gripper_found"]) == 4 for v in fm["heldout"].values())
+    assert all(0.0 <= v["gripper_found_share"] <= 1.0 for v in fm["heldout"].values())
     assert fm["swap_test"]["finetuned"]["pairs"] == fm["heldout_episodes"]  # every target scene has 2+ tasks
     assert 0.0 <= fm["swap_test"]["finetuned"]["own_instruction_score"] <= 1.0
     stats = json.loads((syn / "synth_stats.json").read_text())

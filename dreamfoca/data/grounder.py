@@ -27,6 +27,7 @@ Main entry points:
     locate(image, name, camera, task)           -> Detection | None, one named object (goal checks)
     interaction_box(image, named, camera, task) -> float32[4], one frame
     track_boxes(frames, named, camera, task)    -> float32[T, 4], one video (keeps '@left_yellow' identity)
+    gripper_visible(frames, camera)             -> bool[T], the gripper found in each frame
     box_iou(a, b)                               -> float
 
 Measured by bench/grounder_iou.py: IoU >= 0.5 with the simulator's box on ~100% of rendered frames and
@@ -218,6 +219,11 @@ def detect(image: np.ndarray, camera: str = "agentview",
     if "plate" in masks:
         white = (masks["plate"] > 0) & (np.asarray(image).max(axis=2) >= PLATE_WHITE_V)
     return {cls: _components(cls, m, white if cls == "plate" else None) for cls, m in masks.items()}
+
+
+def gripper_visible(frames: np.ndarray, camera: str = "agentview") -> np.ndarray:
+    """(T, H, W, 3) uint8 frames -> (T,) bool: whether the detector finds the gripper in each."""
+    return np.array([bool(detect(f, camera, ("gripper",))["gripper"]) for f in frames], dtype=bool)
 
 
 def body_class(name: str) -> str:

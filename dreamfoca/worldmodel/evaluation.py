@@ -5,10 +5,13 @@ Episodes are fresh expert runs (`data.heldout`), each conditioned on its real fi
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import torch
 
 from dreamfoca.annotate.caption import conditioning_prompt
+from dreamfoca.data.grounder import gripper_visible
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import FrozenVision, to_tensor, to_uint8
@@ -19,11 +22,23 @@ from dreamfoca.worldmodel.model import VideoModel
 from dreamfoca.worldmodel.train import rollout
 
 
+def gripper_found(pred: np.ndarray, real: np.ndarray) -> np.ndarray:
+    """Per frame of two (T, H, W, 3) uint8 agentview videos: 1.0 where the grounder finds the gripper in the real
+    frame and in the predicted one, 0.0 where only in the real one, NaN where the real frame does not show it."""
+    shown = gripper_visible(real)
+    return np.where(shown, gripper_visible(pred) & shown, np.nan)
+
+
 @torch.no_grad()
 def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episodes, keyframes: int, stride: int,
                      steps: int, guidance: float, seed: int) -> tuple[dict, dict]:
-    """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0."""
+    """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0.
+
+    `gripper_found` (per horizon) and `gripper_found_share` (all keyframes) are agentview-only: of the keyframes
+    whose real frame shows the gripper (to the grounder), the share where the predicted frame shows it too."""
     per_model: dict[str, dict[str, list[list[float]]]] = {m: {} for m in [*models, "copy_first_frame"]}
+    grip_found = {m: 0 for m in per_model}
+    grip_real = 0
     previews: dict[str, np.ndarray] = {}
     for i, (ep, prompt, _) in enumerate(episodes):
         k = min(keyframes, (len(ep) - 1) // stride)
@@ -40,17 +55,27 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
             decoded = torch.stack([vision.decode(lat[v]) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
+        real_agentview = to_uint8(real[1:, 0])
+        grip_real += int(gripper_visible(real_agentview).sum())
+        pad = [np.nan] * (keyframes - k)
         for name, pred in preds.items():
             for v in range(2):
                 m = horizon_metrics(pred[None, :, v], real[None, :, v])
                 for key, values in m.items():
                     per_model[name].setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
+            found = gripper_found(to_uint8(pred[1:, 0]), real_agentview)
+            grip_found[name] += int(np.nansum(found))
+            per_model[name].setdefault("gripper_found", []).append(found.tolist() + pad)
             if i == 0:
                 previews[name] = to_uint8(pred[:, 0])
         if i == 0:
             previews["real"] = to_uint8(real[:, 0])
-    summary = {name: {key: np.nanmean(np.array(v), axis=0).round(3).tolist() for key, v in mets.items()}
-               for name, mets in per_model.items()}
+    with warnings.catch_warnings():  # a horizon no episode reaches (or where no real frame shows the gripper)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        summary = {name: {key: np.nanmean(np.array(v, dtype=np.float64), axis=0).round(3).tolist()
+                          for key, v in mets.items()} for name, mets in per_model.items()}
+    for name in summary:
+        summary[name]["gripper_found_share"] = round(grip_found[name] / grip_real, 3) if grip_real else None
     return summary, previews
 
 
