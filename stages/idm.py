@@ -20,6 +20,7 @@ from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.data.recording import Episode
 from dreamfoca.eval.plots import loss_curves
+from dreamfoca.eval.replay import ReplayJob, replay_consistency
 from dreamfoca.idm.label import LabellingError, dataset_videos, label_error, label_video
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
 from dreamfoca.idm.train import action_error, idm_optimisation, train_idm
@@ -82,11 +83,13 @@ def run_idm(ctx: StageContext) -> None:
 
 def _label_sources(ctx: StageContext, pre: Pretrain, stride: int):
     """(rows by video index, videos, count) of `igm.pseudo_source`: the kept synthetic videos, or the regime's
-    own demo videos at the synthetic videos' keyframe stride."""
+    own demo videos at the synthetic videos' keyframe stride. Each row names its source task and the simulator
+    seed of its first frame (`demo_seed`)."""
     c = ctx.cfg
+    demos = Demos(ctx.inputs["demos"])
     if c.igm.pseudo_source == "real":
-        demos = Demos(ctx.inputs["demos"])
-        rows = {r["episode_index"]: {**r, "source_task": r["task_name"]} for r in demos.rows}
+        rows = {r["episode_index"]: {**r, "source_task": r["task_name"], "demo_seed": int(r["seed"])}
+                for r in demos.rows}
         picked = demos.regime(c.regime)
         videos = dataset_videos(demos.dataset, pre.vision, pre.vision_hash, ctx.feature_cache, picked, stride)
         return rows, videos, len(picked)
@@ -95,18 +98,21 @@ def _label_sources(ctx: StageContext, pre: Pretrain, stride: int):
         raise LabellingError(f"the synthetic videos run at {syn.stats['fps']} fps, not {CONTROL_HZ} / "
                              f"worldmodel.stride={stride}; rerun synthesize")
     videos = dataset_videos(syn.dataset, pre.vision, pre.vision_hash, ctx.feature_cache, None, 1)
-    return dict(enumerate(syn.rows)), videos, syn.stats["kept"]
+    seeds = demos.seeds
+    rows = {k: {**r, "demo_seed": seeds[r["source_episode"]]} for k, r in enumerate(syn.rows)}
+    return rows, videos, syn.stats["kept"]
 
 
 def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
     """Label every video of `igm.pseudo_source` with the IDM, actions dropped where they were real. Writes
     `pseudo_dataset` at control rate, each keyframe held over `stride` steps (samples start on keyframes only,
-    see `run_igm`)."""
+    see `run_igm`), and measures the labels' replay consistency (`dreamfoca.eval.replay`)."""
     c = ctx.cfg
     idm, _ = IDMArtifact(ctx.inputs["idm"]).load(pre.vision_hash)
     stride = c.worldmodel.stride
     rows, videos, count = _label_sources(ctx, pre, stride)
     magnitudes = []
+    replays: list[ReplayJob] = []
 
     def episodes():
         for k, lat, frames, roi in videos:
@@ -114,13 +120,15 @@ def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
             hold = np.minimum(np.arange(len(actions)) // stride, len(lat) - 1)
             magnitudes.append(float(np.linalg.norm(actions[:, :3], axis=1).mean()))
             r = rows[k]
+            replays.append(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
             yield Episode(task_name=r["source_task"], instruction=r["instruction"], seed=r["seed"], success=True,
                           images={cam: frames[cam][hold] for cam in CAMERAS}, state=states, action=actions,
                           roi={cam: roi[cam][hold] for cam in CAMERAS}, meta={"source_episode": k})
     n = write_dataset(episodes(), ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
                       overwrite=True, total=count, desc="pseudo-labelled dataset")
     return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "pseudo_source": c.igm.pseudo_source,
-               "mean_pseudo_speed": float(np.mean(magnitudes))}
+               "mean_pseudo_speed": float(np.mean(magnitudes)),
+               "replay_consistency": replay_consistency(replays)}
 
 
 def run_igm(ctx: StageContext) -> None:

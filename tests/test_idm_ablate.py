@@ -133,6 +133,9 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     igm_dir = outputs / next(c for c in cells if c["method"] == "igm")["policy_dir"]
     igm = json.loads((igm_dir / "metrics.json").read_text())
     assert igm["pseudo_episodes"] > 0 and igm["synthetic_fraction"] == 0.5
+    replay = igm["replay_consistency"]  # every labelled video replayed in the simulator, per instruction
+    assert replay["videos"] == igm["pseudo_episodes"] == sum(v["videos"] for v in replay["per_instruction"].values())
+    assert 0 <= replay["achieved"] <= replay["videos"]
     idm = json.loads((_done(outputs / "idm")[0] / "metrics.json").read_text())
     for split in ("heldout_real", "heldout_reconstructed", "heldout_oracle_video_labels"):
         assert np.isfinite(idm[split]["mae_xyz"]) and idm[split]["magnitude_ratio_xyz"] >= 0
@@ -208,3 +211,4 @@ def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
     real = json.loads((outputs / cells["igm_real"]["policy_dir"] / "metrics.json").read_text())
     assert real["pseudo_source"] == "real" and real["pseudo_episodes"] == len(json.loads(
         (demos / "regimes.json").read_text())["regimes"]["100"])
+    assert real["replay_consistency"]["videos"] == real["pseudo_episodes"]

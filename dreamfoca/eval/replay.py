@@ -1,0 +1,57 @@
+"""Replay consistency: is the motion in a video physically executable?
+
+A video's pseudo-actions (the IDM's labels of its frames) are replayed open loop in the simulator from the
+initial state the video started from (its source demo's seed), pursuing the video's own instruction. The video
+counts as consistent when the instruction's success predicate holds at some step of the replay. Pixel metrics
+cannot tell a plausible-looking video from one whose motion no robot could make; this can. The same number for
+the simulator's own videos of the same plan (oracle) and for real held-out demos is the ceiling that the IDM and
+the open-loop replay allow.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+import numpy as np
+
+from dreamfoca.sim.env import TabletopEnv
+from dreamfoca.worldmodel.oracle import instruction_task
+
+
+@dataclass(frozen=True)
+class ReplayJob:
+    """One labelled video: the target task whose scene it shows, the simulator seed of its first frame, the
+    instruction it was made for, and its pseudo-actions (T, 4) at control rate."""
+
+    source_task: str
+    demo_seed: int
+    instruction: str
+    actions: np.ndarray
+
+
+def replay_success(job: ReplayJob) -> bool:
+    """Whether replaying the job's actions open loop from its initial state achieves its instruction (the
+    replay lasts as long as the video: no step limit beyond its actions)."""
+    env = TabletopEnv(job.source_task, max_steps=max(1, len(job.actions)))
+    try:
+        env.reset_state(job.demo_seed)
+        env.retarget(instruction_task(job.source_task, job.instruction))
+        for action in job.actions:
+            success, _ = env.advance(action)
+            if success:
+                return True
+        return False
+    finally:
+        env.close()
+
+
+def replay_consistency(jobs: Iterable[ReplayJob]) -> dict:
+    """The share of videos whose replay achieves their instruction, overall and per instruction."""
+    per: dict[str, list[bool]] = {}
+    for job in jobs:
+        per.setdefault(job.instruction, []).append(replay_success(job))
+    outcomes = [ok for oks in per.values() for ok in oks]
+    return {"videos": len(outcomes), "achieved": int(sum(outcomes)),
+            "share": round(sum(outcomes) / len(outcomes), 4) if outcomes else None,
+            "per_instruction": {k: {"videos": len(v), "achieved": int(sum(v))} for k, v in sorted(per.items())}}
