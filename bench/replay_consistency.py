@@ -1,0 +1,113 @@
+"""Replay consistency of a finished outputs tree: the regime's IDM labels each video, and its labels are replayed
+open loop in the simulator from the video's initial state (`dreamfoca.eval.replay`). Three sources, one IDM:
+
+- the world model's kept synthetic videos (`synthesize.source=worldmodel`),
+- the simulator's videos of the same plan (`synthesize.source=oracle`), kept by the same critic,
+- fresh held-out expert episodes (the IDM's own held-out set), at the same keyframe stride, cut to the synthetic
+  videos' length (`synth.max_keyframes`) and whole,
+
+and, as the check of the replay itself, the held-out episodes' own recorded actions (a perfect labeller).
+
+Reads the stages it needs (they must be done); writes nothing into the outputs tree.
+
+    python bench/replay_consistency.py --outputs /work/quick_outputs --profile quick --regime 10 \\
+        --out docs/results/replay_consistency_quick_regime10.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import torch  # noqa: E402
+
+import stages  # noqa: E402,F401  (registers the stages' rules)
+from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Synthetic  # noqa: E402
+from dreamfoca.atomic import write_json_atomic  # noqa: E402
+from dreamfoca.data.heldout import heldout_episodes  # noqa: E402
+from dreamfoca.eval.replay import ReplayJob, replay_consistency  # noqa: E402
+from dreamfoca.idm.label import dataset_videos, label_video  # noqa: E402
+from dreamfoca.pipeline.cli import stage_dir  # noqa: E402
+from dreamfoca.pipeline.config import load_config, training_seed  # noqa: E402
+from dreamfoca.sim.env import CAMERAS  # noqa: E402
+from dreamfoca.sim.tasks import TARGET_TASKS  # noqa: E402
+
+
+def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path, stride: int,
+                   seed: int) -> list[ReplayJob]:
+    """The kept videos of a synthesize stage, labelled as `igm` labels them."""
+    if not syn.rows:
+        return []
+    seeds = demos.seeds
+    jobs = []
+    for k, lat, _, _ in dataset_videos(syn.dataset, pre.vision, pre.vision_hash, cache, None, 1):
+        r = syn.rows[k]
+        actions, _ = label_video(idm, lat, stride, seed=seed * 100_003 + k)
+        jobs.append(ReplayJob(r["source_task"], seeds[r["source_episode"]], r["instruction"], actions))
+    return jobs
+
+
+def heldout_jobs(episodes, idm, pre: Pretrain, stride: int, keyframes: int | None, seed: int) -> list[ReplayJob]:
+    """Fresh expert episodes as videos at the keyframe stride (the first `keyframes` + 1 keyframes, or all)."""
+    jobs = []
+    for k, (ep, _, _) in enumerate(episodes):
+        lat = torch.stack([pre.vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)[::stride]
+        if keyframes is not None:
+            lat = lat[:keyframes + 1]
+        actions, _ = label_video(idm, lat, stride, seed=seed * 100_003 + k)
+        jobs.append(ReplayJob(ep.task_name, ep.seed, ep.instruction, actions))
+    return jobs
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--outputs", type=Path, required=True)
+    ap.add_argument("--profile", default="quick")
+    ap.add_argument("--regime", type=int, default=10)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
+    args = ap.parse_args()
+    base = [f"profile={args.profile}", f"regime={args.regime}", *args.overrides]
+    c, _ = load_config(dict(kv.split("=", 1) for kv in base))
+    igm = ["stage=igm", *base]
+    dirs = {s: stage_dir(igm, s, args.outputs) for s in ("pretrain", "demos", "idm", "synthesize")}
+    dirs["oracle"] = stage_dir([*igm, "synthesize.source=oracle"], "synthesize", args.outputs)
+    missing = [str(d) for d in dirs.values() if not (d / "done.json").exists()]
+    if missing:
+        raise SystemExit(f"not built yet: {', '.join(missing)}; run the ablation (or those stages) first")
+    pre = Pretrain(dirs["pretrain"])
+    demos = Demos(dirs["demos"])
+    idm, _ = IDMArtifact(dirs["idm"]).load(pre.vision_hash)
+    stride, seed = c.worldmodel.stride, training_seed(c)
+    cache = args.outputs / "_cache" / "features"
+    start = time.time()
+    result: dict = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides,
+                    "idm_dir": str(dirs["idm"].relative_to(args.outputs)), "stride": stride,
+                    "max_keyframes": c.synth.max_keyframes, "sources": {}}
+    for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle")):
+        syn = Synthetic(dirs[key])
+        summary = replay_consistency(synthetic_jobs(syn, demos, idm, pre, cache, stride, seed))
+        result["sources"][name] = {"synthesize_dir": str(dirs[key].relative_to(args.outputs)),
+                                   "kept": syn.stats["kept"], "rollouts": syn.stats["rollouts"], **summary}
+    held = heldout_episodes(list(TARGET_TASKS), c.idm.heldout_per_task, c.worldmodel.heldout_seed_start,
+                            c.sim.image_size, c.sim.max_steps)
+    for name, cap in (("heldout_real_cut", c.synth.max_keyframes), ("heldout_real_whole", None)):
+        result["sources"][name] = replay_consistency(heldout_jobs(held, idm, pre, stride, cap, seed))
+    result["sources"]["heldout_expert_actions"] = replay_consistency(
+        ReplayJob(ep.task_name, ep.seed, ep.instruction, ep.action) for ep, _, _ in held)
+    result["seconds"] = round(time.time() - start, 1)
+    write_json_atomic(args.out, result)
+    for name, r in result["sources"].items():
+        print(f"{name:20s} {r['achieved']:4d} / {r['videos']:4d} = {r['share']}")
+
+
+if __name__ == "__main__":
+    main()
