@@ -86,7 +86,7 @@ def test_gripper_found_in_a_simulator_video_and_not_once_it_is_erased():
     import mujoco
 
     from dreamfoca.sim.experts import ScriptedExpert
-    from dreamfoca.worldmodel.evaluation import gripper_found
+    from dreamfoca.worldmodel.evaluation import gripper_agreement
 
     env = TabletopEnv("object_red_plate")
     env.reset(seed=3)
@@ -104,10 +104,14 @@ def test_gripper_found_in_a_simulator_video_and_not_once_it_is_erased():
         env.advance(agent.act())
     env.close()
     real = np.stack(frames)
-    same = gripper_found(real, real)
-    assert np.isnan(same).mean() < 0.1 and np.nanmean(same) == 1.0  # shown nearly always, found wherever shown
-    gone = gripper_found(np.stack(erased), real)
-    assert np.array_equal(np.isnan(gone), np.isnan(same)) and np.nansum(gone) == 0.0
+    same = gripper_agreement(real, real)
+    shown = ~np.isnan(same["found"])
+    assert shown.mean() > 0.9 and np.all(same["found"][shown] == 1) and np.all(same["located"][shown] == 1)
+    gone = gripper_agreement(np.stack(erased), real)
+    assert np.array_equal(~np.isnan(gone["found"]), shown) and np.nansum(gone["found"]) == 0.0
+    # a frozen first frame shows a gripper, but not where the moving one is once it has moved away
+    frozen = gripper_agreement(np.repeat(real[:1], len(real), axis=0), real)
+    assert np.nanmean(frozen["found"]) == 1.0 and np.nanmean(frozen["located"]) < 0.7
 
 
 def test_critic_reads_the_goal_from_real_final_frames():
@@ -139,7 +143,7 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
     fm = json.loads((ft / "metrics.json").read_text())
     assert set(fm["heldout"]) == {"finetuned", "base", "copy_first_frame"}
     assert all(len(v["psnr_moving"]) == len(v["gripper_found"]) == 4 for v in fm["heldout"].values())
-    assert all(0.0 <= v["gripper_found_share"] <= 1.0 for v in fm["heldout"].values())
+    assert all(0.0 <= v["gripper_located_share"] <= v["gripper_found_share"] <= 1.0 for v in fm["heldout"].values())
     assert fm["swap_test"]["finetuned"]["pairs"] == fm["heldout_episodes"]  # every target scene has 2+ tasks
     assert 0.0 <= fm["swap_test"]["finetuned"]["own_instruction_score"] <= 1.0
     stats = json.loads((syn / "synth_stats.json").read_text())

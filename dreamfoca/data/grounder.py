@@ -27,7 +27,7 @@ Main entry points:
     locate(image, name, camera, task)           -> Detection | None, one named object (goal checks)
     interaction_box(image, named, camera, task) -> float32[4], one frame
     track_boxes(frames, named, camera, task)    -> float32[T, 4], one video (keeps '@left_yellow' identity)
-    gripper_visible(frames, camera)             -> bool[T], the gripper found in each frame
+    gripper_centroids(frames, camera)           -> float32[T, 2], where the gripper is (NaN: not found)
     box_iou(a, b)                               -> float
 
 Measured by bench/grounder_iou.py: IoU >= 0.5 with the simulator's box on ~100% of rendered frames and
@@ -221,9 +221,15 @@ def detect(image: np.ndarray, camera: str = "agentview",
     return {cls: _components(cls, m, white if cls == "plate" else None) for cls, m in masks.items()}
 
 
-def gripper_visible(frames: np.ndarray, camera: str = "agentview") -> np.ndarray:
-    """(T, H, W, 3) uint8 frames -> (T,) bool: whether the detector finds the gripper in each."""
-    return np.array([bool(detect(f, camera, ("gripper",))["gripper"]) for f in frames], dtype=bool)
+def gripper_centroids(frames: np.ndarray, camera: str = "agentview") -> np.ndarray:
+    """(T, H, W, 3) uint8 frames -> (T, 2) normalised (u, v) centroid of the biggest gripper detection in each,
+    NaN where the detector finds none."""
+    out = np.full((len(frames), 2), np.nan, np.float32)
+    for t, f in enumerate(frames):
+        found = detect(f, camera, ("gripper",))["gripper"]
+        if found:
+            out[t] = found[0].centroid
+    return out
 
 
 def body_class(name: str) -> str:

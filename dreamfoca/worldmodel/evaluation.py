@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from dreamfoca.annotate.caption import conditioning_prompt
-from dreamfoca.data.grounder import gripper_visible
+from dreamfoca.data.grounder import gripper_centroids
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import FrozenVision, to_tensor, to_uint8
@@ -21,12 +21,17 @@ from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import VideoModel
 from dreamfoca.worldmodel.train import rollout
 
+LOCATED = 0.125  # a generated gripper is where the real one is within one latent cell (1/8 of the image)
 
-def gripper_found(pred: np.ndarray, real: np.ndarray) -> np.ndarray:
-    """Per frame of two (T, H, W, 3) uint8 agentview videos: 1.0 where the grounder finds the gripper in the real
-    frame and in the predicted one, 0.0 where only in the real one, NaN where the real frame does not show it."""
-    shown = gripper_visible(real)
-    return np.where(shown, gripper_visible(pred) & shown, np.nan)
+
+def gripper_agreement(pred: np.ndarray, real: np.ndarray) -> dict[str, np.ndarray]:
+    """Per frame of two (T, H, W, 3) uint8 agentview videos, where the grounder finds the gripper in the real
+    frame: `found` 1.0 when it finds one in the predicted frame too, `located` 1.0 when that one's centroid is
+    within `LOCATED` of the real one's; 0.0 otherwise, and NaN for both where the real frame does not show it."""
+    r, p = gripper_centroids(real), gripper_centroids(pred)
+    shown, seen = ~np.isnan(r[:, 0]), ~np.isnan(p[:, 0])
+    near = np.nan_to_num(np.linalg.norm(p - r, axis=1), nan=np.inf) <= LOCATED
+    return {"found": np.where(shown, seen, np.nan), "located": np.where(shown, seen & near, np.nan)}
 
 
 @torch.no_grad()
@@ -34,10 +39,11 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
                      steps: int, guidance: float, seed: int) -> tuple[dict, dict]:
     """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0.
 
-    `gripper_found` (per horizon) and `gripper_found_share` (all keyframes) are agentview-only: of the keyframes
-    whose real frame shows the gripper (to the grounder), the share where the predicted frame shows it too."""
+    `gripper_found` / `gripper_located` (per horizon) and their `_share` (all keyframes) are agentview-only: of
+    the keyframes whose real frame shows the gripper (to the grounder), the share where the predicted frame shows
+    it too, and shows it where the real one is (`gripper_agreement`)."""
     per_model: dict[str, dict[str, list[list[float]]]] = {m: {} for m in [*models, "copy_first_frame"]}
-    grip_found = {m: 0 for m in per_model}
+    grip_counts = {m: {"found": 0, "located": 0} for m in per_model}
     grip_real = 0
     previews: dict[str, np.ndarray] = {}
     for i, (ep, prompt, _) in enumerate(episodes):
@@ -56,18 +62,19 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
         real_agentview = to_uint8(real[1:, 0])
-        grip_real += int(gripper_visible(real_agentview).sum())
         pad = [np.nan] * (keyframes - k)
         for name, pred in preds.items():
             for v in range(2):
                 m = horizon_metrics(pred[None, :, v], real[None, :, v])
                 for key, values in m.items():
                     per_model[name].setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
-            found = gripper_found(to_uint8(pred[1:, 0]), real_agentview)
-            grip_found[name] += int(np.nansum(found))
-            per_model[name].setdefault("gripper_found", []).append(found.tolist() + pad)
+            agree = gripper_agreement(to_uint8(pred[1:, 0]), real_agentview)
+            for key, per_frame in agree.items():
+                grip_counts[name][key] += int(np.nansum(per_frame))
+                per_model[name].setdefault(f"gripper_{key}", []).append(per_frame.tolist() + pad)
             if i == 0:
                 previews[name] = to_uint8(pred[:, 0])
+        grip_real += int((~np.isnan(agree["found"])).sum())  # the same real frames for every model
         if i == 0:
             previews["real"] = to_uint8(real[:, 0])
     with warnings.catch_warnings():  # a horizon no episode reaches (or where no real frame shows the gripper)
@@ -75,7 +82,8 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         summary = {name: {key: np.nanmean(np.array(v, dtype=np.float64), axis=0).round(3).tolist()
                           for key, v in mets.items()} for name, mets in per_model.items()}
     for name in summary:
-        summary[name]["gripper_found_share"] = round(grip_found[name] / grip_real, 3) if grip_real else None
+        for key, n in grip_counts[name].items():
+            summary[name][f"gripper_{key}_share"] = round(n / grip_real, 3) if grip_real else None
     return summary, previews
 
 

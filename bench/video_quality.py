@@ -1,0 +1,87 @@
+"""The world model's held-out quality figures of a finished `finetune_video` stage, recomputed from its saved
+model on the stage's own held-out episodes (`evaluate_heldout`, as the stage runs it), with the figures the
+world-model quality gates read:
+
+- gripper presence: of the agentview keyframes whose real frame shows the gripper, the share where the
+  generated one does too (found), and shows it within one latent cell of the real one (located);
+- moving-pixel PSNR and whole-frame SSIM at the last horizon (2.4 s at the quick profile), fine-tuned against
+  copy-first-frame;
+- the swap test's own-instruction score and margin, as the stage recorded them.
+
+Reads the stage (it must be done); writes nothing into the outputs tree.
+
+    python bench/video_quality.py --outputs /work/quick_outputs --profile quick --regime 10 \\
+        --out docs/results/video_quality_quick_regime10.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import stages  # noqa: E402,F401  (registers the stages' rules)
+from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain  # noqa: E402
+from dreamfoca.atomic import write_json_atomic  # noqa: E402
+from dreamfoca.data.heldout import heldout_episodes  # noqa: E402
+from dreamfoca.pipeline.cli import stage_dir  # noqa: E402
+from dreamfoca.pipeline.config import load_config  # noqa: E402
+from dreamfoca.sim.env import CONTROL_HZ  # noqa: E402
+from dreamfoca.sim.tasks import TARGET_TASKS  # noqa: E402
+from dreamfoca.worldmodel.evaluation import evaluate_heldout  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--outputs", type=Path, required=True)
+    ap.add_argument("--profile", default="quick")
+    ap.add_argument("--regime", type=int, default=10)
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
+    args = ap.parse_args()
+    base_args = ["stage=finetune_video", f"profile={args.profile}", f"regime={args.regime}", *args.overrides]
+    c, _ = load_config(dict(kv.split("=", 1) for kv in base_args[1:]))
+    dirs = {s: stage_dir(base_args, s, args.outputs) for s in ("pretrain", "demos", "annotate", "finetune_video")}
+    if not (dirs["finetune_video"] / "done.json").exists():
+        raise SystemExit(f"not built yet: {dirs['finetune_video']}; run stage=finetune_video first")
+    w = c.worldmodel
+    pre = Pretrain(dirs["pretrain"])
+    model, model_hash = FinetunedVideo(dirs["finetune_video"]).load(pre.vision_hash, w.stride)
+    rows = Annotations(dirs["annotate"]).rows
+    regime = Demos(dirs["demos"]).regime(c.regime)
+    tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)  # as the stage picks them
+    held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
+    start = time.time()
+    summary, _ = evaluate_heldout({"finetuned": model, "base": pre.video_base()}, pre.vision, held,
+                                  w.eval_keyframes, w.stride, w.sample_steps, w.guidance, c.seed)
+    recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
+    ft, copy = summary["finetuned"], summary["copy_first_frame"]
+    swap = recorded["swap_test"]["finetuned"]
+    result = {
+        "finetune_video_dir": str(dirs["finetune_video"].relative_to(args.outputs)), "model_hash": model_hash,
+        "heldout_episodes": len(held), "horizon_s": round(w.eval_keyframes * w.stride / CONTROL_HZ, 2),
+        "gripper_found_share": {n: s["gripper_found_share"] for n, s in summary.items()},
+        "gripper_located_share": {n: s["gripper_located_share"] for n, s in summary.items()},
+        "psnr_moving_last": {n: s["psnr_moving"][-1] for n, s in summary.items()},
+        "psnr_moving_finetuned_minus_copy": round(ft["psnr_moving"][-1] - copy["psnr_moving"][-1], 3),
+        "ssim_last": {n: s["ssim"][-1] for n, s in summary.items()},
+        "ssim_finetuned_minus_copy": round(ft["ssim"][-1] - copy["ssim"][-1], 3),
+        "swap_own_instruction_score": swap.get("own_instruction_score"), "swap_margin": swap.get("instruction_margin"),
+        "recomputed_equals_recorded": {k: summary["finetuned"][k] == recorded["heldout"]["finetuned"][k]
+                                       for k in ("psnr", "ssim", "psnr_moving")},
+        "heldout": summary, "seconds": round(time.time() - start, 1),
+    }
+    write_json_atomic(args.out, result)
+    print(json.dumps({k: v for k, v in result.items() if k != "heldout"}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
