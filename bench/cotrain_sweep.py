@@ -42,9 +42,14 @@ def main() -> None:
     ap.add_argument("--fractions", default="0,0.1,0.25,0.5")
     ap.add_argument("--sources", default="worldmodel,oracle", help="synthesize.source values")
     ap.add_argument("--executor", default="local", choices=["local", "ray"])
+    ap.add_argument("--threads", type=int, default=None, help="torch threads of the local executor (default: torch's)")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
     pairs = dict(kv.split("=", 1) for kv in args.overrides)
     c, _ = load_config({"profile": args.profile, "regime": str(args.regime), **pairs})
     fractions = [float(f) for f in args.fractions.split(",")]
