@@ -6,7 +6,9 @@ world-model quality gates read:
   generated one does too (found), and shows it within one latent cell of the real one (located);
 - moving-pixel PSNR and whole-frame SSIM at the last horizon (2.4 s at the quick profile), fine-tuned against
   copy-first-frame;
-- the swap test's own-instruction score and margin, as the stage recorded them.
+- the swap test's own-instruction score and margin, as the stage recorded them;
+- the same figures for V's reconstruction of the real keyframes (decode(encode(real))): what a video model
+  whose latents were perfect would score, i.e. how much of the gap is V's and how much the video model's.
 
 Reads the stage (it must be done); writes nothing into the outputs tree.
 
@@ -28,15 +30,44 @@ sys.path.insert(0, str(REPO))
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
 import stages  # noqa: E402,F401  (registers the stages' rules)
 from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain  # noqa: E402
 from dreamfoca.atomic import write_json_atomic  # noqa: E402
 from dreamfoca.data.heldout import heldout_episodes  # noqa: E402
 from dreamfoca.pipeline.cli import stage_dir  # noqa: E402
 from dreamfoca.pipeline.config import load_config  # noqa: E402
-from dreamfoca.sim.env import CONTROL_HZ  # noqa: E402
+from dreamfoca.sim.env import CAMERAS, CONTROL_HZ  # noqa: E402
 from dreamfoca.sim.tasks import TARGET_TASKS  # noqa: E402
-from dreamfoca.worldmodel.evaluation import evaluate_heldout  # noqa: E402
+from dreamfoca.vision.encoder import to_tensor, to_uint8  # noqa: E402
+from dreamfoca.worldmodel.evaluation import evaluate_heldout, gripper_agreement  # noqa: E402
+from dreamfoca.worldmodel.metrics import horizon_metrics  # noqa: E402
+
+
+@torch.no_grad()
+def reconstruction_ceiling(vision, episodes, keyframes: int, stride: int) -> dict:
+    """Per-horizon metrics and gripper agreement of V's reconstructions of the real keyframes (frame 0 given)."""
+    per: dict[str, list[list[float]]] = {}
+    grip: dict[str, list[np.ndarray]] = {"found": [], "located": []}
+    for ep, _, _ in episodes:
+        k = min(keyframes, (len(ep) - 1) // stride)
+        if k < 1:
+            continue
+        idx = np.arange(k + 1) * stride
+        real = torch.stack([to_tensor(ep.images[c][idx]) for c in CAMERAS], dim=1)
+        rec = torch.stack([vision.decode(vision.encode(real[:, v])) for v in range(2)], dim=1)
+        rec[0] = real[0]
+        for v in range(2):
+            for key, values in horizon_metrics(rec[None, :, v], real[None, :, v]).items():
+                per.setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
+        for key, vals in gripper_agreement(to_uint8(rec[1:, 0]), to_uint8(real[1:, 0])).items():
+            grip[key].append(vals)
+    out = {key: np.nanmean(np.array(v, dtype=np.float64), axis=0).round(3).tolist() for key, v in per.items()}
+    for key, vals in grip.items():
+        out[f"gripper_{key}_share"] = round(float(np.nanmean(np.concatenate(vals))), 3)
+    return out
 
 
 def main() -> None:
@@ -62,6 +93,7 @@ def main() -> None:
     start = time.time()
     summary, _ = evaluate_heldout({"finetuned": model, "base": pre.video_base()}, pre.vision, held,
                                   w.eval_keyframes, w.stride, w.sample_steps, w.guidance, c.seed)
+    ceiling = reconstruction_ceiling(pre.vision, held, w.eval_keyframes, w.stride)
     recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
     ft, copy = summary["finetuned"], summary["copy_first_frame"]
     swap = recorded["swap_test"]["finetuned"]
@@ -77,7 +109,10 @@ def main() -> None:
         "swap_own_instruction_score": swap.get("own_instruction_score"), "swap_margin": swap.get("instruction_margin"),
         "recomputed_equals_recorded": {k: summary["finetuned"][k] == recorded["heldout"]["finetuned"][k]
                                        for k in ("psnr", "ssim", "psnr_moving")},
-        "heldout": summary, "seconds": round(time.time() - start, 1),
+        "vision_reconstruction": {"ssim_last": ceiling["ssim"][-1], "psnr_moving_last": ceiling["psnr_moving"][-1],
+                                  "gripper_found_share": ceiling["gripper_found_share"],
+                                  "gripper_located_share": ceiling["gripper_located_share"]},
+        "heldout": {**summary, "vision_reconstruction": ceiling}, "seconds": round(time.time() - start, 1),
     }
     write_json_atomic(args.out, result)
     print(json.dumps({k: v for k, v in result.items() if k != "heldout"}, indent=1))
