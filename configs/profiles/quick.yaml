@@ -23,7 +23,7 @@ policy:
 phase1:
   steps: 1000
 idm:
-  steps: 1500
+  steps: 4500            # fewer left the IDM undertrained: its labels too slow and not executable (README, `idm`)
 peer:                    # ACT's transformer at 256 / 1024 (default 512 / 3200): 2.2x cheaper per sample on CPU
   dim_model: 256
   dim_feedforward: 1024
