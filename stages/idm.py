@@ -68,8 +68,9 @@ def run_idm(ctx: StageContext) -> None:
     torch.manual_seed(training_seed(c))
     model = InverseDynamics(IDMConfig.from_cfg(c))
     set_state_stats(model, data)
+    state_path = ctx.out_dir / "train_state.pt"  # a killed stage resumes here
     losses = train_idm(model, data, idm_optimisation(c.idm.steps, c.idm.lr), c.idm.batch, training_seed(c),
-                       log=ctx.logger.info, track=ctx.tracker.writer("idm"), device=ctx.device)
+                       log=ctx.logger.info, track=ctx.tracker.writer("idm"), device=ctx.device, state_path=state_path)
     model_hash = save_checkpoint(ctx.out_dir / "idm.pt", "idm", asdict(model.cfg), model.state_dict(),
                                  {"vision_hash": pre.vision_hash, "horizon": c.idm.horizon})
     loss_curves({"idm": losses}, ctx.out_dir / "loss.png", f"idm ({c.idm.objective}, H={c.idm.horizon})")
@@ -79,6 +80,7 @@ def run_idm(ctx: StageContext) -> None:
         "model_hash": model_hash, "vision_hash": pre.vision_hash, "final_loss": float(np.mean(losses[-50:])),
         **_heldout_errors(model, pre.vision, c),
     })
+    state_path.unlink(missing_ok=True)  # the finished IDM supersedes the resume state
 
 
 def _label_sources(ctx: StageContext, pre: Pretrain, stride: int):

@@ -137,6 +137,7 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     assert replay["videos"] == igm["pseudo_episodes"] == sum(v["videos"] for v in replay["per_instruction"].values())
     assert 0 <= replay["achieved"] <= replay["videos"]
     idm = json.loads((_done(outputs / "idm")[0] / "metrics.json").read_text())
+    assert not any((d / "train_state.pt").exists() for d in _done(outputs / "idm"))  # dropped once idm.pt is written
     for split in ("heldout_real", "heldout_reconstructed", "heldout_oracle_video_labels"):
         assert np.isfinite(idm[split]["mae_xyz"]) and idm[split]["magnitude_ratio_xyz"] >= 0
     assert idm["heldout_oracle_video_labels"]["stride"] == 2

@@ -50,3 +50,52 @@ def test_replay_passes_the_experts_motion_and_fails_a_motion_without_it():
                                   ReplayJob("object_red_plate", 5, OTHER, variation)])
     assert summary["videos"] == 3 and summary["achieved"] == 2 and summary["share"] == round(2 / 3, 4)
     assert summary["per_instruction"] == {OTHER: {"videos": 1, "achieved": 1}, OWN: {"videos": 2, "achieved": 1}}
+
+
+def test_an_interrupted_idm_training_resumes_to_the_uninterrupted_weights(tmp_path):
+    """The IDM keeps a resume state like the policies do: a training stopped after its first resume state and
+    started again with the same seed ends with exactly the weights of a run that was never stopped."""
+    import torch
+    from _configs import idm_cfg
+
+    from dreamfoca.idm.model import InverseDynamics
+    from dreamfoca.idm.train import train_idm
+    from dreamfoca.policy.data import PolicyData
+    from dreamfoca.training import Optimisation
+
+    g = torch.Generator().manual_seed(0)
+    n_ep, length = 3, 24
+    starts = np.arange(n_ep) * length
+    data = PolicyData(grids=torch.randn(n_ep * length, 2, 32, 8, 8, generator=g),
+                      state=torch.randn(n_ep * length, 4, generator=g),
+                      action=torch.randn(n_ep * length, 4, generator=g).clamp(-1, 1), roi=None, starts=starts,
+                      ends=starts + length, instructions=["a", "b", "c"], task_ids=np.arange(n_ep))
+    opt = Optimisation(steps=8, lr=1e-3, schedule="warmup_cosine", warmup=0.1, clip=1.0, fused=False,
+                       checkpoint_every=3, log_every=1)
+
+    def model() -> InverseDynamics:
+        torch.manual_seed(1)
+        return InverseDynamics(idm_cfg(horizon=4, hidden=32, layers=1))
+
+    reference = model()
+    train_idm(reference, data, opt, batch=4, seed=5, log=lambda _: None)
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_the_first_resume_state(line: str) -> None:
+        if line.startswith("idm step 4 "):  # step 4 is logged after steps 0-4; the state of step 3 is on disk
+            raise Stop
+
+    state = tmp_path / "train_state.pt"
+    try:
+        train_idm(model(), data, opt, batch=4, seed=5, log=stop_after_the_first_resume_state, state_path=state)
+    except Stop:
+        pass
+    assert torch.load(state, weights_only=False)["step"] == 3
+    lines: list[str] = []
+    resumed = model()
+    losses = train_idm(resumed, data, opt, batch=4, seed=5, log=lines.append, state_path=state)
+    assert any("resumed from" in ln and "at step 3" in ln for ln in lines) and len(losses) == 8
+    for (name, a), b in zip(reference.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name

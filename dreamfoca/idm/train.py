@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -23,14 +24,20 @@ def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generat
     return pair, data.action[np.minimum(idx, last[:, None])], valid, data.state[t]
 
 
+RESUME_EVERY = 500  # steps between the IDM's resume states (a killed stage loses at most this many)
+
+
 def idm_optimisation(steps: int, lr: float) -> Optimisation:
-    """AdamW, 5 % linear warm-up then cosine decay, gradient norm 1."""
-    return Optimisation(steps=steps, lr=lr, schedule="warmup_cosine", warmup=0.05, clip=1.0, fused=False)
+    """AdamW, 5 % linear warm-up then cosine decay, gradient norm 1; a resume state every `RESUME_EVERY` steps."""
+    return Optimisation(steps=steps, lr=lr, schedule="warmup_cosine", warmup=0.05, clip=1.0, fused=False,
+                        checkpoint_every=RESUME_EVERY)
 
 
 def train_idm(model: InverseDynamics, data: PolicyData, opt: Optimisation, batch: int, seed: int,
-              log: Callable[[str], None] = print, track: Track | None = None, device: str = "cpu") -> list[float]:
-    """Train the IDM in place on frame pairs of `data`; returns the per-step loss."""
+              log: Callable[[str], None] = print, track: Track | None = None, device: str = "cpu",
+              state_path: Path | None = None) -> list[float]:
+    """Train the IDM in place on frame pairs of `data`; returns the per-step loss. With `state_path` it resumes
+    from (and keeps) a resume state there, so an interrupted training ends with the uninterrupted weights."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
@@ -39,8 +46,8 @@ def train_idm(model: InverseDynamics, data: PolicyData, opt: Optimisation, batch
         return loss, {"loss": loss}
 
     history = fit(model, objective, lambda r: idm_batch(data, batch, model.cfg.horizon, r), opt, rng,
-                  params=list(model.parameters()), desc="idm", log=log, track=track, hint="lower idm.lr",
-                  device=device)
+                  params=list(model.parameters()), state_path=state_path, desc="idm", log=log, track=track,
+                  hint="lower idm.lr", device=device)
     return history["loss"]
 
 
