@@ -34,7 +34,7 @@ from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Synthetic  # noqa:
 from dreamfoca.atomic import write_json_atomic  # noqa: E402
 from dreamfoca.data.heldout import heldout_episodes  # noqa: E402
 from dreamfoca.eval.replay import ReplayJob, replay_consistency  # noqa: E402
-from dreamfoca.idm.label import dataset_videos, label_video  # noqa: E402
+from dreamfoca.idm.label import dataset_videos, label_video, video_seed  # noqa: E402
 from dreamfoca.pipeline.cli import stage_dir  # noqa: E402
 from dreamfoca.pipeline.config import load_config, training_seed  # noqa: E402
 from dreamfoca.sim.env import CAMERAS  # noqa: E402
@@ -50,7 +50,7 @@ def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path
     jobs = []
     for k, lat, _, _ in dataset_videos(syn.dataset, pre.vision, pre.vision_hash, cache, None, 1):
         r = syn.rows[k]
-        actions, _ = label_video(idm, lat, stride, seed=seed * 100_003 + k)
+        actions, _ = label_video(idm, lat, stride, seed=video_seed(seed, k))
         jobs.append(ReplayJob(r["source_task"], seeds[r["source_episode"]], r["instruction"], actions))
     return jobs
 
@@ -62,7 +62,7 @@ def heldout_jobs(episodes, idm, pre: Pretrain, stride: int, keyframes: int | Non
         lat = torch.stack([pre.vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)[::stride]
         if keyframes is not None:
             lat = lat[:keyframes + 1]
-        actions, _ = label_video(idm, lat, stride, seed=seed * 100_003 + k)
+        actions, _ = label_video(idm, lat, stride, seed=video_seed(seed, k))
         jobs.append(ReplayJob(ep.task_name, ep.seed, ep.instruction, actions))
     return jobs
 

@@ -36,6 +36,7 @@ import torch  # noqa: E402
 import stages  # noqa: E402,F401  (registers the stages' rules)
 from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain  # noqa: E402
 from dreamfoca.atomic import write_json_atomic  # noqa: E402
+from dreamfoca.data.grounder import gripper_centroids  # noqa: E402
 from dreamfoca.data.heldout import heldout_episodes  # noqa: E402
 from dreamfoca.pipeline.cli import stage_dir  # noqa: E402
 from dreamfoca.pipeline.config import load_config  # noqa: E402
@@ -62,7 +63,8 @@ def reconstruction_ceiling(vision, episodes, keyframes: int, stride: int) -> dic
         for v in range(2):
             for key, values in horizon_metrics(rec[None, :, v], real[None, :, v]).items():
                 per.setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
-        for key, vals in gripper_agreement(to_uint8(rec[1:, 0]), to_uint8(real[1:, 0])).items():
+        agree = gripper_agreement(gripper_centroids(to_uint8(rec[1:, 0])), gripper_centroids(to_uint8(real[1:, 0])))
+        for key, vals in agree.items():
             grip[key].append(vals)
     out = {key: np.nanmean(np.array(v, dtype=np.float64), axis=0).round(3).tolist() for key, v in per.items()}
     for key, vals in grip.items():

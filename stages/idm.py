@@ -21,7 +21,7 @@ from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.data.recording import Episode
 from dreamfoca.eval.plots import loss_curves
 from dreamfoca.eval.replay import ReplayJob, replay_consistency
-from dreamfoca.idm.label import LabellingError, dataset_videos, label_error, label_video
+from dreamfoca.idm.label import LabellingError, dataset_videos, label_error, label_video, video_seed
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
 from dreamfoca.idm.train import action_error, idm_optimisation, train_idm
 from dreamfoca.pipeline.config import training_seed
@@ -118,7 +118,7 @@ def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
 
     def episodes():
         for k, lat, frames, roi in videos:
-            actions, states = label_video(idm, lat, stride, seed=training_seed(c) * 100_003 + k)
+            actions, states = label_video(idm, lat, stride, seed=video_seed(training_seed(c), k))
             hold = np.minimum(np.arange(len(actions)) // stride, len(lat) - 1)
             magnitudes.append(float(np.linalg.norm(actions[:, :3], axis=1).mean()))
             r = rows[k]

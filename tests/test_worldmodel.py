@@ -85,6 +85,7 @@ def test_gripper_found_in_a_simulator_video_and_not_once_it_is_erased():
     segmentation) painted over in the table's colour lose it everywhere (0.0)."""
     import mujoco
 
+    from dreamfoca.data.grounder import gripper_centroids
     from dreamfoca.sim.experts import ScriptedExpert
     from dreamfoca.worldmodel.evaluation import gripper_agreement
 
@@ -103,14 +104,14 @@ def test_gripper_found_in_a_simulator_video_and_not_once_it_is_erased():
         erased.append(np.where(mask[..., None], np.array([153, 128, 97], np.uint8), frame))
         env.advance(agent.act())
     env.close()
-    real = np.stack(frames)
+    real = gripper_centroids(np.stack(frames))
     same = gripper_agreement(real, real)
     shown = ~np.isnan(same["found"])
     assert shown.mean() > 0.9 and np.all(same["found"][shown] == 1) and np.all(same["located"][shown] == 1)
-    gone = gripper_agreement(np.stack(erased), real)
+    gone = gripper_agreement(gripper_centroids(np.stack(erased)), real)
     assert np.array_equal(~np.isnan(gone["found"]), shown) and np.nansum(gone["found"]) == 0.0
     # a frozen first frame shows a gripper, but not where the moving one is once it has moved away
-    frozen = gripper_agreement(np.repeat(real[:1], len(real), axis=0), real)
+    frozen = gripper_agreement(gripper_centroids(np.repeat(np.stack(frames[:1]), len(frames), axis=0)), real)
     assert np.nanmean(frozen["found"]) == 1.0 and np.nanmean(frozen["located"]) < 0.7
 
 

@@ -27,6 +27,11 @@ class LabellingError(UserFacingError, ValueError):
     pass
 
 
+def video_seed(train_seed: int, video: int) -> int:
+    """The labelling noise seed of video `video` under a training seed: distinct per video and per seed."""
+    return train_seed * 100_003 + video
+
+
 @torch.no_grad()
 def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, seed: int = 0
                 ) -> tuple[np.ndarray, np.ndarray]:

@@ -24,11 +24,11 @@ from dreamfoca.worldmodel.train import rollout
 LOCATED = 0.125  # a generated gripper is where the real one is within one latent cell (1/8 of the image)
 
 
-def gripper_agreement(pred: np.ndarray, real: np.ndarray) -> dict[str, np.ndarray]:
-    """Per frame of two (T, H, W, 3) uint8 agentview videos, where the grounder finds the gripper in the real
-    frame: `found` 1.0 when it finds one in the predicted frame too, `located` 1.0 when that one's centroid is
-    within `LOCATED` of the real one's; 0.0 otherwise, and NaN for both where the real frame does not show it."""
-    r, p = gripper_centroids(real), gripper_centroids(pred)
+def gripper_agreement(p: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
+    """Per frame, from the gripper's centroids (`gripper_centroids`) in a predicted and a real agentview video,
+    where the real frame shows the gripper: `found` 1.0 when the predicted frame shows one too, `located` 1.0 when
+    that one's centroid is within `LOCATED` of the real one's; 0.0 otherwise, NaN for both where the real frame
+    does not show it."""
     shown, seen = ~np.isnan(r[:, 0]), ~np.isnan(p[:, 0])
     near = np.nan_to_num(np.linalg.norm(p - r, axis=1), nan=np.inf) <= LOCATED
     return {"found": np.where(shown, seen, np.nan), "located": np.where(shown, seen & near, np.nan)}
@@ -61,20 +61,20 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
             decoded = torch.stack([vision.decode(lat[v]) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
-        real_agentview = to_uint8(real[1:, 0])
+        real_grip = gripper_centroids(to_uint8(real[1:, 0]))  # once per episode, for every model
+        grip_real += int((~np.isnan(real_grip[:, 0])).sum())
         pad = [np.nan] * (keyframes - k)
         for name, pred in preds.items():
             for v in range(2):
                 m = horizon_metrics(pred[None, :, v], real[None, :, v])
                 for key, values in m.items():
                     per_model[name].setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
-            agree = gripper_agreement(to_uint8(pred[1:, 0]), real_agentview)
+            agree = gripper_agreement(gripper_centroids(to_uint8(pred[1:, 0])), real_grip)
             for key, per_frame in agree.items():
                 grip_counts[name][key] += int(np.nansum(per_frame))
                 per_model[name].setdefault(f"gripper_{key}", []).append(per_frame.tolist() + pad)
             if i == 0:
                 previews[name] = to_uint8(pred[:, 0])
-        grip_real += int((~np.isnan(agree["found"])).sum())  # the same real frames for every model
         if i == 0:
             previews["real"] = to_uint8(real[:, 0])
     with warnings.catch_warnings():  # a horizon no episode reaches (or where no real frame shows the gripper)
