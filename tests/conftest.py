@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import atexit
 import os
+import shutil
 import tempfile
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ["HF_HUB_OFFLINE"] = "1"
 _HF = tempfile.mkdtemp(prefix="dreamfoca-hf-")
+atexit.register(shutil.rmtree, _HF, ignore_errors=True)  # the session's own temp dir, nothing else
 os.environ.setdefault("HF_HOME", _HF)
 os.environ.setdefault("HF_LEROBOT_HOME", os.path.join(_HF, "lerobot"))
 
