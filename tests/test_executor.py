@@ -18,7 +18,7 @@ import pytest
 from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.pipeline.config import load_config
 from dreamfoca.pipeline.dag import stage_lock
-from dreamfoca.pipeline.executor import Cell, Progress, StageProgress, ready_stages, stage_graph
+from dreamfoca.pipeline.executor import Cell, Progress, StageProgress, built_seconds, ready_stages, stage_graph
 
 GRID = ["stage=ablate", "profile=smoke", "ablate.methods=[baseline,foca_imp,foca_full]"]
 
@@ -72,6 +72,12 @@ def test_stage_progress_estimates_each_stage_left_from_the_built_ones_of_its_kin
     assert "stages built 5 / running 1 / left 0 of 6" in lines[-1] and "ETA 4m40s" in lines[-1]
     p.built("evaluate", "x", 60.0, running=0)
     assert lines[-1].endswith("left 0 of 6")  # done: no ETA
+    # a rerun of the grid: what an earlier run built gives each kind's estimate before anything is built now
+    p = StageProgress(["idm", "policy", "evaluate"], parallel=1, report=lines.append,
+                      prior={"idm": [2400.0], "policy": [500.0, 700.0]})
+    assert p.eta() == 2400 + 600 + 1200  # the evaluate at the mean of the three earlier stages
+    p.built("idm", "igm 1", 2000.0, running=0)
+    assert "ETA 33m20s" in lines[-1]  # a policy at 600 s + the evaluate at the mean of all four (1400 s)
 
 
 def test_the_ray_grid_builds_each_missing_stage_once_when_its_needs_are_built(tmp_path):
@@ -86,6 +92,7 @@ def test_the_ray_grid_builds_each_missing_stage_once_when_its_needs_are_built(tm
     nodes = stage_graph(cells)
     planned_dirs = [p.out_dir for c in cells for p in c.planned]
     assert sorted(nodes) == sorted(set(planned_dirs))  # nothing is built yet: every planned dir, once
+    assert built_seconds(cells) == {}  # and no earlier run's times to estimate from
     demos = next(n for n in nodes.values() if n.stage.rule.name == "demos")
     assert len(demos.cells) == 6 and demos.owner is cells[0]  # every cell needs the demos; the first one builds
     idms = [n for n in nodes.values() if n.stage.rule.name == "idm"]
@@ -161,4 +168,5 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
         assert (d / "done.json").exists() and not (d / "train_state.pt").exists(), d
     log = (ablate / "log.txt").read_text()
     assert "3 cells, " in log and "stages to build on Ray" in log and "cells done 3 / running 0 / left 0 of 3" in log
+    assert "ETA" in log.split("stages to build on Ray")[1].splitlines()[0]  # from the shared stages built before
     assert re.search(r"stages built (\d+) / running 0 / left 0 of \1\n", log)  # the last stage's line

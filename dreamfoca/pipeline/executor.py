@@ -20,7 +20,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from dreamfoca.pipeline.dag import PlannedStage, execute, plan
+from dreamfoca.pipeline.dag import PlannedStage, done_record, execute, plan
 
 log = logging.getLogger("dreamfoca")
 EXECUTORS = ("local", "ray")
@@ -73,17 +73,19 @@ class Progress:
 
 class StageProgress:
     """Stages built / running / left of a stage-level grid, and an ETA: an unbuilt stage is expected to take the
-    mean wall time of the built stages of its kind (of every built stage while none of its kind is), and the
-    stages left share `parallel` slots. Cells finish late on such a grid (their evaluations wait for the
-    trainings most cells need), so this is the line that shows how far it is."""
+    mean wall time of the stages of its kind built so far, by this run or (`prior`, as their `done.json` recorded
+    it) by an earlier one of the same grid; of every such stage while none of its kind is. The stages left share
+    `parallel` slots. Cells finish late on such a grid (their evaluations wait for the trainings most cells
+    need), so this is the line that shows how far it is."""
 
-    def __init__(self, kinds: list[str], parallel: int, report: Callable[[str], None]):
+    def __init__(self, kinds: list[str], parallel: int, report: Callable[[str], None],
+                 prior: dict[str, list[float]] | None = None):
         self.left = {k: kinds.count(k) for k in dict.fromkeys(kinds)}
         self.total, self.parallel, self.report = len(kinds), max(1, parallel), report
-        self.seconds: dict[str, list[float]] = {}
+        self.seconds: dict[str, list[float]] = {k: list(v) for k, v in (prior or {}).items()}
 
     def eta(self) -> float | None:
-        """Seconds until every stage is built, or None before the first one is."""
+        """Seconds until every stage is built, or None while no stage of the grid has been built."""
         times = [t for ts in self.seconds.values() for t in ts]
         if not times:
             return None
@@ -102,6 +104,22 @@ class StageProgress:
                 + (f", ETA {_clock(eta)}" if eta and done < self.total else ""))
         self.report(line)
         return line
+
+
+def built_seconds(cells: list[Cell]) -> dict[str, list[float]]:
+    """Wall seconds of the stages the cells plan that are already built, per kind, once per stage dir: what
+    an earlier run of the same grid measured, for the ETA of the stages left."""
+    seen: dict[Path, tuple[str, float]] = {}
+    for cell in cells:
+        for p in cell.planned:
+            if not p.needs_run and p.out_dir not in seen:
+                seconds = done_record(p.out_dir).get("seconds")
+                if seconds is not None:
+                    seen[p.out_dir] = (p.rule.name, float(seconds))
+    out: dict[str, list[float]] = {}
+    for kind, seconds in seen.values():
+        out.setdefault(kind, []).append(seconds)
+    return out
 
 
 def _clock(seconds: float) -> str:
@@ -206,10 +224,12 @@ def _submit(nodes: dict[Path, StageNode], pending_cells: list[Cell], progress: P
     task = ray.remote(_build_stage).options(num_cpus=cpus_per_cell, num_gpus=gpus_per_cell, max_retries=3,
                                             retry_exceptions=False)
     outputs = str(pending_cells[0].planned[-1].out_dir.parents[1])
+    stages = StageProgress([n.stage.rule.name for n in nodes.values()], progress.parallel, report,
+                           built_seconds(pending_cells))
+    eta = stages.eta()
     report(f"grid: {len(pending_cells)} cells, {len(nodes)} stages to build on Ray ({total_cpus} CPUs, "
-           f"{cpus_per_cell} per stage)")
+           f"{cpus_per_cell} per stage)" + (f", ETA {_clock(eta)} from the stages already built" if eta else ""))
     progress.start(len(pending_cells))
-    stages = StageProgress([n.stage.rule.name for n in nodes.values()], progress.parallel, report)
     built: set[Path] = set()
     refs: dict = {}
     work = {id(c): 0.0 for c in pending_cells}
