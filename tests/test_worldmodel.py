@@ -47,10 +47,12 @@ def test_vision_grid_pooling_freezing_and_checkpoints(tmp_path):
         load_vision(tmp_path / "missing.pt")
 
 
-def test_flow_matching_recovers_text_conditioned_targets():
-    """Two prompts, two fixed residual patterns: the sampler must reproduce each from noise."""
+@pytest.mark.parametrize("frame_hidden", [None, 16])
+def test_flow_matching_recovers_text_conditioned_targets(frame_hidden):
+    """Two prompts, two fixed residual patterns: the sampler must reproduce each from noise (both denoisers)."""
     torch.manual_seed(0)
-    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32,
+                    frame_hidden=frame_hidden)
     model = VideoModel(cfg)
     z0 = torch.zeros(2, 4, 8, 8)
     pattern = {"go left": torch.linspace(-1, 1, 8).repeat(8, 1),
@@ -67,6 +69,30 @@ def test_flow_matching_recovers_text_conditioned_targets():
         other = [q for k, q in pattern.items() if k != prompt][0]
         assert err < 0.15, (prompt, float(err))
         assert (out[:, 1] - (z0 + other)).abs().mean() > 4 * err  # the text, not the frame, decides
+
+
+def test_factorized_denoiser_keeps_keyframes_apart_until_its_mixing_layers_join_them():
+    """Each keyframe is its own image: with the keyframe-mixing layers at their zero init, a keyframe's output
+    depends on its own noisy input only (so the layout never mixes samples, views or keyframes up); once they
+    are non-zero, a keyframe reads the others, and still never another sample."""
+    torch.manual_seed(0)
+    model = VideoModel(video_cfg(latent_channels=4, keyframes=3, stride=1, blocks=2, text_dim=16, cond_dim=32,
+                                 frame_hidden=16)).eval()
+    for block in model.blocks:
+        torch.nn.init.normal_(block.conv2.weight, std=0.1)
+    x, z0 = torch.randn(2, 2, 3, 4, 8, 8), torch.randn(2, 2, 4, 8, 8)
+    args = (torch.rand(2), z0, torch.randn(2, 16), torch.zeros(2))
+    moved = x.clone()
+    moved[0, 1, 0] += 1.0  # sample 0, wrist view, first keyframe
+    changed = (model(moved, *args) - model(x, *args)).abs().flatten(3).amax(-1)  # (B, views, K)
+    assert changed[0, 1, 0] > 1e-3
+    changed[0, 1, 0] = 0
+    assert changed.max() == 0  # no other keyframe, view or sample saw it
+    for mix in model.key_mix:
+        torch.nn.init.normal_(mix.mix.weight, std=0.1)
+    changed = (model(moved, *args) - model(x, *args)).abs().flatten(3).amax(-1)
+    assert (changed[0, 1, 1:] > 1e-3).all()  # the other keyframes of that view now read it
+    assert changed[1].max() == 0  # the other sample still does not
 
 
 def test_image_metrics_against_hand_values():
