@@ -36,6 +36,7 @@ from dreamfoca.tracking import Track
 # objective(batch) -> (loss to minimise, named values to log; the loss itself included)
 Objective = Callable[[Any], tuple[torch.Tensor, dict[str, torch.Tensor]]]
 SCHEDULES = ("warmup_cosine", "one_cycle")
+RESUME_EVERY = 500  # steps between the resume states of V, the video model and the IDM (a kill loses fewer)
 
 
 class TrainingDiverged(UserFacingError, RuntimeError):

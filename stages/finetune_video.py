@@ -58,7 +58,8 @@ def run(ctx: StageContext) -> None:
     before = validation_loss(model, train_eps)
     losses = train_video_model(model, train_eps, steps=w.finetune_steps, batch=w.batch, lr=w.finetune_lr,
                                seed=c.seed, log=ctx.logger.info, desc=f"finetune video ({w.variant})",
-                               track=ctx.tracker.writer("video_finetune"), device=ctx.device)
+                               track=ctx.tracker.writer("video_finetune"), device=ctx.device,
+                               state_path=ctx.out_dir / "train_state.pt")  # a killed stage resumes here
     model_hash = save_video_model(ctx.out_dir / "video.pt", model,
                                   extra={"vision_hash": vision_hash, "regime": c.regime, "variant": w.variant})
 
@@ -88,6 +89,7 @@ def run(ctx: StageContext) -> None:
         "heldout_episodes": len(held), "horizon_s": horizon_s, "heldout": summary,
         "preview_rows": [n for n in order if n in previews], "swap_test": swap,
     })
+    (ctx.out_dir / "train_state.pt").unlink(missing_ok=True)  # video.pt supersedes the resume state
 
 
 register(Rule(

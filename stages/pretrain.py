@@ -41,7 +41,8 @@ def run(ctx: StageContext) -> None:
     train_frames = np.concatenate([frames[cam][pick] for cam in CAMERAS])
     vision, v_losses = train_vision(train_frames, VisionConfig.from_cfg(c), steps=c.vision.steps,
                                     batch=c.vision.batch, lr=c.vision.lr, seed=c.seed, log=ctx.logger.info,
-                                    track=ctx.tracker.writer("vision"), device=ctx.device)
+                                    track=ctx.tracker.writer("vision"), device=ctx.device,
+                                    state_path=ctx.out_dir / "vision_state.pt")  # a killed stage resumes here
     vision_hash = save_vision(ctx.out_dir / "vision.pt", vision)
     psnr = {cam: reconstruction_psnr(vision, frames[cam][held]) for cam in CAMERAS}
     sample = np.concatenate([frames[cam][held[:: max(1, len(held) // 6)][:6]] for cam in CAMERAS])
@@ -56,7 +57,8 @@ def run(ctx: StageContext) -> None:
     w = c.worldmodel
     m_losses = train_video_model(model, latent_episodes(latents, prompts, train_eps), steps=w.pretrain_steps,
                                  batch=w.batch, lr=w.pretrain_lr, seed=c.seed, log=ctx.logger.info,
-                                 desc="base video model", track=ctx.tracker.writer("video_base"), device=ctx.device)
+                                 desc="base video model", track=ctx.tracker.writer("video_base"), device=ctx.device,
+                                 state_path=ctx.out_dir / "video_base_state.pt")
     val = validation_loss(model, latent_episodes(latents, prompts, val_eps))
     video_hash = save_video_model(ctx.out_dir / "video_base.pt", model, extra={"vision_hash": vision_hash})
     loss_curves({"V autoencoder": v_losses}, ctx.out_dir / "vision_loss.png", "pretrain: V")
@@ -67,6 +69,8 @@ def run(ctx: StageContext) -> None:
         "video_base_val_loss": val, "video_base_final_train_loss": float(np.mean(m_losses[-50:])),
         "train_episodes": len(train_eps), "heldout_episodes": len(val_eps), "frames": int(len(train_frames)),
     })
+    for state in ("vision_state.pt", "video_base_state.pt"):  # the saved models supersede the resume states
+        (ctx.out_dir / state).unlink(missing_ok=True)
 
 
 register(Rule(

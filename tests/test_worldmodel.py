@@ -22,6 +22,7 @@ from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.tasks import SCENES
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, save_vision
+from dreamfoca.vision.train import train_vision
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
 from dreamfoca.worldmodel.model import VideoModel
@@ -93,6 +94,56 @@ def test_factorized_denoiser_keeps_keyframes_apart_until_its_mixing_layers_join_
     changed = (model(moved, *args) - model(x, *args)).abs().flatten(3).amax(-1)
     assert (changed[0, 1, 1:] > 1e-3).all()  # the other keyframes of that view now read it
     assert changed[1].max() == 0  # the other sample still does not
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop_at(step: int):
+    """A tracker that interrupts training after `step` (its resume state is that of the last checkpoint)."""
+    def track(s: int, _values: dict) -> None:
+        if s == step:
+            raise _Stop
+    return track
+
+
+def test_interrupted_v_and_video_model_trainings_end_with_the_uninterrupted_weights(tmp_path):
+    """V and the video model checkpoint every 3 steps here; a training stopped after step 4 resumes from the
+    state of step 3 and ends, after 8 steps, with exactly the weights of a run that was never stopped."""
+    frames = np.random.default_rng(0).integers(0, 255, (16, 64, 64, 3), dtype=np.uint8)
+    v_cfg = vision_cfg(channels=8, width=8)
+    reference, _ = train_vision(frames, v_cfg, steps=8, batch=4, lr=1e-3, seed=3)
+    state = tmp_path / "vision_state.pt"
+    with pytest.raises(_Stop):
+        train_vision(frames, v_cfg, steps=8, batch=4, lr=1e-3, seed=3, track=_stop_at(4), state_path=state,
+                     checkpoint_every=3)
+    assert torch.load(state, weights_only=False)["step"] == 3
+    lines: list[str] = []
+    resumed, losses = train_vision(frames, v_cfg, steps=8, batch=4, lr=1e-3, seed=3, log=lines.append,
+                                   state_path=state, checkpoint_every=3)
+    assert any("resumed from" in ln and "at step 3" in ln for ln in lines) and len(losses) == 8
+    for (name, a), b in zip(reference.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name  # the latent statistics (drawn after training) included
+
+    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+    episodes = [LatentEpisode(torch.randn(6, 2, 4, 8, 8), "go")]
+
+    def video_model() -> VideoModel:
+        torch.manual_seed(1)
+        return VideoModel(cfg)
+
+    reference = video_model()
+    train_video_model(reference, episodes, steps=8, batch=4, lr=1e-3, seed=3)
+    state = tmp_path / "train_state.pt"
+    with pytest.raises(_Stop):
+        train_video_model(video_model(), episodes, steps=8, batch=4, lr=1e-3, seed=3, track=_stop_at(4),
+                          state_path=state, checkpoint_every=3)
+    resumed = video_model()
+    assert len(train_video_model(resumed, episodes, steps=8, batch=4, lr=1e-3, seed=3, state_path=state,
+                                 checkpoint_every=3)) == 8
+    for (name, a), b in zip(reference.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
 
 
 def test_image_metrics_against_hand_values():
@@ -167,6 +218,7 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
     pre, ft, syn = (stage_dir(smoke, s, outputs) for s in ("pretrain", "finetune_video", "synthesize"))
     pm = json.loads((pre / "metrics.json").read_text())
     assert set(pm["vision_recon_psnr_heldout"]) == {"agentview", "wrist"}
+    assert not list(pre.glob("*state.pt")) + list(ft.glob("*state.pt"))  # the models supersede the resume states
     fm = json.loads((ft / "metrics.json").read_text())
     assert set(fm["heldout"]) == {"finetuned", "base", "copy_first_frame"}
     assert all(len(v["psnr_moving"]) == len(v["gripper_found"]) == 4 for v in fm["heldout"].values())

@@ -11,7 +11,7 @@ import torch
 from dreamfoca.idm.model import InverseDynamics
 from dreamfoca.policy.data import PolicyData, sample_frames
 from dreamfoca.tracking import Track
-from dreamfoca.training import Optimisation, fit
+from dreamfoca.training import RESUME_EVERY, Optimisation, fit
 
 
 def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generator):
@@ -22,9 +22,6 @@ def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generat
     idx = t[:, None] + np.arange(horizon)[None]
     valid = torch.from_numpy(idx < data.ends[ep][:, None])
     return pair, data.action[np.minimum(idx, last[:, None])], valid, data.state[t]
-
-
-RESUME_EVERY = 500  # steps between the IDM's resume states (a killed stage loses at most this many)
 
 
 def idm_optimisation(steps: int, lr: float) -> Optimisation:

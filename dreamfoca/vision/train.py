@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from dreamfoca.tracking import Track
-from dreamfoca.training import Optimisation, fit
+from dreamfoca.training import RESUME_EVERY, Optimisation, fit
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig, to_tensor
 
 
@@ -20,10 +21,12 @@ def foreground_weight(images: torch.Tensor, mean_image: torch.Tensor) -> torch.T
 
 
 def train_vision(frames: np.ndarray, cfg: VisionConfig, steps: int, batch: int, lr: float, seed: int,
-                 log: Callable[[str], None] | None = None, track: Track | None = None, device: str = "cpu"
+                 log: Callable[[str], None] | None = None, track: Track | None = None, device: str = "cpu",
+                 state_path: Path | None = None, checkpoint_every: int = RESUME_EVERY
                  ) -> tuple[FrozenVision, list[float]]:
     """Train V (encoder + decoder) as an autoencoder on uint8 frames, foreground-weighted; then fix its latent
-    statistics and freeze it."""
+    statistics and freeze it. With `state_path` it resumes from (and keeps) a resume state there, written every
+    `checkpoint_every` steps."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = FrozenVision(cfg)
@@ -36,10 +39,11 @@ def train_vision(frames: np.ndarray, cfg: VisionConfig, steps: int, batch: int, 
         loss = (w * (F.mse_loss(recon, x, reduction="none") + 0.1 * (recon - x).abs())).mean()
         return loss, {"loss": loss}
 
-    opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=None, fused=False, log_every=200)
+    opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=None, fused=False, log_every=200,
+                       checkpoint_every=checkpoint_every)
     history = fit(model, objective, lambda r: to_tensor(frames[r.integers(0, len(frames), batch)]), opt, rng,
-                  params=params, desc="pretrain V", log=log, track=track, hint="lower vision.lr",
-                  device=device)
+                  params=params, state_path=state_path, desc="pretrain V", log=log, track=track,
+                  hint="lower vision.lr", device=device)
     losses = history["loss"]
     model.eval()
     with torch.no_grad():

@@ -4,12 +4,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from dreamfoca.tracking import Track
-from dreamfoca.training import Optimisation, fit
+from dreamfoca.training import RESUME_EVERY, Optimisation, fit
 from dreamfoca.worldmodel.model import VideoModel
 
 
@@ -81,8 +82,10 @@ def flow_loss(model: VideoModel, z0, residual, prompts, sigma, grounding=None,
 
 def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int, lr: float,
                       seed: int, log: Callable[[str], None] | None = None,
-                      desc: str = "video model", track: Track | None = None, device: str = "cpu") -> list[float]:
-    """Train the video model's trainable parameters in place (flow matching on keyframe residuals)."""
+                      desc: str = "video model", track: Track | None = None, device: str = "cpu",
+                      state_path: Path | None = None, checkpoint_every: int = RESUME_EVERY) -> list[float]:
+    """Train the video model's trainable parameters in place (flow matching on keyframe residuals). With
+    `state_path` it resumes from (and keeps) a resume state there, written every `checkpoint_every` steps."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
@@ -90,9 +93,11 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
         loss = flow_loss(model, *b)
         return loss, {"loss": loss}
 
-    opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False)
-    history = fit(model, objective, lambda r: make_batch(episodes, model, batch, r), opt, rng, desc=desc, log=log,
-                  track=track, hint="lower the video model's learning rate", device=device)
+    opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False,
+                       checkpoint_every=checkpoint_every)
+    history = fit(model, objective, lambda r: make_batch(episodes, model, batch, r), opt, rng,
+                  state_path=state_path, desc=desc, log=log, track=track,
+                  hint="lower the video model's learning rate", device=device)
     return history["loss"]
 
 
