@@ -59,7 +59,8 @@ def run(ctx: StageContext) -> None:
     losses = train_video_model(model, train_eps, steps=w.finetune_steps, batch=w.batch, lr=w.finetune_lr,
                                seed=c.seed, log=ctx.logger.info, desc=f"finetune video ({w.variant})",
                                track=ctx.tracker.writer("video_finetune"), device=ctx.device,
-                               state_path=ctx.out_dir / "train_state.pt")  # a killed stage resumes here
+                               state_path=ctx.out_dir / "train_state.pt",  # a killed stage resumes here
+                               motion_weight=w.motion_weight or 0.0)
     model_hash = save_video_model(ctx.out_dir / "video.pt", model,
                                   extra={"vision_hash": vision_hash, "regime": c.regime, "variant": w.variant})
 
@@ -96,7 +97,7 @@ register(Rule(
     name="finetune_video", run=run, needs=("pretrain", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
-          "worldmodel.grounding",
+          "worldmodel.grounding", "worldmodel.motion_weight",
           "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch", "worldmodel.stride",
           "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.heldout_per_task",
           "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),

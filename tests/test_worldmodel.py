@@ -26,7 +26,7 @@ from dreamfoca.vision.train import train_vision
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
 from dreamfoca.worldmodel.model import VideoModel
-from dreamfoca.worldmodel.train import LatentEpisode, rollout, train_video_model
+from dreamfoca.worldmodel.train import LatentEpisode, motion_weights, rollout, train_video_model
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -144,6 +144,16 @@ def test_interrupted_v_and_video_model_trainings_end_with_the_uninterrupted_weig
                                  checkpoint_every=3)) == 8
     for (name, a), b in zip(reference.state_dict().items(), resumed.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
+
+
+def test_motion_weights_put_the_moving_cell_on_a_par_with_the_static_ones():
+    residual = torch.zeros(1, 2, 3, 4, 8, 8)
+    residual[0, 0, 1, :, 2, 5] = 0.5  # one keyframe of one view: a single cell moves
+    w = motion_weights(residual, 2.0)
+    assert w.shape == (1, 2, 3, 1, 8, 8)
+    assert w[0, 0, 1, 0, 2, 5] == pytest.approx(1 + 2.0 * 64, rel=1e-3)  # its change is 64x the keyframe's mean change
+    w[0, 0, 1, 0, 2, 5] = 1.0
+    assert torch.all(w == 1.0)  # static cells, and keyframes without motion, weigh 1
 
 
 def test_image_metrics_against_hand_values():

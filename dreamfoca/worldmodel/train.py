@@ -69,28 +69,43 @@ def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor
     return torch.stack(out)
 
 
+def motion_weights(residual: torch.Tensor, weight: float) -> torch.Tensor:
+    """Per-cell loss weights (B, 2, K, 1, h, w): 1 + `weight` x the cell's change from the first frame (mean |r|
+    over channels) relative to the mean change of that keyframe's cells, so the few cells where the gripper and
+    the moved object are count as much as the static table around them."""
+    change = residual.abs().mean(dim=3, keepdim=True)
+    return 1.0 + weight * change / (change.mean(dim=(-2, -1), keepdim=True) + 1e-6)
+
+
 def flow_loss(model: VideoModel, z0, residual, prompts, sigma, grounding=None,
-              gen: torch.Generator | None = None) -> torch.Tensor:
+              gen: torch.Generator | None = None, motion_weight: float = 0.0) -> torch.Tensor:
+    """The clean-sample flow-matching loss of a batch; with `motion_weight` > 0, weighted toward the moving
+    cells (`motion_weights`, normalised so the weights average to 1)."""
     b = z0.shape[0]
     tau = torch.rand(b, generator=gen).to(z0.device)  # drawn on the CPU (the checkpointed generator)
     eps = torch.randn(residual.shape, generator=gen).to(z0.device)
     t = tau[:, None, None, None, None, None]
     x_tau = t * residual + (1 - t) * eps
     pred = model(x_tau, tau, z0, encode_prompts(model, prompts), sigma, grounding)
-    return torch.nn.functional.mse_loss(pred, residual)
+    if not motion_weight:
+        return torch.nn.functional.mse_loss(pred, residual)
+    w = motion_weights(residual, motion_weight)
+    return ((pred - residual) ** 2 * w).mean() / w.mean()
 
 
 def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int, lr: float,
                       seed: int, log: Callable[[str], None] | None = None,
                       desc: str = "video model", track: Track | None = None, device: str = "cpu",
-                      state_path: Path | None = None, checkpoint_every: int = RESUME_EVERY) -> list[float]:
-    """Train the video model's trainable parameters in place (flow matching on keyframe residuals). With
-    `state_path` it resumes from (and keeps) a resume state there, written every `checkpoint_every` steps."""
+                      state_path: Path | None = None, checkpoint_every: int = RESUME_EVERY,
+                      motion_weight: float = 0.0) -> list[float]:
+    """Train the video model's trainable parameters in place (flow matching on keyframe residuals, weighted
+    toward moving cells by `motion_weight`). With `state_path` it resumes from (and keeps) a resume state there,
+    written every `checkpoint_every` steps."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
     def objective(b) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        loss = flow_loss(model, *b)
+        loss = flow_loss(model, *b, motion_weight=motion_weight)
         return loss, {"loss": loss}
 
     opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False,
