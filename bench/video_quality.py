@@ -8,7 +8,10 @@ world-model quality gates read:
   copy-first-frame;
 - the swap test's own-instruction score and margin, as the stage recorded them;
 - the same figures for V's reconstruction of the real keyframes (decode(encode(real))): what a video model
-  whose latents were perfect would score, i.e. how much of the gap is V's and how much the video model's.
+  whose latents were perfect would score, i.e. how much of the gap is V's and how much the video model's;
+- and for the oracle (`worldmodel/oracle.py`): the simulator from the same initial state, the scripted expert
+  with a fresh style (speed, hover, noise). It is a perfect world model that samples another plausible future,
+  as any generative model does, so its scores are the most a sampled future can agree with the recorded one.
 
 Reads the stage (it must be done); writes nothing into the outputs tree.
 
@@ -45,31 +48,64 @@ from dreamfoca.sim.tasks import TARGET_TASKS  # noqa: E402
 from dreamfoca.vision.encoder import to_tensor, to_uint8  # noqa: E402
 from dreamfoca.worldmodel.evaluation import evaluate_heldout, gripper_agreement  # noqa: E402
 from dreamfoca.worldmodel.metrics import horizon_metrics  # noqa: E402
+from dreamfoca.worldmodel.oracle import oracle_video  # noqa: E402
 
 
-@torch.no_grad()
-def reconstruction_ceiling(vision, episodes, keyframes: int, stride: int) -> dict:
-    """Per-horizon metrics and gripper agreement of V's reconstructions of the real keyframes (frame 0 given)."""
+def _keyframes(ep, keyframes: int, stride: int) -> torch.Tensor | None:
+    """The recorded keyframes (1 + k, 2, 3, H, W) of a held-out episode, k <= `keyframes`; None if too short."""
+    k = min(keyframes, (len(ep) - 1) // stride)
+    if k < 1:
+        return None
+    idx = np.arange(k + 1) * stride
+    return torch.stack([to_tensor(ep.images[c][idx]) for c in CAMERAS], dim=1)
+
+
+def _scores(pairs, keyframes: int) -> dict:
+    """Per-horizon metrics (both views) and agentview gripper agreement of (predicted, recorded) keyframe pairs."""
     per: dict[str, list[list[float]]] = {}
     grip: dict[str, list[np.ndarray]] = {"found": [], "located": []}
-    for ep, _, _ in episodes:
-        k = min(keyframes, (len(ep) - 1) // stride)
-        if k < 1:
-            continue
-        idx = np.arange(k + 1) * stride
-        real = torch.stack([to_tensor(ep.images[c][idx]) for c in CAMERAS], dim=1)
-        rec = torch.stack([vision.decode(vision.encode(real[:, v])) for v in range(2)], dim=1)
-        rec[0] = real[0]
+    for pred, real in pairs:
         for v in range(2):
-            for key, values in horizon_metrics(rec[None, :, v], real[None, :, v]).items():
+            for key, values in horizon_metrics(pred[None, :, v], real[None, :, v]).items():
                 per.setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
-        agree = gripper_agreement(gripper_centroids(to_uint8(rec[1:, 0])), gripper_centroids(to_uint8(real[1:, 0])))
+        agree = gripper_agreement(gripper_centroids(to_uint8(pred[1:, 0])), gripper_centroids(to_uint8(real[1:, 0])))
         for key, vals in agree.items():
             grip[key].append(vals)
     out = {key: np.nanmean(np.array(v, dtype=np.float64), axis=0).round(3).tolist() for key, v in per.items()}
     for key, vals in grip.items():
         out[f"gripper_{key}_share"] = round(float(np.nanmean(np.concatenate(vals))), 3)
     return out
+
+
+@torch.no_grad()
+def reconstruction_ceiling(vision, episodes, keyframes: int, stride: int) -> dict:
+    """The scores of V's reconstructions of the recorded keyframes (frame 0 given)."""
+    def pairs():
+        for ep, _, _ in episodes:
+            real = _keyframes(ep, keyframes, stride)
+            if real is not None:
+                rec = torch.stack([vision.decode(vision.encode(real[:, v])) for v in range(2)], dim=1)
+                rec[0] = real[0]
+                yield rec, real
+    return _scores(pairs(), keyframes)
+
+
+ORACLE_STYLE_OFFSET = 7_000_000  # style seed = the held-out episode's seed + this: another run of the expert
+
+
+def oracle_ceiling(episodes, keyframes: int, stride: int, image_size: int, max_steps: int) -> dict:
+    """The scores of oracle videos (the episode's initial state, the expert with a fresh style) against the
+    recorded keyframes; a video that ends first holds its last frame."""
+    def pairs():
+        for ep, _, _ in episodes:
+            real = _keyframes(ep, keyframes, stride)
+            if real is not None:
+                k = len(real) - 1
+                frames, _ = oracle_video(ep.task_name, ep.seed, ep.instruction, ep.seed + ORACLE_STYLE_OFFSET,
+                                         image_size, max_steps, stride, k)
+                held = np.minimum(np.arange(k + 1), len(frames[CAMERAS[0]]) - 1)
+                yield torch.stack([to_tensor(frames[c][held]) for c in CAMERAS], dim=1), real
+    return _scores(pairs(), keyframes)
 
 
 def main() -> None:
@@ -96,6 +132,7 @@ def main() -> None:
     summary, _ = evaluate_heldout({"finetuned": model, "base": pre.video_base()}, pre.vision, held,
                                   w.eval_keyframes, w.stride, w.sample_steps, w.guidance, c.seed)
     ceiling = reconstruction_ceiling(pre.vision, held, w.eval_keyframes, w.stride)
+    oracle = oracle_ceiling(held, w.eval_keyframes, w.stride, c.sim.image_size, c.sim.max_steps)
     recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
     ft, copy = summary["finetuned"], summary["copy_first_frame"]
     swap = recorded["swap_test"]["finetuned"]
@@ -114,7 +151,11 @@ def main() -> None:
         "vision_reconstruction": {"ssim_last": ceiling["ssim"][-1], "psnr_moving_last": ceiling["psnr_moving"][-1],
                                   "gripper_found_share": ceiling["gripper_found_share"],
                                   "gripper_located_share": ceiling["gripper_located_share"]},
-        "heldout": {**summary, "vision_reconstruction": ceiling}, "seconds": round(time.time() - start, 1),
+        "oracle": {"ssim_last": oracle["ssim"][-1], "psnr_moving_last": oracle["psnr_moving"][-1],
+                   "gripper_found_share": oracle["gripper_found_share"],
+                   "gripper_located_share": oracle["gripper_located_share"]},
+        "heldout": {**summary, "vision_reconstruction": ceiling, "oracle": oracle},
+        "seconds": round(time.time() - start, 1),
     }
     write_json_atomic(args.out, result)
     print(json.dumps({k: v for k, v in result.items() if k != "heldout"}, indent=1))

@@ -23,6 +23,7 @@ from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.tasks import SCENES
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, save_vision
 from dreamfoca.vision.train import train_vision
+from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
 from dreamfoca.worldmodel.model import VideoModel
@@ -143,6 +144,19 @@ def test_interrupted_v_and_video_model_trainings_end_with_the_uninterrupted_weig
     assert len(train_video_model(resumed, episodes, steps=8, batch=4, lr=1e-3, seed=3, state_path=state,
                                  checkpoint_every=3)) == 8
     for (name, a), b in zip(reference.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+
+
+def test_a_video_checkpoint_from_before_the_factorized_denoiser_loads_as_the_stacked_one(tmp_path):
+    model = VideoModel(video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=1, text_dim=16,
+                                 cond_dim=32))
+    save_video_model(tmp_path / "new.pt", model)
+    blob = torch.load(tmp_path / "new.pt", weights_only=False)
+    del blob["config"]["frame_hidden"]  # as every checkpoint written before the field existed
+    torch.save(blob, tmp_path / "old.pt")
+    loaded, _ = load_video_model(tmp_path / "old.pt")
+    assert loaded.cfg == model.cfg
+    for (name, a), b in zip(model.state_dict().items(), loaded.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
 
 
