@@ -58,9 +58,8 @@ vision:                # the frozen encoder V (+ decoder), trained on play frame
 worldmodel:            # the video model, in V's latent space
   keyframes: 8         # K keyframes predicted per chunk
   stride: 2            # dataset frames between keyframes (synthetic videos run at 10 / stride fps)
-  hidden: 128          # the stacked denoiser's width (every keyframe's channels in one conv net)
+  hidden: 128
   blocks: 4
-  frame_hidden: null   # null: the stacked denoiser; a multiple of 8: the factorized one, this wide per keyframe
   batch: 32
   pretrain_steps: 6000
   pretrain_lr: 0.001

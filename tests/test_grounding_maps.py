@@ -60,14 +60,11 @@ def test_maps_mark_the_instructions_object_and_target_in_the_first_frame():
     env.close()
 
 
-@pytest.mark.parametrize("frame_hidden", [None, 16])
-def test_with_grounding_starts_exactly_at_the_base_model(tmp_path, frame_hidden):
+def test_with_grounding_starts_exactly_at_the_base_model(tmp_path):
     torch.manual_seed(0)
-    base = VideoModel(replace(TINY, frame_hidden=frame_hidden))
+    base = VideoModel(TINY)
     for block in base.blocks:  # non-zero residual branches, so the comparison means something
         torch.nn.init.normal_(block.conv2.weight, std=0.1)
-    for mix in getattr(base, "key_mix", []):
-        torch.nn.init.normal_(mix.mix.weight, std=0.1)
     grounded = with_grounding(base, CHANNELS)
     x, z0 = torch.randn(3, 2, 2, 4, 8, 8), torch.randn(3, 2, 4, 8, 8)
     tau, sigma, text = torch.rand(3), torch.zeros(3), torch.randn(3, 16)

@@ -23,7 +23,6 @@ from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.tasks import SCENES
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, save_vision
 from dreamfoca.vision.train import train_vision
-from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
 from dreamfoca.worldmodel.model import VideoModel
@@ -49,12 +48,10 @@ def test_vision_grid_pooling_freezing_and_checkpoints(tmp_path):
         load_vision(tmp_path / "missing.pt")
 
 
-@pytest.mark.parametrize("frame_hidden", [None, 16])
-def test_flow_matching_recovers_text_conditioned_targets(frame_hidden):
-    """Two prompts, two fixed residual patterns: the sampler must reproduce each from noise (both denoisers)."""
+def test_flow_matching_recovers_text_conditioned_targets():
+    """Two prompts, two fixed residual patterns: the sampler must reproduce each from noise."""
     torch.manual_seed(0)
-    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32,
-                    frame_hidden=frame_hidden)
+    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
     model = VideoModel(cfg)
     z0 = torch.zeros(2, 4, 8, 8)
     pattern = {"go left": torch.linspace(-1, 1, 8).repeat(8, 1),
@@ -71,30 +68,6 @@ def test_flow_matching_recovers_text_conditioned_targets(frame_hidden):
         other = [q for k, q in pattern.items() if k != prompt][0]
         assert err < 0.15, (prompt, float(err))
         assert (out[:, 1] - (z0 + other)).abs().mean() > 4 * err  # the text, not the frame, decides
-
-
-def test_factorized_denoiser_keeps_keyframes_apart_until_its_mixing_layers_join_them():
-    """Each keyframe is its own image: with the keyframe-mixing layers at their zero init, a keyframe's output
-    depends on its own noisy input only (so the layout never mixes samples, views or keyframes up); once they
-    are non-zero, a keyframe reads the others, and still never another sample."""
-    torch.manual_seed(0)
-    model = VideoModel(video_cfg(latent_channels=4, keyframes=3, stride=1, blocks=2, text_dim=16, cond_dim=32,
-                                 frame_hidden=16)).eval()
-    for block in model.blocks:
-        torch.nn.init.normal_(block.conv2.weight, std=0.1)
-    x, z0 = torch.randn(2, 2, 3, 4, 8, 8), torch.randn(2, 2, 4, 8, 8)
-    args = (torch.rand(2), z0, torch.randn(2, 16), torch.zeros(2))
-    moved = x.clone()
-    moved[0, 1, 0] += 1.0  # sample 0, wrist view, first keyframe
-    changed = (model(moved, *args) - model(x, *args)).abs().flatten(3).amax(-1)  # (B, views, K)
-    assert changed[0, 1, 0] > 1e-3
-    changed[0, 1, 0] = 0
-    assert changed.max() == 0  # no other keyframe, view or sample saw it
-    for mix in model.key_mix:
-        torch.nn.init.normal_(mix.mix.weight, std=0.1)
-    changed = (model(moved, *args) - model(x, *args)).abs().flatten(3).amax(-1)
-    assert (changed[0, 1, 1:] > 1e-3).all()  # the other keyframes of that view now read it
-    assert changed[1].max() == 0  # the other sample still does not
 
 
 class _Stop(Exception):
@@ -144,19 +117,6 @@ def test_interrupted_v_and_video_model_trainings_end_with_the_uninterrupted_weig
     assert len(train_video_model(resumed, episodes, steps=8, batch=4, lr=1e-3, seed=3, state_path=state,
                                  checkpoint_every=3)) == 8
     for (name, a), b in zip(reference.state_dict().items(), resumed.state_dict().values(), strict=True):
-        assert torch.equal(a, b), name
-
-
-def test_a_video_checkpoint_from_before_the_factorized_denoiser_loads_as_the_stacked_one(tmp_path):
-    model = VideoModel(video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=1, text_dim=16,
-                                 cond_dim=32))
-    save_video_model(tmp_path / "new.pt", model)
-    blob = torch.load(tmp_path / "new.pt", weights_only=False)
-    del blob["config"]["frame_hidden"]  # as every checkpoint written before the field existed
-    torch.save(blob, tmp_path / "old.pt")
-    loaded, _ = load_video_model(tmp_path / "old.pt")
-    assert loaded.cfg == model.cfg
-    for (name, a), b in zip(model.state_dict().items(), loaded.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
 
 

@@ -13,9 +13,5 @@ def save_video_model(path: Path, model: VideoModel, extra: dict | None = None) -
     return save_checkpoint(path, "video_model", asdict(model.cfg), model.state_dict(), extra)
 
 
-# fields a checkpoint may predate, with the value every model saved before them had
-_PREDATED = {"frame_hidden": None}  # the stacked denoiser
-
-
 def load_video_model(path: Path) -> tuple[VideoModel, dict]:
-    return load_module(path, "video_model", lambda cfg: VideoModel(VideoModelConfig(**{**_PREDATED, **cfg})))
+    return load_module(path, "video_model", lambda cfg: VideoModel(VideoModelConfig(**cfg)))

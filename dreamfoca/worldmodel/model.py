@@ -7,12 +7,6 @@ added to the conditioning frame (chunk chaining conditions on generated frames, 
 Both views are processed as one batch with shared weights; each view also sees the other view's first frame.
 With `grounding_channels` > 0 each view also sees both views' instruction grounding maps (where the objects
 the instruction names are, see `grounding.py`); they are dropped together with the text for guidance.
-
-Two denoisers. Stacked (the default): the K keyframes are channels of one conv net of width `hidden`, so every
-keyframe's cells pass through `hidden` channels shared by all K. Factorized (`frame_hidden` set): each keyframe
-is its own image of `frame_hidden` channels (told which keyframe it is through its FiLM conditioning), the
-spatial convs are shared over keyframes, and after each block a dense layer over every latent cell's K keyframes
-lets a keyframe read the others (the video-diffusion factorisation into space and time).
 """
 
 from __future__ import annotations
@@ -31,15 +25,13 @@ from dreamfoca.worldmodel.text import make_text_encoder
 @dataclass(frozen=True, kw_only=True)
 class VideoModelConfig(FromConfig):
     """latent_channels: C of V's patch grid (vision.channels). keyframes: K keyframes predicted per chunk. stride:
-    dataset frames between keyframes. hidden, blocks: the stacked denoiser's width and the depth of either.
-    frame_hidden: null for the stacked denoiser, else the factorized one's width per keyframe (a multiple of 8;
-    all worldmodel.*). The rest are constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on
-    every conv, grounding_channels > 0 reads per-view instruction grounding
-    maps as extra input channels."""
+    dataset frames between keyframes. hidden, blocks: the denoiser's width and depth (all worldmodel.*). The
+    rest are constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on every conv,
+    grounding_channels > 0 reads per-view instruction grounding maps as extra input channels."""
 
     YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
                                       "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
-                                      "blocks": "worldmodel.blocks", "frame_hidden": "worldmodel.frame_hidden"}
+                                      "blocks": "worldmodel.blocks"}
 
     latent_channels: int
     grid: int = 8
@@ -47,19 +39,11 @@ class VideoModelConfig(FromConfig):
     stride: int
     hidden: int
     blocks: int
-    frame_hidden: int | None
     text_dim: int = 64
     text_encoder: str = "hashed_bag"
     cond_dim: int = 128
     lora_rank: int = 0
     grounding_channels: int = 0
-
-    def __post_init__(self) -> None:
-        if self.frame_hidden is not None and (self.frame_hidden <= 0 or self.frame_hidden % 8):
-            from dreamfoca.configuration import ConfigValueError
-
-            raise ConfigValueError(f"worldmodel.frame_hidden={self.frame_hidden} must be null (the stacked "
-                                   "denoiser) or a positive multiple of 8 (its group norms have 8 groups)")
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -103,45 +87,19 @@ class FiLMBlock(nn.Module):
         return x + self.conv2(h)
 
 
-class KeyframeMixing(nn.Module):
-    """A residual 1x1 conv over every latent cell's (keyframe, channel) vector: each keyframe reads all the
-    others at that cell (a dense temporal layer; zero-initialised, so a new layer starts as the identity)."""
-
-    def __init__(self, channels: int, keyframes: int):
-        super().__init__()
-        self.norm = nn.GroupNorm(keyframes, keyframes * channels)  # one group per keyframe
-        self.width = keyframes * channels
-        self.mix = nn.Conv2d(self.width, self.width, 1)
-        nn.init.zeros_(self.mix.weight)
-        nn.init.zeros_(self.mix.bias)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x (N * K, C, h, w), keyframe-minor -> the same shape."""
-        nk, c, h, w = x.shape
-        seq = x.reshape(-1, self.width, h, w)
-        return x + self.mix(torch.nn.functional.silu(self.norm(seq))).reshape(nk, c, h, w)
-
-
 class VideoModel(nn.Module):
     def __init__(self, cfg: VideoModelConfig):
         super().__init__()
         self.cfg = cfg
-        c, k = cfg.latent_channels, cfg.keyframes
+        c, k, hdim = cfg.latent_channels, cfg.keyframes, cfg.hidden
         self.text = make_text_encoder(cfg.text_encoder, cfg.text_dim)
         self.null_text = nn.Parameter(torch.zeros(cfg.text_dim))
         self.view_emb = nn.Embedding(2, cfg.cond_dim)
         self.cond = nn.Sequential(nn.Linear(2 * 64 + cfg.text_dim, cfg.cond_dim), nn.SiLU(),
                                   nn.Linear(cfg.cond_dim, cfg.cond_dim))
-        context = 2 * c + 2 * cfg.grounding_channels  # both first frames and both views' maps
-        if cfg.frame_hidden is None:
-            hdim, per_frame_in, per_frame_out = cfg.hidden, k * c, k * c
-        else:
-            hdim, per_frame_in, per_frame_out = cfg.frame_hidden, c, c
-            self.key_emb = nn.Embedding(k, cfg.cond_dim)
-            self.key_mix = nn.ModuleList([KeyframeMixing(hdim, k) for _ in range(cfg.blocks)])
-        self.stem = nn.Conv2d(context + per_frame_in, hdim, 3, padding=1)
+        self.stem = nn.Conv2d(2 * c + k * c + 2 * cfg.grounding_channels, hdim, 3, padding=1)
         self.blocks = nn.ModuleList([FiLMBlock(hdim, cfg.cond_dim) for _ in range(cfg.blocks)])
-        self.head = nn.Sequential(nn.GroupNorm(8, hdim), nn.SiLU(), nn.Conv2d(hdim, per_frame_out, 3, padding=1))
+        self.head = nn.Sequential(nn.GroupNorm(8, hdim), nn.SiLU(), nn.Conv2d(hdim, k * c, 3, padding=1))
         if cfg.lora_rank > 0:
             self.add_lora(cfg.lora_rank)
 
@@ -176,22 +134,14 @@ class VideoModel(nn.Module):
         b, views, k, c, h, w = x_tau.shape
         other = z0.flip(1)
         maps = self.grounding_input(grounding, b, h, w, x_tau.device)
+        parts = [z0, other, *maps, x_tau.reshape(b, views, k * c, h, w)]
+        inp = torch.cat(parts, dim=2).reshape(b * views, -1, h, w)
         base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
         cond = self.cond(base).repeat_interleave(views, dim=0)
         cond = cond + self.view_emb(torch.arange(views, device=x_tau.device).repeat(b))
-        context = torch.cat([z0, other, *maps], dim=2)  # (B, 2, 2C + 2G, h, w)
-        if self.cfg.frame_hidden is None:
-            chunk = x_tau.reshape(b, views, k * c, h, w)
-            hid = self.stem(torch.cat([context, chunk], dim=2).reshape(b * views, -1, h, w))
-            for block in self.blocks:
-                hid = block(hid, cond)
-            return self.head(hid).reshape(b, views, k, c, h, w)
-        # factorized: one image per (sample, view, keyframe), keyframe-minor
-        context = context[:, :, None].expand(-1, -1, k, -1, -1, -1)
-        hid = self.stem(torch.cat([context, x_tau], dim=3).reshape(b * views * k, -1, h, w))
-        cond = (cond[:, None] + self.key_emb.weight[None]).reshape(b * views * k, -1)
-        for block, mix in zip(self.blocks, self.key_mix, strict=True):
-            hid = mix(block(hid, cond))
+        hid = self.stem(inp)
+        for block in self.blocks:
+            hid = block(hid, cond)
         return self.head(hid).reshape(b, views, k, c, h, w)
 
     @torch.no_grad()
