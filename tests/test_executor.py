@@ -126,6 +126,15 @@ def _cells_removed(src: Path, dst: Path) -> Path:
     return dst
 
 
+def _descends_from_us(proc) -> bool:
+    import psutil
+
+    try:
+        return any(p.pid == os.getpid() for p in proc.parents())
+    except psutil.NoSuchProcess:
+        return False
+
+
 def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth, tmp_path):
     """A local 2-CPU Ray cluster runs three cells of the smoke grid (shared stages reused, the cells' own stages
     rebuilt) while one worker is killed mid-training: Ray retries the cell, training resumes from its state,
@@ -144,7 +153,8 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
         while not stop.is_set() and not killed:
             if any(outputs.glob("*/*/train_state.pt")):
                 for proc in psutil.process_iter(["pid", "cmdline"]):
-                    if "_build_stage" in " ".join(proc.info["cmdline"] or []):
+                    # a worker of this test's own cluster (under this process), never another Ray on the machine
+                    if "_build_stage" in " ".join(proc.info["cmdline"] or []) and _descends_from_us(proc):
                         os.kill(proc.info["pid"], signal.SIGKILL)
                         killed.append(proc.info["pid"])
                         break
