@@ -1,0 +1,93 @@
+"""A config variant against the current config, cell by cell: closed-loop success of each method's ablation cell
+with and without the variant's overrides, and their paired difference on the same trials (plus the variant
+against the reference baseline).
+
+It reads cells that are built and builds nothing: run the variant's cells first, e.g.
+`runner.py stage=ablate profile=quick regime=10 ablate.methods=[foca_dg,igm] worldmodel.motion_weight=3`.
+A cell not built yet is listed as such.
+
+    python bench/variant_paired.py --outputs /work/quick_outputs --profile quick --regime 10 --seeds 1 \\
+        --methods foca_dg,igm --out docs/results/variant.json worldmodel.motion_weight=3
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("HF_HUB_OFFLINE", "1")
+
+import stages  # noqa: E402,F401  (registers the stages' rules)
+from dreamfoca.artifacts import Evaluation  # noqa: E402
+from dreamfoca.atomic import write_json_atomic  # noqa: E402
+from dreamfoca.eval.paired import Trials, paired_difference  # noqa: E402
+from dreamfoca.pipeline.config import load_config, training_seed  # noqa: E402
+from stages.ablate import cell  # noqa: E402
+
+
+def _trials(evaluate_dirs: dict[int, Path]) -> Trials | None:
+    """(seed, task, initial state) -> success over the seeds' evaluations; None unless every one is built."""
+    if not all((d / "done.json").exists() for d in evaluate_dirs.values()):
+        return None
+    return {(seed, *k): v for seed, d in evaluate_dirs.items() for k, v in Evaluation(d).trials().items()}
+
+
+def _paired(a: Trials | None, b: Trials | None) -> dict | None:
+    if a is None or b is None:
+        return None
+    p = paired_difference(a, b)
+    return {"diff_points": round(100 * p.diff, 1), "ci95_points": [round(100 * p.lo, 1), round(100 * p.hi, 1)],
+            "verdict": p.verdict, "per_seed_points": {str(k): round(100 * v, 1) for k, v in p.per_seed.items()},
+            "trials": p.trials}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--outputs", type=Path, required=True)
+    ap.add_argument("--profile", default="quick")
+    ap.add_argument("--regime", type=int, default=10)
+    ap.add_argument("--seeds", type=int, default=1, help="training seeds, from the config's seed up")
+    ap.add_argument("--methods", default="foca_dg,igm")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("variant", nargs="+", help="the variant's key=value overrides")
+    args = ap.parse_args()
+    variant = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.variant)}  # typed, as the runner reads
+    c, _ = load_config({"profile": args.profile, "regime": str(args.regime)})
+    seeds = [training_seed(c) + k for k in range(args.seeds)]
+
+    def dirs(method: str, extra: dict) -> dict[int, Path]:
+        return {s: cell(c, method, args.regime, s, args.outputs, extra)[2][-1].out_dir for s in seeds}
+
+    def rel(d: dict[int, Path]) -> dict[str, str]:
+        return {str(s): str(p.relative_to(args.outputs)) + ("" if (p / "done.json").exists() else " (not built)")
+                for s, p in d.items()}
+
+    baseline = dirs("baseline", {})
+    result: dict = {"profile": args.profile, "regime": args.regime, "seeds": seeds, "variant": variant,
+                    "baseline": {"evaluate_dirs": rel(baseline)}, "methods": {}}
+    base_trials = _trials(baseline)
+    if base_trials is not None:
+        result["baseline"]["success"] = round(100 * sum(base_trials.values()) / len(base_trials), 1)
+    for m in args.methods.split(","):
+        ref, var = dirs(m, {}), dirs(m, variant)
+        ref_t, var_t = _trials(ref), _trials(var)
+        result["methods"][m] = {
+            "evaluate_dirs": {"current": rel(ref), "variant": rel(var)},
+            "success": {name: round(100 * sum(t.values()) / len(t), 1)
+                        for name, t in (("current", ref_t), ("variant", var_t)) if t is not None},
+            "variant_minus_current": _paired(var_t, ref_t), "variant_minus_baseline": _paired(var_t, base_trials),
+        }
+    write_json_atomic(args.out, result)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
