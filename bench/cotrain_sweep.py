@@ -71,7 +71,7 @@ def main() -> None:
                 continue
             ev_dir = planned[-1].out_dir
             ev = Evaluation(ev_dir)
-            trials.setdefault(f, {}).update({(seed, *k): v for k, v in ev.trials().items()})
+            trials.setdefault(f, {}).update(ev.seeded_trials(seed))
             rows.append({"fraction": f, "seed": seed, "successes": ev.metrics["successes"],
                          "trials": ev.metrics["trials"], "evaluate_dir": str(ev_dir.relative_to(args.outputs))})
         summary = {}

@@ -37,7 +37,7 @@ def _trials(evaluate_dirs: dict[int, Path]) -> Trials | None:
     """(seed, task, initial state) -> success over the seeds' evaluations; None unless every one is built."""
     if not all((d / "done.json").exists() for d in evaluate_dirs.values()):
         return None
-    return {(seed, *k): v for seed, d in evaluate_dirs.items() for k, v in Evaluation(d).trials().items()}
+    return {k: v for seed, d in evaluate_dirs.items() for k, v in Evaluation(d).seeded_trials(seed).items()}
 
 
 def _paired(a: Trials | None, b: Trials | None) -> dict | None:

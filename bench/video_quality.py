@@ -77,6 +77,13 @@ def _scores(pairs, keyframes: int) -> dict:
     return out
 
 
+def _headline(scores: dict) -> dict:
+    """The gate figures of a `_scores` result: last-horizon SSIM and moving-pixel PSNR, gripper shares."""
+    return {"ssim_last": scores["ssim"][-1], "psnr_moving_last": scores["psnr_moving"][-1],
+            "gripper_found_share": scores["gripper_found_share"],
+            "gripper_located_share": scores["gripper_located_share"]}
+
+
 @torch.no_grad()
 def reconstruction_ceiling(vision, episodes, keyframes: int, stride: int) -> dict:
     """The scores of V's reconstructions of the recorded keyframes (frame 0 given)."""
@@ -155,12 +162,7 @@ def main() -> None:
         "swap_own_instruction_score": swap.get("own_instruction_score"), "swap_margin": swap.get("instruction_margin"),
         "recomputed_equals_recorded": {k: summary["finetuned"][k] == recorded["heldout"]["finetuned"][k]
                                        for k in ("psnr", "ssim", "psnr_moving")},
-        "vision_reconstruction": {"ssim_last": ceiling["ssim"][-1], "psnr_moving_last": ceiling["psnr_moving"][-1],
-                                  "gripper_found_share": ceiling["gripper_found_share"],
-                                  "gripper_located_share": ceiling["gripper_located_share"]},
-        "oracle": {"ssim_last": oracle["ssim"][-1], "psnr_moving_last": oracle["psnr_moving"][-1],
-                   "gripper_found_share": oracle["gripper_found_share"],
-                   "gripper_located_share": oracle["gripper_located_share"]},
+        "vision_reconstruction": _headline(ceiling), "oracle": _headline(oracle),
         "heldout": {**summary, "vision_reconstruction": ceiling, "oracle": oracle},
         "seconds": round(time.time() - start, 1),
     }

@@ -183,6 +183,11 @@ class Evaluation(Artifact):
 
         return read_trials(self.root)
 
+    def seeded_trials(self, seed: int) -> dict[tuple[int, str, int], int]:
+        """(training seed, task, initial-state seed) -> success: the trials keyed for a paired comparison
+        across training seeds (`eval.paired.Trials`)."""
+        return {(seed, *k): v for k, v in self.trials().items()}
+
 
 class IDMArtifact(Artifact):
     """Stage `idm`: the inverse dynamics model."""

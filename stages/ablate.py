@@ -109,7 +109,7 @@ def _collect(cells: list[tuple], outputs: Path) -> tuple[list[dict], list[dict],
         ev = planned[-1].out_dir
         evaluation = Evaluation(ev)
         metrics = evaluation.metrics
-        trials.setdefault((m, g), {}).update({(seed, *k): v for k, v in evaluation.trials().items()})
+        trials.setdefault((m, g), {}).update(evaluation.seeded_trials(seed))
         entries.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
                         "evaluate_dir": _relative(ev, outputs), "policy_dir": _relative(metrics["policy_dir"], outputs),
                         "trials": metrics["trials"], "successes": metrics["successes"],
