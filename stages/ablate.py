@@ -22,7 +22,7 @@ from dreamfoca.artifacts import Evaluation
 from dreamfoca.atomic import write_json_atomic, write_text_atomic
 from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
 from dreamfoca.pipeline.config import ConfigError, closest, training_seed
-from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, done_record, plan, register
+from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, build_seconds, done_record, plan, register
 from dreamfoca.pipeline.executor import Cell, run_cells
 from dreamfoca.sim.tasks import novel_tasks
 
@@ -137,10 +137,9 @@ def _relative(path: Path | str, outputs: Path) -> str:
 
 
 def _stage_time(p: PlannedStage, outputs: Path) -> dict:
-    """A cell's stage with the wall seconds its done.json recorded (whenever and wherever it was built)."""
-    done = done_record(p.out_dir)
-    return {"stage": p.rule.name, "dir": _relative(p.out_dir, outputs), "seconds": float(done.get("seconds", 0.0)),
-            "finished": done.get("finished")}
+    """A cell's stage with the wall seconds of its build over every attempt (whenever and wherever it ran)."""
+    return {"stage": p.rule.name, "dir": _relative(p.out_dir, outputs), "seconds": build_seconds(p.out_dir),
+            "finished": done_record(p.out_dir).get("finished")}
 
 
 def run(ctx: StageContext) -> None:

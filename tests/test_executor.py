@@ -17,7 +17,7 @@ import pytest
 
 from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.pipeline.config import load_config
-from dreamfoca.pipeline.dag import stage_lock
+from dreamfoca.pipeline.dag import build_seconds, stage_lock
 from dreamfoca.pipeline.executor import Cell, Progress, StageProgress, built_seconds, ready_stages, stage_graph
 
 GRID = ["stage=ablate", "profile=smoke", "ablate.methods=[baseline,foca_imp,foca_full]"]
@@ -78,6 +78,24 @@ def test_stage_progress_estimates_each_stage_left_from_the_built_ones_of_its_kin
     assert p.eta() == 2400 + 600 + 1200  # the evaluate at the mean of the three earlier stages
     p.built("idm", "igm 1", 2000.0, running=0)
     assert "ETA 33m20s" in lines[-1]  # a policy at 600 s + the evaluate at the mean of all four (1400 s)
+
+
+def test_a_resumed_stage_counts_the_seconds_of_its_interrupted_attempts(tmp_path):
+    """A stage killed twice and then finished: each interrupted attempt counts from its start line to its last
+    log line, the finishing one with done.json's seconds; lines of other stages' format are ignored."""
+    out = tmp_path / "evaluate" / "abc123"
+    out.mkdir(parents=True)
+    (out / "log.txt").write_text(
+        "2026-12-15 10:00:00,000 INFO start evaluate abc123\n"
+        "2026-12-15 10:01:40,500 INFO evaluate: 50/500 trials\n"       # killed after this line: 100.5 s
+        "2026-12-15 11:00:00,000 INFO start evaluate abc123\n"
+        "2026-12-15 11:00:20,000 INFO evaluate: start 50/500 trials\n"  # not a start line: 20 s
+        "a traceback line without a stamp\n"
+        "2026-12-15 12:00:00,000 INFO start evaluate abc123\n")
+    (out / "done.json").write_text('{"seconds": 300.0}')
+    assert build_seconds(out) == 420.5
+    (out / "log.txt").write_text("2026-12-15 12:00:00,000 INFO start evaluate abc123\n")
+    assert build_seconds(out) == 300.0  # built in one go: done.json's seconds
 
 
 def test_the_ray_grid_builds_each_missing_stage_once_when_its_needs_are_built(tmp_path):

@@ -120,7 +120,8 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
         ["| IGM (DreamGen)", "baseline"], ["| FOCA(Imp)", "baseline"], ["| FOCA(D.G.)", "baseline"],
         ["| FOCA(full)", "baseline"], ["| FOCA(D.G.)", "FOCA(Imp)"]]
     assert all(any(v in ln for v in ("better", "worse", "not separated")) and "| 50 |" in ln for ln in paired)
-    # compute: each cell lists the stages it planned with the seconds their done.json recorded; the total counts
+    # compute: each cell lists the stages it planned with the seconds of their build (one attempt each here, so
+    # done.json's); the total counts
     # every distinct stage dir once (shared upstream stages are not double-counted)
     for c in cells:
         assert c["stages"][-1]["dir"] == c["evaluate_dir"] and c["stages"][-1]["stage"] == "evaluate"

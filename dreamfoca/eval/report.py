@@ -116,14 +116,15 @@ def paired_section(trials: dict[tuple[str, int], Trials], pairs: list[tuple[str,
 
 
 def compute_section(cells: list[dict], labels: dict[str, str]) -> list[str]:
-    """What the grid costs, from each stage's done.json: a stage used by one cell counts for that cell; one used
-    by several (play, V, demos, the video model, ...) is listed once as shared. The total over distinct stage
-    dirs is the grid's cost from nothing; cached stages count with the wall time they took when built."""
+    """What the grid costs, from each stage's build seconds (every attempt): a stage used by one cell counts for
+    that cell; one used by several (play, V, demos, the video model, ...) is listed once as shared. The total
+    over distinct stage dirs is the grid's cost from nothing; cached stages count with the wall time they took
+    when built."""
     users: dict[str, int] = {}
     for c in cells:
         for st in c["stages"]:
             users[st["dir"]] = users.get(st["dir"], 0) + 1
-    lines = ["", "## Compute (wall seconds from each stage's done.json)", "",
+    lines = ["", "## Compute (wall seconds of each stage's build, every attempt of a resumed one included)", "",
              "| method | regime | seed | own stages | seconds |", "|---|---|---|---|---|"]
     own_total, per_seed = 0.0, {}
     for c in cells:

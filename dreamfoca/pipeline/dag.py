@@ -16,6 +16,7 @@ import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -142,8 +143,35 @@ class PlannedStage:
 
 
 def done_record(out_dir: Path) -> dict:
-    """What `done.json` recorded of a finished stage run: its hash, config, upstream, wall seconds, finish time."""
+    """What `done.json` recorded of a finished stage run: its hash, config, upstream, the wall seconds of the
+    attempt that finished it, finish time."""
     return json.loads((out_dir / "done.json").read_text())
+
+
+_LOG_STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
+
+
+def build_seconds(out_dir: Path) -> float:
+    """Wall seconds a finished stage took over all its attempts: `done.json`'s seconds for the attempt that
+    finished it, plus every interrupted attempt of the same build (its `start` line in the stage's log to its
+    last line; what a killed attempt did after its last line is not counted). A forced or stale rebuild starts
+    a fresh dir and log, so the log holds one build's attempts only."""
+    start_line = f"INFO start {out_dir.parent.name} {out_dir.name}"  # what `_run_stage` logs first
+    starts: list[float] = []
+    last: list[float] = []
+    log_path = out_dir / "log.txt"
+    for line in log_path.read_text(errors="replace").splitlines() if log_path.exists() else []:
+        m = _LOG_STAMP.match(line)
+        if not m:
+            continue
+        t = datetime.strptime(m.group(1), "%Y-%m-%d %H:%M:%S,%f").timestamp()
+        if line[m.end():] == start_line:
+            starts.append(t)
+            last.append(t)
+        elif starts:
+            last[-1] = t
+    interrupted = sum(b - a for a, b in zip(starts[:-1], last[:-1], strict=True))
+    return round(interrupted + float(done_record(out_dir).get("seconds", 0.0)), 2)
 
 
 def is_complete(rule: Rule, out_dir: Path) -> bool:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 from omegaconf import DictConfig, OmegaConf
 
-from dreamfoca.pipeline.dag import PlannedStage, done_record, execute, plan
+from dreamfoca.pipeline.dag import PlannedStage, build_seconds, execute, plan
 
 log = logging.getLogger("dreamfoca")
 EXECUTORS = ("local", "ray")
@@ -107,15 +107,13 @@ class StageProgress:
 
 
 def built_seconds(cells: list[Cell]) -> dict[str, list[float]]:
-    """Wall seconds of the stages the cells plan that are already built, per kind, once per stage dir: what
-    an earlier run of the same grid measured, for the ETA of the stages left."""
+    """Wall seconds of the stages the cells plan that are already built (every attempt, `build_seconds`), per
+    kind, once per stage dir: what an earlier run of the same grid measured, for the ETA of the stages left."""
     seen: dict[Path, tuple[str, float]] = {}
     for cell in cells:
         for p in cell.planned:
             if not p.needs_run and p.out_dir not in seen:
-                seconds = done_record(p.out_dir).get("seconds")
-                if seconds is not None:
-                    seen[p.out_dir] = (p.rule.name, float(seconds))
+                seen[p.out_dir] = (p.rule.name, build_seconds(p.out_dir))
     out: dict[str, list[float]] = {}
     for kind, seconds in seen.values():
         out.setdefault(kind, []).append(seconds)
