@@ -43,9 +43,12 @@ METHODS: dict[str, tuple[str, dict]] = {
     "igm_real": ("IGM real-video labels", {"evaluate.policy": "igm", "igm.pseudo_source": "real"}),
     "act": ("LeRobot ACT (peer)", {}),
 }
-# paired comparisons in report.md (A against B), where the grid has both
+# paired comparisons in report.md (A against B), where the grid has both: every method against the baseline, then
+# the decomposition (+ world-model videos in phase 1 or co-trained over implicit alone, + oracle videos over them),
+# the two recipes against each other, and IGM against its oracle and its labels of real videos
 PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp"),
-         ("foca_dg", "foca_dg_oracle"), ("foca_cotrain", "foca_dg"), ("igm", "igm_oracle")]
+         ("foca_cotrain", "foca_imp"), ("foca_dg", "foca_dg_oracle"), ("foca_cotrain_oracle", "foca_cotrain"),
+         ("foca_cotrain", "foca_dg"), ("igm", "igm_oracle"), ("igm", "igm_real")]
 NOVEL_TITLE = ("# Novel tasks: instructions demonstrated nowhere (synth.novel_tasks), known to a method only through "
                "the synthetic videos of them")
 # methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)

@@ -182,7 +182,9 @@ def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
     report = (ab / "report.md").read_text()
     paired = [ln for ln in report.split("## Paired differences")[1].split("\n## ")[0].splitlines()
               if ln.startswith("| ") and "verdict" not in ln]
-    assert len(paired) == 7 + 3  # every method against the baseline; D.G. vs oracle, co-train vs D.G., IGM vs oracle
+    # every method against the baseline; D.G. vs its oracle, co-train's oracle vs co-train, co-train vs D.G., IGM vs its
+    # oracle and vs its real-video labels (the pairs with FOCA(Imp) need a method this grid lacks)
+    assert len(paired) == 7 + 5
     assert all(ln.count("[") == 1 and any(v in ln for v in ("better", "worse", "not separated")) for ln in paired)
     assert any(ln.startswith("| FOCA(D.G.) | FOCA(D.G.) oracle videos |") for ln in paired)
 
