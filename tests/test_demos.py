@@ -13,7 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dreamfoca.data.lerobot_io import DatasetError, open_dataset
+from dreamfoca.data.frames import load_video_frames
+from dreamfoca.data.lerobot_io import DatasetError, open_dataset, write_dataset
 from dreamfoca.data.recording import record_episode
 from dreamfoca.pipeline.cli import main
 from dreamfoca.sim.env import TabletopEnv
@@ -107,6 +108,26 @@ def _wait_for(predicate, proc: subprocess.Popen, timeout: float = 120) -> None:
             raise AssertionError("the run finished before it could be interrupted")
         time.sleep(0.05)
     raise AssertionError("timed out waiting for the run to reach the interruption point")
+
+
+def test_video_files_roll_over_and_decode_to_the_same_frames(tmp_path):
+    """Episodes written into many small video files (each camera's mp4 rolls over at `video_file_mb`) decode to
+    the same frames, through our sequential decoder and LeRobot's own per-item reader, as one file holding all."""
+    env = TabletopEnv("goal_push_blue_front", image_size=64)
+    eps = [record_episode(env, seed=s) for s in range(4)]
+    assert write_dataset(eps, tmp_path / "many", 64, video_file_mb=0.01) == 4
+    assert write_dataset(eps, tmp_path / "one", 64, video_file_mb=200) == 4
+    many, one = open_dataset(tmp_path / "many"), open_dataset(tmp_path / "one")
+    key = KEYS[0]
+    files = {label: {int(e[f"videos/{key}/file_index"]) for e in ds.meta.episodes}
+             for label, ds in (("many", many), ("one", one))}
+    assert len(files["many"]) == 4 and files["one"] == {0}
+    for k in KEYS[:2]:
+        frames = load_video_frames(many, k)
+        assert np.array_equal(frames, load_video_frames(one, k))
+        assert frames.shape == (sum(len(e) for e in eps), 64, 64, 3)
+    last = len(many) - 1
+    assert np.array_equal(many[last][KEYS[0]].numpy(), one[last][KEYS[0]].numpy())
 
 
 @pytest.mark.parametrize("phase", ["generating", "writing"])

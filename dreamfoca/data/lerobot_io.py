@@ -28,6 +28,11 @@ os.environ.setdefault("HF_HUB_OFFLINE", "1")
 # errors only. A user who wants the encoder's log sets SVT_LOG (0 fatal .. 4 debug) before starting.
 os.environ.setdefault("SVT_LOG", "1")
 
+# LeRobot appends each saved episode's video to its camera's current mp4 by remuxing the whole file, so a file
+# that holds every episode makes writing quadratic in the episode count. Files roll over at this size instead
+# (stream copy: the decoded frames are the same either way).
+VIDEO_FILE_MB = 1
+
 IMAGE_KEY = "observation.images.{}"
 ROI_KEY = "observation.roi.{}"
 STATE_NAMES = ["hand_x", "hand_y", "hand_z", "finger_gap"]
@@ -90,14 +95,15 @@ def _partial(root: Path) -> Path:
 def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo_id: str = "dreamfoca/demos",
                   fps: int = CONTROL_HZ, with_action: bool | None = None, with_roi: bool | None = None,
                   with_state: bool | None = None, overwrite: bool = False, total: int | None = None,
-                  desc: str = "write dataset") -> int:
+                  desc: str = "write dataset", video_file_mb: float = VIDEO_FILE_MB) -> int:
     """Write episodes (in order) as a LeRobot dataset at `root`, atomically. Returns the episode count.
 
     `with_action` / `with_roi` default to what the first episode carries: a recording imported from elsewhere
     (MCAP) has no interaction boxes (`roi` empty) and may have no actions (`action` None). `overwrite` lets a
     finished LeRobot dataset at `root` be replaced (stages rebuilding their own output pass it); the old one is
     removed only after the new one is in place. A build that raises removes its `.partial`. A console bar
-    counts the episodes written (`total` of them, when the caller knows), each encoded as it is saved.
+    counts the episodes written (`total` of them, when the caller knows), each encoded as it is saved. Each
+    camera's video files roll over at `video_file_mb`.
     """
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -117,6 +123,7 @@ def write_dataset(episodes: Iterable[Episode], root: Path, image_size: int, repo
     feats = features(image_size, with_action, with_roi, with_state)
     ds = LeRobotDataset.create(repo_id=repo_id, fps=fps, features=feats, root=partial,
                                robot_type="dreamfoca_tabletop", use_videos=True)
+    ds.meta.update_chunk_settings(video_files_size_in_mb=video_file_mb)
     try:
         with _quiet_datasets(), quiet_ffmpeg():
             episodes_ = itertools.chain([] if first is None else [first], it)
