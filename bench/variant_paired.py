@@ -1,6 +1,6 @@
 """A config variant against the current config, cell by cell: closed-loop success of each method's ablation cell
 with and without the variant's overrides, and their paired difference on the same trials (plus the variant
-against the reference baseline).
+against the reference baseline). `--common` overrides apply to both sides.
 
 It reads cells that are built and builds nothing: run the variant's cells first, e.g.
 `runner.py stage=ablate profile=quick regime=10 ablate.methods=[foca_dg,igm] worldmodel.motion_weight=3`.
@@ -56,11 +56,15 @@ def main() -> None:
     ap.add_argument("--regime", type=int, default=10)
     ap.add_argument("--seeds", type=int, default=1, help="training seeds, from the config's seed up")
     ap.add_argument("--methods", default="foca_dg,igm")
+    ap.add_argument("--common", action="append", default=[], metavar="KEY=VALUE",
+                    help="an override of both the current config and the variant (repeatable), e.g. the suite "
+                         "that both pretrain on")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("variant", nargs="+", help="the variant's key=value overrides")
     args = ap.parse_args()
     variant = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.variant)}  # typed, as the runner reads
-    c, _ = load_config({"profile": args.profile, "regime": str(args.regime)})
+    common = dict(kv.split("=", 1) for kv in args.common)
+    c, _ = load_config({"profile": args.profile, "regime": str(args.regime), **common})
     seeds = [training_seed(c) + k for k in range(args.seeds)]
 
     def dirs(method: str, extra: dict) -> dict[int, Path]:
@@ -71,7 +75,8 @@ def main() -> None:
                 for s, p in d.items()}
 
     baseline = dirs("baseline", {})
-    result: dict = {"profile": args.profile, "regime": args.regime, "seeds": seeds, "variant": variant,
+    result: dict = {"profile": args.profile, "regime": args.regime, "seeds": seeds, "common": common,
+                    "variant": variant,
                     "baseline": {"evaluate_dirs": rel(baseline)}, "methods": {}}
     base_trials = _trials(baseline)
     if base_trials is not None:
