@@ -31,6 +31,9 @@ DG = {"evaluate.policy": "phase2", "phase1.losses": "imp", "phase2.losses": "fm+
 COTRAIN_FRACTION = 0.25  # foca_cotrain's share of synthetic rows per phase-2 minibatch
 METHODS: dict[str, tuple[str, dict]] = {
     "baseline": ("baseline", {"evaluate.policy": "baseline"}),
+    # the baseline from random init whatever `policy.init` says: against `baseline` under policy.init=pretrained,
+    # what the base VLA is worth (under scratch the two are the same cell)
+    "baseline_scratch": ("baseline from scratch", {"evaluate.policy": "baseline", "policy.init": "scratch"}),
     "igm": ("IGM (DreamGen)", {"evaluate.policy": "igm"}),
     "foca_imp": ("FOCA(Imp)", {"evaluate.policy": "foca", "foca.losses": "fm+imp"}),
     "foca_dg": ("FOCA(D.G.)", {**DG, "phase2.synthetic_fraction": 0.0}),

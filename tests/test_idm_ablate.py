@@ -165,6 +165,20 @@ def test_ablate_dry_run_lists_cells_and_seeds_share_the_upstream(smoke_synth, ca
     assert "idm=missing" in next(ln for ln in seed1 if ln.startswith("cell igm"))
 
 
+def test_baseline_scratch_is_the_from_random_init_control_of_a_pretrained_grid(tmp_path):
+    """Under policy.init=pretrained, `baseline_scratch` is the same recipe without the base VLA (so no
+    pretrain_policy upstream); under scratch it is the baseline's own cell."""
+    from dreamfoca.pipeline.config import load_config
+    from stages.ablate import cell
+
+    for init, same in (("pretrained", False), ("scratch", True)):
+        c, _ = load_config({"profile": "smoke", "policy.init": init})
+        stages = {m: cell(c, m, 10, 0, tmp_path)[2] for m in ("baseline", "baseline_scratch")}
+        assert (stages["baseline"][-1].out_dir == stages["baseline_scratch"][-1].out_dir) is same
+        assert any(p.rule.name == "pretrain_policy" for p in stages["baseline"]) is not same
+        assert not any(p.rule.name == "pretrain_policy" for p in stages["baseline_scratch"])
+
+
 ORACLE_GRID = ["baseline", "foca_dg", "foca_dg_oracle", "foca_cotrain", "foca_cotrain_oracle", "igm", "igm_oracle",
                "igm_real"]
 
