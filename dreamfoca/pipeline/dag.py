@@ -151,12 +151,17 @@ def done_record(out_dir: Path) -> dict:
 _LOG_STAMP = re.compile(r"^(\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3}) ")
 
 
+def _start_message(stage: str, stage_hash: str) -> str:
+    """The first line every attempt at a stage writes to its log (`build_seconds` counts attempts by it)."""
+    return f"start {stage} {stage_hash}"
+
+
 def build_seconds(out_dir: Path) -> float:
     """Wall seconds a finished stage took over all its attempts: `done.json`'s seconds for the attempt that
     finished it, plus every interrupted attempt of the same build (its `start` line in the stage's log to its
     last line; what a killed attempt did after its last line is not counted). A forced or stale rebuild starts
     a fresh dir and log, so the log holds one build's attempts only."""
-    start_line = f"INFO start {out_dir.parent.name} {out_dir.name}"  # what `_run_stage` logs first
+    start_line = f"INFO {_start_message(out_dir.parent.name, out_dir.name)}"
     starts: list[float] = []
     last: list[float] = []
     log_path = out_dir / "log.txt"
@@ -311,7 +316,7 @@ def _run_stage(p: PlannedStage, cfg: DictConfig, dirs: dict[str, Path], workers:
                        workers=workers, logger=logger, tracker=tracker, device=str(resolve(cfg.get("device"))))
     if rank == 0:
         log.info("run %s -> %s", p.rule.name, p.out_dir)
-        ctx.logger.info("start %s %s", p.rule.name, p.hash)
+        ctx.logger.info(_start_message(p.rule.name, p.hash))
     start = time.time()
     try:
         p.rule.run(ctx)
