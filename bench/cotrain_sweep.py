@@ -12,33 +12,23 @@ in `--outputs` like the grid's own, so a point the grid already has is reused an
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import sys
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+import _bench
 
-from dreamfoca.artifacts import Evaluation  # noqa: E402
-from dreamfoca.atomic import write_json_atomic  # noqa: E402
-from dreamfoca.eval.paired import paired_difference  # noqa: E402
-from dreamfoca.pipeline.config import load_config, training_seed  # noqa: E402
-from dreamfoca.pipeline.executor import Cell, run_cells  # noqa: E402
-from stages.ablate import cell  # noqa: E402
+from dreamfoca.artifacts import Evaluation
+from dreamfoca.atomic import write_json_atomic
+from dreamfoca.eval.paired import paired_difference
+from dreamfoca.pipeline.config import load_config, training_seed
+from dreamfoca.pipeline.executor import Cell, run_cells
+from stages.ablate import cell
 
 METHOD = "foca_cotrain"
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--outputs", type=Path, required=True)
-    ap.add_argument("--profile", default="quick")
-    ap.add_argument("--regime", type=int, default=10)
-    ap.add_argument("--seeds", type=int, default=1, help="training seeds, from the config's seed up")
+    ap = _bench.tree_parser(__doc__, seeds=True)
     ap.add_argument("--fractions", default="0,0.1,0.25,0.5")
     ap.add_argument("--sources", default="worldmodel,oracle", help="synthesize.source values")
     ap.add_argument("--executor", default="local", choices=["local", "ray"])

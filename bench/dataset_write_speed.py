@@ -13,23 +13,18 @@ the run, and checks that both datasets decode to the same frames and hold the sa
 from __future__ import annotations
 
 import argparse
-import os
-import sys
 import tempfile
 import time
 from pathlib import Path
 
+import _bench  # noqa: F401  (puts the checkout on sys.path, offline)
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-from dreamfoca.atomic import write_json_atomic  # noqa: E402
-from dreamfoca.data.frames import load_video_frames  # noqa: E402
-from dreamfoca.data.lerobot_io import IMAGE_KEY, VIDEO_FILE_MB, open_dataset, write_dataset  # noqa: E402
-from dreamfoca.data.recording import Episode  # noqa: E402
-from dreamfoca.sim.env import CAMERAS  # noqa: E402
+from dreamfoca.atomic import write_json_atomic
+from dreamfoca.data.frames import load_video_frames
+from dreamfoca.data.lerobot_io import IMAGE_KEY, VIDEO_FILE_MB, open_dataset, write_dataset
+from dreamfoca.data.recording import Episode
+from dreamfoca.sim.env import CAMERAS
 
 
 def timed_write(paths: list[Path], root: Path, image_size: int, file_mb: int) -> tuple[float, list[float]]:

@@ -14,18 +14,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
+import _bench  # noqa: F401  (puts the checkout on sys.path, offline)
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-
-from dreamfoca.artifacts import Artifact, Demos  # noqa: E402
-from dreamfoca.atomic import write_json_atomic  # noqa: E402
-from dreamfoca.data.lerobot_io import open_dataset  # noqa: E402
-from dreamfoca.pipeline.dag import done_record  # noqa: E402
+from dreamfoca.artifacts import Artifact, Demos
+from dreamfoca.atomic import write_json_atomic
+from dreamfoca.data.lerobot_io import open_dataset
+from dreamfoca.pipeline.dag import done_record
 
 
 def recorded_speed(demos: Demos, regime: int) -> float:

@@ -16,29 +16,22 @@ Reads the stages it needs (they must be done); writes nothing into the outputs t
 
 from __future__ import annotations
 
-import argparse
-import os
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+import _bench
+import torch
 
-import torch  # noqa: E402
-
-import stages  # noqa: E402,F401  (registers the stages' rules)
-from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Synthetic  # noqa: E402
-from dreamfoca.atomic import write_json_atomic  # noqa: E402
-from dreamfoca.data.heldout import heldout_episodes  # noqa: E402
-from dreamfoca.eval.replay import ReplayJob, replay_consistency  # noqa: E402
-from dreamfoca.idm.label import dataset_videos, label_video, video_seed  # noqa: E402
-from dreamfoca.pipeline.cli import stage_dir  # noqa: E402
-from dreamfoca.pipeline.config import load_config, training_seed  # noqa: E402
-from dreamfoca.sim.env import CAMERAS  # noqa: E402
-from dreamfoca.sim.tasks import TARGET_TASKS  # noqa: E402
+import stages  # noqa: F401  (registers the stages' rules)
+from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Synthetic
+from dreamfoca.atomic import write_json_atomic
+from dreamfoca.data.heldout import heldout_episodes
+from dreamfoca.eval.replay import ReplayJob, replay_consistency
+from dreamfoca.idm.label import dataset_videos, label_video, video_seed
+from dreamfoca.pipeline.cli import stage_dir
+from dreamfoca.pipeline.config import load_config, training_seed
+from dreamfoca.sim.env import CAMERAS
+from dreamfoca.sim.tasks import TARGET_TASKS
 
 
 def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path, stride: int,
@@ -68,10 +61,7 @@ def heldout_jobs(episodes, idm, pre: Pretrain, stride: int, keyframes: int | Non
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--outputs", type=Path, required=True)
-    ap.add_argument("--profile", default="quick")
-    ap.add_argument("--regime", type=int, default=10)
+    ap = _bench.tree_parser(__doc__)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()

@@ -12,25 +12,18 @@ A cell not built yet is listed as such.
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import sys
 from pathlib import Path
 
+import _bench
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
-
-import stages  # noqa: E402,F401  (registers the stages' rules)
-from dreamfoca.artifacts import Evaluation  # noqa: E402
-from dreamfoca.atomic import write_json_atomic  # noqa: E402
-from dreamfoca.eval.paired import Trials, paired_difference  # noqa: E402
-from dreamfoca.pipeline.config import load_config, training_seed  # noqa: E402
-from stages.ablate import cell  # noqa: E402
+import stages  # noqa: F401  (registers the stages' rules)
+from dreamfoca.artifacts import Evaluation
+from dreamfoca.atomic import write_json_atomic
+from dreamfoca.eval.paired import Trials, paired_difference
+from dreamfoca.pipeline.config import load_config, training_seed
+from stages.ablate import cell
 
 
 def _trials(evaluate_dirs: dict[int, Path]) -> Trials | None:
@@ -50,11 +43,7 @@ def _paired(a: Trials | None, b: Trials | None) -> dict | None:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--outputs", type=Path, required=True)
-    ap.add_argument("--profile", default="quick")
-    ap.add_argument("--regime", type=int, default=10)
-    ap.add_argument("--seeds", type=int, default=1, help="training seeds, from the config's seed up")
+    ap = _bench.tree_parser(__doc__, seeds=True)
     ap.add_argument("--methods", default="foca_dg,igm")
     ap.add_argument("--common", action="append", default=[], metavar="KEY=VALUE",
                     help="an override of both the current config and the variant (repeatable), e.g. the suite "

@@ -21,34 +21,27 @@ Reads the stage (it must be done); writes nothing into the outputs tree.
 
 from __future__ import annotations
 
-import argparse
 import json
-import os
-import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-os.environ.setdefault("MUJOCO_GL", "egl")
-os.environ.setdefault("HF_HUB_OFFLINE", "1")
+import _bench
+import numpy as np
+import torch
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-
-import stages  # noqa: E402,F401  (registers the stages' rules)
-from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain  # noqa: E402
-from dreamfoca.atomic import write_json_atomic  # noqa: E402
-from dreamfoca.data.grounder import gripper_centroids  # noqa: E402
-from dreamfoca.data.heldout import heldout_episodes  # noqa: E402
-from dreamfoca.pipeline.cli import stage_dir  # noqa: E402
-from dreamfoca.pipeline.config import load_config  # noqa: E402
-from dreamfoca.sim.env import CAMERAS, CONTROL_HZ  # noqa: E402
-from dreamfoca.sim.tasks import TARGET_TASKS  # noqa: E402
-from dreamfoca.vision.encoder import to_tensor, to_uint8  # noqa: E402
-from dreamfoca.worldmodel.evaluation import evaluate_heldout, gripper_agreement  # noqa: E402
-from dreamfoca.worldmodel.metrics import horizon_metrics  # noqa: E402
-from dreamfoca.worldmodel.oracle import oracle_video  # noqa: E402
+import stages  # noqa: F401  (registers the stages' rules)
+from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain
+from dreamfoca.atomic import write_json_atomic
+from dreamfoca.data.grounder import gripper_centroids
+from dreamfoca.data.heldout import heldout_episodes
+from dreamfoca.pipeline.cli import stage_dir
+from dreamfoca.pipeline.config import load_config
+from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
+from dreamfoca.sim.tasks import TARGET_TASKS
+from dreamfoca.vision.encoder import to_tensor, to_uint8
+from dreamfoca.worldmodel.evaluation import evaluate_heldout, gripper_agreement
+from dreamfoca.worldmodel.metrics import horizon_metrics
+from dreamfoca.worldmodel.oracle import oracle_video
 
 
 def _keyframes(ep, keyframes: int, stride: int) -> torch.Tensor | None:
@@ -116,10 +109,7 @@ def oracle_ceiling(episodes, keyframes: int, stride: int, image_size: int, max_s
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--outputs", type=Path, required=True)
-    ap.add_argument("--profile", default="quick")
-    ap.add_argument("--regime", type=int, default=10)
+    ap = _bench.tree_parser(__doc__)
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--sample-steps", type=int, help="roll the stage's model out with this many Euler steps per "
                     "chunk instead of worldmodel.sample_steps (a sampling setting the stage was not run with)")
