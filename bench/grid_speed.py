@@ -5,7 +5,8 @@ thread in parallel), in one run on the same machine.
    tree of the same profile: read only).
 2. For each executor: a fresh copy of the upstream, then `runner.py stage=ablate ... ablate.executor=X` timed;
    the cells' own stages (policy training, evaluation) are all that run.
-3. Writes the seconds, their ratio and the cells to `--out` (JSON).
+3. Writes the seconds, their ratio and the cells to `--out` (JSON); without `--upstream`, also the ablation from
+   nothing on Ray (the upstream build plus the Ray cells).
 
     python bench/grid_speed.py --profile quick --regime 10 --out docs/results/grid_speed_quick.json
 """
@@ -69,6 +70,9 @@ def main() -> None:
         print(name, result[f"{name}_seconds"], "s", flush=True)
     result["speedup_ray_over_local"] = round(result["local_2_threads_seconds"] / result["ray_1_thread_cells_seconds"],
                                              3)
+    if args.upstream is None:  # built from nothing: the upstream call then the Ray call are the user's whole ablation
+        result["from_nothing_ray_seconds"] = round(upstream_seconds + result["ray_1_thread_cells_seconds"], 1)
+    result["command"] = "python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]])
     args.out.write_text(json.dumps(result, indent=1) + "\n")
     print(json.dumps(result, indent=1))
 
