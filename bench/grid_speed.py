@@ -38,6 +38,12 @@ def runner(outputs: Path, *args: str) -> float:
     return time.perf_counter() - start
 
 
+def cell_stage_seconds(outputs: Path) -> dict[str, float]:
+    """`kind/hash` -> the seconds in `done.json` of every cell stage built in `outputs`: where the executors differ."""
+    return {f"{d.parent.parent.name}/{d.parent.name}": json.loads(d.read_text())["seconds"]
+            for d in sorted(outputs.glob("*/*/done.json")) if d.parent.parent.name in CELL_STAGES[:-1]}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--profile", default="quick")
@@ -67,6 +73,7 @@ def main() -> None:
         outputs = work / name
         shutil.copytree(upstream, outputs, ignore=shutil.ignore_patterns("_locks"))
         result[f"{name}_seconds"] = round(runner(outputs, *grid, *extra), 1)
+        result[f"{name}_stage_seconds"] = cell_stage_seconds(outputs)
         print(name, result[f"{name}_seconds"], "s", flush=True)
     result["speedup_ray_over_local"] = round(result["local_2_threads_seconds"] / result["ray_1_thread_cells_seconds"],
                                              3)
