@@ -1,7 +1,9 @@
-# A meaningful CPU experiment (about an hour end to end on 2 cores).
+# A meaningful CPU experiment on 2 cores.
 demos:
   episodes_per_task: 50
 play:
+  tasks: multitask       # the base pretrains on every one- and two-step task of the target scenes (none a target
+                         # task): adapted from it the baseline beats random init at regimes 10 and 100 (README)
   episodes_per_task: 20
   explore_episodes: 30
 eval:
@@ -18,8 +20,6 @@ synth:
 policy:
   pretrain_steps: 4500
   steps: 1600           # every method alike
-  init: scratch          # the play-pretrained base lowered every method's success (README, "Why from scratch"),
-                         # so every quick method starts from random init
 phase1:
   steps: 1000
 idm:
