@@ -60,12 +60,15 @@ worldmodel:            # the video model, in V's latent space
   stride: 2            # dataset frames between keyframes (synthetic videos run at 10 / stride fps)
   hidden: 128
   blocks: 4
+  attention_heads: null # heads of a self-attention layer over both views' cells in every block (null: none)
   batch: 32
   pretrain_steps: 6000
   pretrain_lr: 0.001
   variant: full        # fine-tuning: full | lora
   lora_rank: 8
   grounding: true      # fine-tuning adds instruction grounding maps (the named objects' boxes in the first frame)
+  base_grounding: null # true: the base video model already learns from grounding maps, those of each play
+                       # episode's declared sub-goals (needs grounding: true); null: fine-tuning adds them
   finetune_steps: 3000
   finetune_lr: 0.0005
   motion_weight: null  # fine-tuning's extra loss weight on the latent cells that move (null: none; see motion_weights)

@@ -50,7 +50,8 @@ def run(ctx: StageContext) -> None:
                                     grid) for i in regime}
     train_eps = latent_episodes(latents, prompts, regime, maps)
 
-    model = with_grounding(base, CHANNELS) if w.grounding else copy.deepcopy(base)
+    # a base pretrained with grounding (worldmodel.base_grounding) reads the maps already
+    model = with_grounding(base, CHANNELS) if w.grounding and not base.cfg.grounding_channels else copy.deepcopy(base)
     if w.variant == "lora":
         model.add_lora(w.lora_rank)
         model.cfg = replace(model.cfg, lora_rank=w.lora_rank)

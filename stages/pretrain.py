@@ -13,10 +13,12 @@ from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
 from dreamfoca.eval.plots import loss_curves
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.env import CAMERAS
+from dreamfoca.sim.tasks import ALL_TASKS
 from dreamfoca.vision.encoder import VisionConfig, save_vision, to_tensor, to_uint8
 from dreamfoca.vision.train import reconstruction_psnr, train_vision
 from dreamfoca.worldmodel.checkpoint import save_video_model
 from dreamfoca.worldmodel.data import encoded_dataset, latent_episodes, state_action_columns, suite_prompts
+from dreamfoca.worldmodel.grounding import CHANNELS, goal_maps
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
 from dreamfoca.worldmodel.train import train_video_model, validation_loss
 
@@ -53,13 +55,19 @@ def run(ctx: StageContext) -> None:
     latents = encoded_dataset(play.dataset, vision, vision_hash, ctx.feature_cache)
     states, actions = state_action_columns(play.dataset)
     prompts = suite_prompts(play.rows, states, actions)
-    model = VideoModel(VideoModelConfig.from_cfg(c))
     w = c.worldmodel
-    m_losses = train_video_model(model, latent_episodes(latents, prompts, train_eps), steps=w.pretrain_steps,
+    grounded = bool(w.base_grounding)
+    model = VideoModel(VideoModelConfig.from_cfg(c, grounding_channels=CHANNELS if grounded else 0))
+    maps = None
+    if grounded:  # each episode's first-frame maps of its task's declared sub-goals (as fine-tuning builds them)
+        grid = latents[0].shape[-1]
+        maps = {i: goal_maps({cam: frames[cam][s.start] for cam in CAMERAS},
+                             ALL_TASKS[play.rows[i]["task_name"]].subgoals, grid) for i, s in enumerate(slices)}
+    m_losses = train_video_model(model, latent_episodes(latents, prompts, train_eps, maps), steps=w.pretrain_steps,
                                  batch=w.batch, lr=w.pretrain_lr, seed=c.seed, log=ctx.logger.info,
                                  desc="base video model", track=ctx.tracker.writer("video_base"), device=ctx.device,
                                  state_path=ctx.out_dir / "video_base_state.pt")
-    val = validation_loss(model, latent_episodes(latents, prompts, val_eps))
+    val = validation_loss(model, latent_episodes(latents, prompts, val_eps, maps))
     video_hash = save_video_model(ctx.out_dir / "video_base.pt", model, extra={"vision_hash": vision_hash})
     loss_curves({"V autoencoder": v_losses}, ctx.out_dir / "vision_loss.png", "pretrain: V")
     loss_curves({"base video model": m_losses}, ctx.out_dir / "video_loss.png", "pretrain: video model")
@@ -77,6 +85,6 @@ register(Rule(
     name="pretrain", run=run, needs=("play",), version="3",
     doc="frozen vision encoder V (+ decoder) and the base video model, trained on play data",
     keys=("seed", *VisionConfig.keys(), "vision.steps", "vision.batch", "vision.lr", *VideoModelConfig.keys(),
-          "worldmodel.batch", "worldmodel.pretrain_steps", "worldmodel.pretrain_lr"),
+          "worldmodel.batch", "worldmodel.pretrain_steps", "worldmodel.pretrain_lr", "worldmodel.base_grounding"),
     outputs=("vision.pt", "video_base.pt", "metrics.json", "recon.png", "vision_loss.png", "video_loss.png"),
 ))

@@ -12,9 +12,9 @@ from _configs import video_cfg
 from dreamfoca.sim.env import CAMERAS, TabletopEnv
 from dreamfoca.sim.instructions import InstructionError
 from dreamfoca.sim.regions import project_points
-from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
+from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
-from dreamfoca.worldmodel.grounding import CHANNELS, box_coverage, instruction_maps
+from dreamfoca.worldmodel.grounding import CHANNELS, box_coverage, goal_maps, instruction_maps, region_box
 from dreamfoca.worldmodel.model import VideoModel, with_grounding
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, train_video_model
 
@@ -57,6 +57,28 @@ def test_maps_mark_the_instructions_object_and_target_in_the_first_frame():
     np.testing.assert_allclose(green[1], agent[1])  # same target, other object
     with pytest.raises(InstructionError, match="no purple cube"):
         instruction_maps(frames, "put the purple cube on the plate", scene, grid=8)
+    env.close()
+
+
+def test_play_primitives_get_maps_from_their_declared_subgoals():
+    """The base video model's maps (worldmodel.base_grounding): a reach marks only its cube, a place-at marks its
+    cube and, in the agentview only, the table region; a target task's declared sub-goals give its instruction's
+    maps."""
+    env, frames = _first_frames("play_reach_red", seed=3)
+    reach = goal_maps(frames, ALL_TASKS["play_reach_red"].subgoals, grid=8).numpy()
+    assert np.unravel_index(reach[0, 0].argmax(), (8, 8)) == _cell_of(env, "red_cube", 8)
+    assert reach[:, 1:].sum() == 0  # no target, no second sub-goal
+    env.close()
+    env, frames = _first_frames("play_place_red_back", seed=3)
+    place = goal_maps(frames, ALL_TASKS["play_place_red_back"].subgoals, grid=8).numpy()
+    assert place[0, 0][_cell_of(env, "red_cube", 8)] > 0.2 and place[0, 0].sum() < 2  # the cube's box, small
+    np.testing.assert_allclose(place[0, 1], box_coverage(np.array(region_box("back")), 8))
+    assert place[0, 1].sum() > 1.0 and place[1, 1].sum() == 0  # the wrist camera sees no fixed region
+    env.close()
+    task = TARGET_TASKS["long_red_plate_green_basket"]
+    env, frames = _first_frames(task.name, seed=4)
+    torch.testing.assert_close(goal_maps(frames, task.subgoals, 8),
+                               instruction_maps(frames, task.instruction, SCENES[task.scene], 8))
     env.close()
 
 

@@ -9,6 +9,7 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +24,7 @@ from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.tasks import SCENES
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, save_vision
 from dreamfoca.vision.train import train_vision
+from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
 from dreamfoca.worldmodel.model import VideoModel
@@ -68,6 +70,35 @@ def test_flow_matching_recovers_text_conditioned_targets():
         other = [q for k, q in pattern.items() if k != prompt][0]
         assert err < 0.15, (prompt, float(err))
         assert (out[:, 1] - (z0 + other)).abs().mean() > 4 * err  # the text, not the frame, decides
+
+
+def test_cell_attention_starts_as_the_conv_block_and_joins_the_views(tmp_path):
+    """With attention_heads the model starts exactly as its convolutional part (zero output projections) and, once
+    trained, one view's noisy chunk informs the other view's prediction, which the conv-only model (views as
+    separate samples, seeing each other's first frame only) cannot do."""
+    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+    torch.manual_seed(0)
+    conv = VideoModel(cfg)
+    attn = VideoModel(replace(cfg, attention_heads=4))
+    missing = attn.load_state_dict(conv.state_dict(), strict=False).missing_keys
+    assert missing and all(".attention." in k for k in missing)
+    x, z0 = torch.randn(2, 2, 2, 4, 8, 8), torch.randn(2, 2, 4, 8, 8)
+    args = (torch.rand(2), z0, torch.randn(2, 16), torch.zeros(2))
+    torch.testing.assert_close(attn(x, *args), conv(x, *args))
+    for block in attn.blocks:  # as after training: non-zero output projections
+        torch.nn.init.normal_(block.attention.attn.out_proj.weight, std=0.2)
+    for name, model, joined in (("conv", conv, False), ("attention", attn, True)):
+        x1 = x.clone().requires_grad_(True)
+        model(x1, *args)[:, 1, :, :, 7, 7].sum().backward()  # the wrist view's far corner
+        reach = float(x1.grad[:, 0, :, :, 0, 0].abs().sum())  # from the agentview's opposite corner
+        assert (reach > 0) == joined, (name, reach)
+    save_video_model(tmp_path / "old.pt", conv)
+    blob = torch.load(tmp_path / "old.pt", weights_only=False)
+    del blob["config"]["attention_heads"]  # a checkpoint saved before the field existed
+    torch.save(blob, tmp_path / "old.pt")
+    loaded, _ = load_video_model(tmp_path / "old.pt")
+    assert loaded.cfg.attention_heads is None
+    torch.testing.assert_close(loaded(x, *args), conv(x, *args))
 
 
 class _Stop(Exception):
@@ -222,6 +253,28 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
         assert "action" not in ds.features and "observation.state" not in ds.features
         assert ds.num_episodes == len(kept) and ds.fps == 5
     assert (syn / "contact_sheet.png").exists() and len(list((syn / "previews").glob("*.mp4"))) == 2
+
+
+def test_grounded_base_pretrains_on_play_maps_and_fine_tunes_without_new_channels(smoke_synth, capsys):
+    """worldmodel.base_grounding=true: the base reads grounding maps from pretraining on, and fine-tuning keeps
+    its weights for them instead of adding zero-initialised ones."""
+    from dreamfoca.artifacts import Pretrain
+    from dreamfoca.worldmodel.checkpoint import load_video_model
+    from dreamfoca.worldmodel.grounding import CHANNELS
+
+    outputs = smoke_synth
+    args = ["stage=finetune_video", "profile=smoke", "worldmodel.base_grounding=true"]
+    assert main([*args, f"outputs={outputs}"]) == 0
+    pre, ft = (stage_dir(args, s, outputs) for s in ("pretrain", "finetune_video"))
+    assert pre != stage_dir(args[:2], "pretrain", outputs)  # its own base, beside the default one
+    base = Pretrain(pre).video_base()
+    assert base.cfg.grounding_channels == CHANNELS
+    c = base.cfg.latent_channels
+    assert base.stem.weight[:, 2 * c: 2 * c + 2 * CHANNELS].abs().sum() > 0  # pretraining learned to read them
+    tuned, _ = load_video_model(ft / "video.pt")
+    assert tuned.cfg.grounding_channels == CHANNELS and tuned.stem.weight.shape == base.stem.weight.shape
+    assert main([*args, "worldmodel.grounding=false", f"outputs={outputs}"]) == 2
+    assert "worldmodel.grounding" in capsys.readouterr().err
 
 
 def test_dataset_without_images_is_a_clear_error(tmp_path):

@@ -139,6 +139,9 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.finetune_steps": POS, "worldmodel.finetune_lr": positive, "worldmodel.sample_steps": POS,
     "worldmodel.guidance": NONNEG, "worldmodel.heldout_per_task": POS, "worldmodel.heldout_seed_start": NONNEG,
     "worldmodel.eval_keyframes": POS,
+    "worldmodel.attention_heads": lambda v: None if v is None or (isinstance(v, int) and v >= 1)
+    else "must be a positive integer (heads), or null for none",
+    "worldmodel.base_grounding": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "synthesize.source": one_of("worldmodel", "oracle"),
     "synth.novel_tasks": _novel,
     "synth.rollouts_per_episode": POS, "synth.max_keyframes": POS, "synth.batch": POS, "synth.previews": NONNEG,
@@ -182,6 +185,8 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
             bad.append(("ablate.regimes", f"a subset of demos.regimes {regimes} ({g} is not in it)"))
     if cfg.policy.execute > cfg.policy.chunk:
         bad.append(("policy.execute", f"at most policy.chunk={cfg.policy.chunk} (actions executed per chunk)"))
+    if cfg.worldmodel.base_grounding and not cfg.worldmodel.grounding:
+        bad.append(("worldmodel.grounding", "true when worldmodel.base_grounding is (fine-tuning reads the maps)"))
     if cfg.idm.horizon % cfg.worldmodel.stride:
         bad.append(("idm.horizon", f"a multiple of worldmodel.stride={cfg.worldmodel.stride}"))
     return bad

@@ -13,5 +13,9 @@ def save_video_model(path: Path, model: VideoModel, extra: dict | None = None) -
     return save_checkpoint(path, "video_model", asdict(model.cfg), model.state_dict(), extra)
 
 
+# config fields a checkpoint may predate, with the value that reproduces the model it was saved from
+ADDED_FIELDS = {"attention_heads": None}
+
+
 def load_video_model(path: Path) -> tuple[VideoModel, dict]:
-    return load_module(path, "video_model", lambda cfg: VideoModel(VideoModelConfig(**cfg)))
+    return load_module(path, "video_model", lambda cfg: VideoModel(VideoModelConfig(**{**ADDED_FIELDS, **cfg})))

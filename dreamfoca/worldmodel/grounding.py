@@ -55,24 +55,30 @@ def _object_map(frame: np.ndarray, name: str, camera: str, grid: int) -> np.ndar
     return box_coverage(found.box, grid) if found is not None else np.zeros((grid, grid), np.float32)
 
 
-def instruction_maps(first: dict[str, np.ndarray], instruction: str, scene: tuple[SceneObject, ...],
-                     grid: int) -> torch.Tensor:
-    """(2 views, CHANNELS, grid, grid) from each view's first frame (RGB uint8): zeros where nothing is seen.
-
-    Raises `InstructionError` (naming the instruction and the suite's grammar) for text it cannot read.
-    """
-    goals = parse_instruction(instruction, scene)[:MAX_SUBGOALS]
+def goal_maps(first: dict[str, np.ndarray], goals, grid: int) -> torch.Tensor:
+    """(2 views, CHANNELS, grid, grid) for sub-goals (`SubGoal`s, the first MAX_SUBGOALS) from each view's first
+    frame (RGB uint8): per sub-goal its object's box, and its target's (an object's box, or a table region's in
+    the agentview; none for a reach or a lift); zeros where nothing is seen."""
     out = np.zeros((len(CAMERAS), CHANNELS, grid, grid), np.float32)
     for v, cam in enumerate(CAMERAS):
         frame = first[cam]
-        for g, goal in enumerate(goals):
+        for g, goal in enumerate(goals[:MAX_SUBGOALS]):
             out[v, 2 * g] = _object_map(frame, goal.obj, cam, grid)
-            if goal.kind == "push":
+            if goal.target in REGIONS:
                 if cam == "agentview":  # the wrist camera sees no fixed table region
                     out[v, 2 * g + 1] = box_coverage(np.array(region_box(goal.target)), grid)
-            else:
+            elif goal.target:
                 out[v, 2 * g + 1] = _object_map(frame, goal.target, cam, grid)
     return torch.from_numpy(out)
+
+
+def instruction_maps(first: dict[str, np.ndarray], instruction: str, scene: tuple[SceneObject, ...],
+                     grid: int) -> torch.Tensor:
+    """`goal_maps` of the sub-goals an instruction says (see there).
+
+    Raises `InstructionError` (naming the instruction and the suite's grammar) for text it cannot read.
+    """
+    return goal_maps(first, parse_instruction(instruction, scene), grid)
 
 
 def episode_maps(ep, instruction: str, grid: int) -> torch.Tensor:

@@ -7,6 +7,9 @@ added to the conditioning frame (chunk chaining conditions on generated frames, 
 Both views are processed as one batch with shared weights; each view also sees the other view's first frame.
 With `grounding_channels` > 0 each view also sees both views' instruction grounding maps (where the objects
 the instruction names are, see `grounding.py`); they are dropped together with the text for guidance.
+With `attention_heads` each block also runs self-attention over the cells of both views together, so a cell
+where the gripper is can read where the grounded object is however far apart they are (convolutions alone
+must relay that across the grid, layer by layer).
 """
 
 from __future__ import annotations
@@ -25,13 +28,14 @@ from dreamfoca.worldmodel.text import make_text_encoder
 @dataclass(frozen=True, kw_only=True)
 class VideoModelConfig(FromConfig):
     """latent_channels: C of V's patch grid (vision.channels). keyframes: K keyframes predicted per chunk. stride:
-    dataset frames between keyframes. hidden, blocks: the denoiser's width and depth (all worldmodel.*). The
-    rest are constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on every conv,
-    grounding_channels > 0 reads per-view instruction grounding maps as extra input channels."""
+    dataset frames between keyframes. hidden, blocks: the denoiser's width and depth. attention_heads: heads of a
+    self-attention layer over both views' cells in every block, None for none (all worldmodel.*). The rest are
+    constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on every conv (attention layers
+    stay frozen), grounding_channels > 0 reads per-view instruction grounding maps as extra input channels."""
 
     YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
                                       "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
-                                      "blocks": "worldmodel.blocks"}
+                                      "blocks": "worldmodel.blocks", "attention_heads": "worldmodel.attention_heads"}
 
     latent_channels: int
     grid: int = 8
@@ -39,11 +43,17 @@ class VideoModelConfig(FromConfig):
     stride: int
     hidden: int
     blocks: int
+    attention_heads: int | None
     text_dim: int = 64
     text_encoder: str = "hashed_bag"
     cond_dim: int = 128
     lora_rank: int = 0
     grounding_channels: int = 0
+
+    def __post_init__(self) -> None:
+        if self.attention_heads and self.hidden % self.attention_heads:
+            raise ValueError(f"worldmodel.attention_heads={self.attention_heads} must divide "
+                             f"worldmodel.hidden={self.hidden}")
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -69,22 +79,45 @@ class LoRAConv2d(nn.Module):
         return self.base(x) + self.up(self.down(x))
 
 
+class CellAttention(nn.Module):
+    """Pre-norm self-attention over the cells of all views of a sample, with a learned embedding per (view,
+    cell); its output projection starts at zero, so the block starts as its convolutional part alone."""
+
+    def __init__(self, channels: int, heads: int, views: int, grid: int):
+        super().__init__()
+        self.norm = nn.LayerNorm(channels)
+        self.pos = nn.Parameter(torch.randn(views * grid * grid, channels) * 0.02)
+        self.attn = nn.MultiheadAttention(channels, heads, batch_first=True)
+        nn.init.zeros_(self.attn.out_proj.weight)
+        nn.init.zeros_(self.attn.out_proj.bias)
+
+    def forward(self, x: torch.Tensor, views: int) -> torch.Tensor:
+        bv, c, h, w = x.shape
+        tokens = x.reshape(bv // views, views, c, h * w).permute(0, 1, 3, 2).reshape(bv // views, views * h * w, c)
+        q = self.norm(tokens) + self.pos
+        out, _ = self.attn(q, q, q, need_weights=False)
+        out = out.reshape(bv // views, views, h * w, c).permute(0, 1, 3, 2).reshape(bv, c, h, w)
+        return x + out
+
+
 class FiLMBlock(nn.Module):
-    def __init__(self, channels: int, cond_dim: int):
+    def __init__(self, channels: int, cond_dim: int, attention: CellAttention | None = None):
         super().__init__()
         self.norm1 = nn.GroupNorm(8, channels)
         self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
         self.norm2 = nn.GroupNorm(8, channels)
         self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
         self.film = nn.Linear(cond_dim, 2 * channels)
+        self.attention = attention
         nn.init.zeros_(self.conv2.weight)
         nn.init.zeros_(self.conv2.bias)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cond: torch.Tensor, views: int = 2) -> torch.Tensor:
         h = self.conv1(torch.nn.functional.silu(self.norm1(x)))
         scale, shift = self.film(cond)[:, :, None, None].chunk(2, dim=1)
         h = torch.nn.functional.silu(self.norm2(h) * (1 + scale) + shift)
-        return x + self.conv2(h)
+        x = x + self.conv2(h)
+        return x if self.attention is None else self.attention(x, views)
 
 
 class VideoModel(nn.Module):
@@ -98,7 +131,10 @@ class VideoModel(nn.Module):
         self.cond = nn.Sequential(nn.Linear(2 * 64 + cfg.text_dim, cfg.cond_dim), nn.SiLU(),
                                   nn.Linear(cfg.cond_dim, cfg.cond_dim))
         self.stem = nn.Conv2d(2 * c + k * c + 2 * cfg.grounding_channels, hdim, 3, padding=1)
-        self.blocks = nn.ModuleList([FiLMBlock(hdim, cfg.cond_dim) for _ in range(cfg.blocks)])
+        self.blocks = nn.ModuleList([
+            FiLMBlock(hdim, cfg.cond_dim,
+                      CellAttention(hdim, cfg.attention_heads, 2, cfg.grid) if cfg.attention_heads else None)
+            for _ in range(cfg.blocks)])
         self.head = nn.Sequential(nn.GroupNorm(8, hdim), nn.SiLU(), nn.Conv2d(hdim, k * c, 3, padding=1))
         if cfg.lora_rank > 0:
             self.add_lora(cfg.lora_rank)
@@ -141,7 +177,7 @@ class VideoModel(nn.Module):
         cond = cond + self.view_emb(torch.arange(views, device=x_tau.device).repeat(b))
         hid = self.stem(inp)
         for block in self.blocks:
-            hid = block(hid, cond)
+            hid = block(hid, cond, views)
         return self.head(hid).reshape(b, views, k, c, h, w)
 
     @torch.no_grad()
