@@ -114,6 +114,8 @@ def main() -> None:
     ap.add_argument("--sample-steps", type=int, help="roll the stage's model out with this many Euler steps per "
                     "chunk instead of worldmodel.sample_steps (a sampling setting the stage was not run with)")
     ap.add_argument("--guidance", type=float, help="likewise for worldmodel.guidance")
+    ap.add_argument("--composite", type=float, help="decode composited onto the real first frame with this change "
+                    "threshold (worldmodel.composite, which synthesize reads; the stage's own figures never are)")
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
     base_args = ["stage=finetune_video", f"profile={args.profile}", f"regime={args.regime}", *args.overrides]
@@ -130,10 +132,11 @@ def main() -> None:
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
     steps = args.sample_steps or w.sample_steps
     guidance = w.guidance if args.guidance is None else args.guidance
-    own_sampling = (steps, guidance) == (w.sample_steps, w.guidance)
+    composite = args.composite if args.composite is not None else w.composite
+    own_sampling = (steps, guidance, composite) == (w.sample_steps, w.guidance, None)
     start = time.time()
     summary, _ = evaluate_heldout({"finetuned": model, "base": pre.video_base()}, pre.vision, held,
-                                  w.eval_keyframes, w.stride, steps, guidance, c.seed)
+                                  w.eval_keyframes, w.stride, steps, guidance, c.seed, composite)
     ceiling = reconstruction_ceiling(pre.vision, held, w.eval_keyframes, w.stride)
     oracle = oracle_ceiling(held, w.eval_keyframes, w.stride, c.sim.image_size, c.sim.max_steps)
     recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
@@ -142,7 +145,8 @@ def main() -> None:
     result = {
         "finetune_video_dir": str(dirs["finetune_video"].relative_to(args.outputs)), "model_hash": model_hash,
         "heldout_episodes": len(held), "horizon_s": round(w.eval_keyframes * w.stride / CONTROL_HZ, 2),
-        "sampling": {"steps": steps, "guidance": guidance, "the_stage's_own": own_sampling},
+        "sampling": {"steps": steps, "guidance": guidance, "composite": composite,
+                     "the_stage's_own": own_sampling},
         "gripper_found_share": {n: s["gripper_found_share"] for n, s in summary.items()},
         "gripper_located_share": {n: s["gripper_located_share"] for n, s in summary.items()},
         "psnr_moving_last": {n: s["psnr_moving"][-1] for n, s in summary.items()},

@@ -35,6 +35,7 @@ from dreamfoca.sim.tasks import SCENES, TARGET_TASKS, novel_tasks, novel_variati
 from dreamfoca.vision.encoder import to_tensor, to_uint8
 from dreamfoca.worldmodel.critic import Critic
 from dreamfoca.worldmodel.data import encoded_dataset, first_frames
+from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import instruction_maps
 from dreamfoca.worldmodel.oracle import oracle_video
 from dreamfoca.worldmodel.train import rollout
@@ -139,7 +140,10 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
     batches = [(k, b) for k, b in batches if any(j["id"] in missing for j in b)]
     todo = [j for _, b in batches for j in b]
     firsts = first_frames(demos.dataset, sorted({j["source_episode"] for j in todo})) \
-        if model.cfg.grounding_channels and todo else {}
+        if (model.cfg.grounding_channels or w.composite is not None) and todo else {}
+
+    def first(j: dict, cam: str) -> torch.Tensor | None:
+        return to_tensor(firsts[j["source_episode"]][cam][None])[0] if w.composite is not None else None
 
     def grounding(batch: list[dict]) -> torch.Tensor | None:
         if not model.cfg.grounding_channels:
@@ -155,7 +159,8 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
                       guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch))
         for j, lj in zip(batch, lat, strict=True):
             if j["id"] in missing:
-                frames = {cam: to_uint8(vision.decode(lj[v])) for v, cam in enumerate(CAMERAS)}
+                frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))
+                          for v, cam in enumerate(CAMERAS)}
                 _save_rollout(cache / f"{j['id']}.npz", frames, lj.transpose(0, 1), j, critic)
                 bar.update(1)
     bar.close()
@@ -269,7 +274,7 @@ register(Rule(
         "real first frames and prompts, critic-filtered, as a LeRobot dataset",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "synthesize.source", "synth.rollouts_per_episode",
           "synth.use_variations", "synth.novel_tasks", "synth.max_keyframes", "worldmodel.stride",
-          "worldmodel.sample_steps", "worldmodel.guidance", "critic.threshold"),
+          "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.composite", "critic.threshold"),
     runtime_keys=("synth.batch", "synth.previews"),
     outputs=("dataset", "episodes.jsonl", "all_rollouts.jsonl", "synth_stats.json", "contact_sheet.png", "previews"),
 ))

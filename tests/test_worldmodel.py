@@ -161,6 +161,27 @@ def test_motion_weights_put_the_moving_cell_on_a_par_with_the_static_ones():
     assert torch.all(w == 1.0)  # static cells, and keyframes without motion, weigh 1
 
 
+def test_compositing_keeps_the_real_first_frame_where_the_decoded_video_is_still():
+    from dreamfoca.worldmodel.decoding import composite, decode_rollout
+
+    first = torch.rand(3, 16, 16)
+    decoded = torch.full((3, 3, 16, 16), 0.5)  # a blurred decoder: flat grey, the first frame's detail lost
+    decoded[1:, :, 2:4, 2:4] = 0.9  # something moved into a 2x2 patch
+    out = composite(decoded, first, threshold=0.3)
+    torch.testing.assert_close(out[0], first)
+    far = torch.ones(16, 16, dtype=torch.bool)
+    far[1:5, 1:5] = False  # the patch and its one-pixel dilation
+    torch.testing.assert_close(out[1][:, far], first[:, far])  # still pixels: the sharp real ones
+    torch.testing.assert_close(out[1][:, 2:4, 2:4], decoded[1][:, 2:4, 2:4])  # moved pixels: the decoded ones
+    half = composite(decoded, first, threshold=2.4)  # a change of 1.2 (0.4 x 3 channels) weighs 1/2
+    torch.testing.assert_close(half[2][:, 3, 3], 0.5 * decoded[2][:, 3, 3] + 0.5 * first[:, 3, 3])
+    vision = FrozenVision(vision_cfg())
+    z = vision.encode(torch.rand(2, 3, 64, 64))
+    torch.testing.assert_close(decode_rollout(vision, z, None, None), vision.decode(z))
+    with pytest.raises(ValueError, match="real first frame"):
+        decode_rollout(vision, z, None, 0.3)
+
+
 def test_image_metrics_against_hand_values():
     a = torch.zeros(1, 3, 8, 8)
     b = torch.full((1, 3, 8, 8), 0.1)

@@ -141,6 +141,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.eval_keyframes": POS,
     "worldmodel.attention_heads": lambda v: None if v is None or (isinstance(v, int) and v >= 1)
     else "must be a positive integer (heads), or null for none",
+    "worldmodel.composite": lambda v: None if v is None or positive(v) is None else "must be positive, or null",
     "worldmodel.base_grounding": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "synthesize.source": one_of("worldmodel", "oracle"),
     "synth.novel_tasks": _novel,

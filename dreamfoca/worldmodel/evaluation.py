@@ -16,6 +16,7 @@ from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import FrozenVision, to_tensor, to_uint8
 from dreamfoca.worldmodel.critic import Critic
+from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import VideoModel
@@ -36,8 +37,9 @@ def gripper_agreement(p: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
 
 @torch.no_grad()
 def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episodes, keyframes: int, stride: int,
-                     steps: int, guidance: float, seed: int) -> tuple[dict, dict]:
-    """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0.
+                     steps: int, guidance: float, seed: int, composite: float | None = None) -> tuple[dict, dict]:
+    """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0
+    (composited onto the real first frame with a `composite` threshold, see `decoding`).
 
     `gripper_found` / `gripper_located` (per horizon) and their `_share` (all keyframes) are agentview-only: of
     the keyframes whose real frame shows the gripper (to the grounder), the share where the predicted frame shows
@@ -58,7 +60,7 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         for name, model in models.items():
             lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i,
                           grounding=maps)[0]
-            decoded = torch.stack([vision.decode(lat[v]) for v in range(2)], dim=1)
+            decoded = torch.stack([decode_rollout(vision, lat[v], real[0, v], composite) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
         real_grip = gripper_centroids(to_uint8(real[1:, 0]))  # once per episode, for every model
@@ -99,7 +101,7 @@ def swap_alternative(task_name: str) -> str | None:
 
 @torch.no_grad()
 def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic, keyframes: int, stride: int,
-              steps: int, guidance: float, seed: int) -> dict:
+              steps: int, guidance: float, seed: int, composite: float | None = None) -> dict:
     """Same real first frame, own vs another instruction: do the videos differ and follow their own text?
 
     Each video is judged on both instructions; `instruction_margin` is the mean, over both videos of every
@@ -119,7 +121,7 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
             maps = episode_maps(ep, instruction, z0.shape[-1])[None]
             lat = rollout(model, z0, [text], keyframes=horizon, steps=steps, guidance=guidance, seed=seed + i,
                           grounding=maps)[0]
-            videos[name] = to_uint8(vision.decode(lat[0]))
+            videos[name] = to_uint8(decode_rollout(vision, lat[0], real0[0, 0], composite))
         own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
         alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))
         cross_scores.append(critic.instruction_score(videos["own"], alt, scene))
