@@ -23,9 +23,11 @@ import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
+from _bench import REPO
+
 METHODS = "[baseline,igm,foca_imp,foca_dg,foca_full]"
-CELL_STAGES = ("baseline", "foca", "phase1", "phase2", "idm", "igm", "evaluate", "peer", "ablate")  # per cell
+CELL_STAGES = ("baseline", "foca", "phase1", "phase2", "idm", "igm", "evaluate", "peer")  # built per cell
+PER_GRID = CELL_STAGES + ("ablate",)  # what a copied upstream must not hold: the cells and the grid's report
 
 
 def runner(outputs: Path, *args: str) -> float:
@@ -41,7 +43,7 @@ def runner(outputs: Path, *args: str) -> float:
 def cell_stage_seconds(outputs: Path) -> dict[str, float]:
     """`kind/hash` -> the seconds in `done.json` of every cell stage built in `outputs`: where the executors differ."""
     return {f"{d.parent.parent.name}/{d.parent.name}": json.loads(d.read_text())["seconds"]
-            for d in sorted(outputs.glob("*/*/done.json")) if d.parent.parent.name in CELL_STAGES[:-1]}
+            for d in sorted(outputs.glob("*/*/done.json")) if d.parent.parent.name in CELL_STAGES}
 
 
 def main() -> None:
@@ -58,10 +60,9 @@ def main() -> None:
             f"ablate.methods={args.methods}"]
     upstream = work / "upstream"
     if args.upstream is not None:
-        shutil.copytree(args.upstream, upstream, ignore=shutil.ignore_patterns("_locks", *CELL_STAGES))
+        shutil.copytree(args.upstream, upstream, ignore=shutil.ignore_patterns("_locks", *PER_GRID))
     # the shared stages (and nothing of the cells): synthesize pulls play, pretrain, demos, annotate, the video model
     upstream_seconds = runner(upstream, "stage=synthesize", f"profile={args.profile}", f"regime={args.regime}")
-    sys.path.insert(0, str(REPO))
     from dreamfoca.pipeline.config import load_config
 
     if load_config({"profile": args.profile})[0].policy.init == "pretrained":  # the base VLA every cell adapts
