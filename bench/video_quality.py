@@ -13,6 +13,10 @@ world-model quality gates read:
   with a fresh style (speed, hover, noise). It is a perfect world model that samples another plausible future,
   as any generative model does, so its scores are the most a sampled future can agree with the recorded one.
 
+With `--on train` every figure is measured instead on the regime's own demos, the episodes the model was
+fine-tuned on (their recorded first frames, prompts and futures): a model that fails there under-fits rather
+than fails to generalise.
+
 Reads the stage (it must be done); writes nothing into the outputs tree.
 
     python bench/video_quality.py --outputs /work/quick_outputs --profile quick --regime 10 \\
@@ -30,10 +34,14 @@ import numpy as np
 import torch
 
 import stages  # noqa: F401  (registers the stages' rules)
+from dreamfoca.annotate.caption import training_prompt
 from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain
 from dreamfoca.atomic import write_json_atomic
+from dreamfoca.data.frames import episode_slices, load_video_frames
 from dreamfoca.data.grounder import gripper_centroids
 from dreamfoca.data.heldout import heldout_episodes
+from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
+from dreamfoca.data.recording import Episode
 from dreamfoca.pipeline.cli import stage_dir
 from dreamfoca.pipeline.config import load_config
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
@@ -108,6 +116,17 @@ def oracle_ceiling(episodes, keyframes: int, stride: int, image_size: int, max_s
     return _scores(pairs(), keyframes)
 
 
+def training_episodes(demos: Demos, rows: list[dict], regime: list[int]) -> list[tuple[Episode, str, dict]]:
+    """The regime's demos as (episode, the prompt fine-tuning conditioned on, its sections), images only."""
+    ds = open_dataset(demos.dataset, required=[IMAGE_KEY.format(c) for c in CAMERAS], check_videos=False)
+    slices = episode_slices(ds)
+    frames = {c: load_video_frames(ds, IMAGE_KEY.format(c)) for c in CAMERAS}
+    seeds = {r["episode_index"]: r["seed"] for r in demos.rows}
+    return [(Episode(rows[i]["task_name"], rows[i]["task"], seeds[i], True,
+                     images={c: frames[c][slices[i]] for c in CAMERAS}, state=None, action=None, roi={}),
+             training_prompt(rows[i]), rows[i]["sections"]) for i in regime]
+
+
 def main() -> None:
     ap = _bench.tree_parser(__doc__)
     ap.add_argument("--out", type=Path, required=True)
@@ -116,6 +135,8 @@ def main() -> None:
     ap.add_argument("--guidance", type=float, help="likewise for worldmodel.guidance")
     ap.add_argument("--composite", type=float, help="decode composited onto the real first frame with this change "
                     "threshold (worldmodel.composite, which synthesize reads; the stage's own figures never are)")
+    ap.add_argument("--on", choices=("heldout", "train"), default="heldout",
+                    help="the stage's held-out episodes, or the regime's demos the model was fine-tuned on")
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
     base_args = ["stage=finetune_video", f"profile={args.profile}", f"regime={args.regime}", *args.overrides]
@@ -129,11 +150,12 @@ def main() -> None:
     rows = Annotations(dirs["annotate"]).rows
     regime = Demos(dirs["demos"]).regime(c.regime)
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)  # as the stage picks them
-    held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
+    held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps) \
+        if args.on == "heldout" else training_episodes(Demos(dirs["demos"]), rows, regime)
     steps = args.sample_steps or w.sample_steps
     guidance = w.guidance if args.guidance is None else args.guidance
     composite = args.composite if args.composite is not None else w.composite
-    own_sampling = (steps, guidance, composite) == (w.sample_steps, w.guidance, None)
+    own_sampling = (steps, guidance, composite, args.on) == (w.sample_steps, w.guidance, None, "heldout")
     start = time.time()
     summary, _ = evaluate_heldout({"finetuned": model, "base": pre.video_base()}, pre.vision, held,
                                   w.eval_keyframes, w.stride, steps, guidance, c.seed, composite)
@@ -144,7 +166,8 @@ def main() -> None:
     swap = recorded["swap_test"]["finetuned"] if own_sampling else {}  # the stage's, at its own sampling only
     result = {
         "finetune_video_dir": str(dirs["finetune_video"].relative_to(args.outputs)), "model_hash": model_hash,
-        "heldout_episodes": len(held), "horizon_s": round(w.eval_keyframes * w.stride / CONTROL_HZ, 2),
+        "episodes": args.on, "heldout_episodes": len(held),
+        "horizon_s": round(w.eval_keyframes * w.stride / CONTROL_HZ, 2),
         "sampling": {"steps": steps, "guidance": guidance, "composite": composite,
                      "the_stage's_own": own_sampling},
         "gripper_found_share": {n: s["gripper_found_share"] for n, s in summary.items()},
@@ -155,7 +178,7 @@ def main() -> None:
         "ssim_finetuned_minus_copy": round(ft["ssim"][-1] - copy["ssim"][-1], 3),
         "swap_own_instruction_score": swap.get("own_instruction_score"), "swap_margin": swap.get("instruction_margin"),
         "recomputed_equals_recorded": {k: summary["finetuned"][k] == recorded["heldout"]["finetuned"][k]
-                                       for k in ("psnr", "ssim", "psnr_moving")},
+                                       for k in ("psnr", "ssim", "psnr_moving")} if own_sampling else None,
         "vision_reconstruction": _headline(ceiling), "oracle": _headline(oracle),
         "heldout": {**summary, "vision_reconstruction": ceiling, "oracle": oracle},
         "seconds": round(time.time() - start, 1),
