@@ -85,18 +85,21 @@ class CellAttention(nn.Module):
 
     def __init__(self, channels: int, heads: int, views: int, grid: int):
         super().__init__()
+        self.views = views
         self.norm = nn.LayerNorm(channels)
         self.pos = nn.Parameter(torch.randn(views * grid * grid, channels) * 0.02)
         self.attn = nn.MultiheadAttention(channels, heads, batch_first=True)
         nn.init.zeros_(self.attn.out_proj.weight)
         nn.init.zeros_(self.attn.out_proj.bias)
 
-    def forward(self, x: torch.Tensor, views: int) -> torch.Tensor:
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x (B * views, C, h, w), each sample's views consecutive (as `VideoModel` batches them)."""
         bv, c, h, w = x.shape
-        tokens = x.reshape(bv // views, views, c, h * w).permute(0, 1, 3, 2).reshape(bv // views, views * h * w, c)
+        b, v = bv // self.views, self.views
+        tokens = x.reshape(b, v, c, h * w).permute(0, 1, 3, 2).reshape(b, v * h * w, c)
         q = self.norm(tokens) + self.pos
         out, _ = self.attn(q, q, q, need_weights=False)
-        out = out.reshape(bv // views, views, h * w, c).permute(0, 1, 3, 2).reshape(bv, c, h, w)
+        out = out.reshape(b, v, h * w, c).permute(0, 1, 3, 2).reshape(bv, c, h, w)
         return x + out
 
 
@@ -112,12 +115,12 @@ class FiLMBlock(nn.Module):
         nn.init.zeros_(self.conv2.weight)
         nn.init.zeros_(self.conv2.bias)
 
-    def forward(self, x: torch.Tensor, cond: torch.Tensor, views: int = 2) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
         h = self.conv1(torch.nn.functional.silu(self.norm1(x)))
         scale, shift = self.film(cond)[:, :, None, None].chunk(2, dim=1)
         h = torch.nn.functional.silu(self.norm2(h) * (1 + scale) + shift)
         x = x + self.conv2(h)
-        return x if self.attention is None else self.attention(x, views)
+        return x if self.attention is None else self.attention(x)
 
 
 class VideoModel(nn.Module):
@@ -177,7 +180,7 @@ class VideoModel(nn.Module):
         cond = cond + self.view_emb(torch.arange(views, device=x_tau.device).repeat(b))
         hid = self.stem(inp)
         for block in self.blocks:
-            hid = block(hid, cond, views)
+            hid = block(hid, cond)
         return self.head(hid).reshape(b, views, k, c, h, w)
 
     @torch.no_grad()
