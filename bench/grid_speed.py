@@ -61,7 +61,7 @@ def main() -> None:
     upstream = work / "upstream"
     if args.upstream is not None:
         shutil.copytree(args.upstream, upstream, ignore=shutil.ignore_patterns("_locks", *PER_GRID))
-    # the shared stages (and nothing of the cells): synthesize pulls play, pretrain, demos, annotate, the video model
+    # the shared stages (and nothing of the cells): synthesize pulls play, V, demos, annotate, the video models
     upstream_seconds = runner(upstream, "stage=synthesize", f"profile={args.profile}", f"regime={args.regime}")
     from dreamfoca.pipeline.config import load_config
 

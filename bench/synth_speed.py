@@ -1,9 +1,10 @@
 """Video-model speed on this machine: generated frames/s (both views, decoded to pixels) and training step time.
 
-    python bench/synth_speed.py [--batch 32] [--keyframes 24] [--guidance 1.5] [--checkpoint-dir outputs/...]
+    python bench/synth_speed.py [--batch 32] [--keyframes 24] [--guidance 1.5]
+        [--pretrain-dir outputs/pretrain/<hash> --video-dir outputs/pretrain_video/<hash>]
 
 Speed does not depend on the weights, so by default it times a freshly built model of the default config;
-pass a `pretrain` stage dir to time the trained V and base model instead.
+pass the `pretrain` and `pretrain_video` stage dirs to time the trained V and base model instead.
 """
 
 from __future__ import annotations
@@ -16,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dreamfoca.artifacts import Pretrain, PretrainVideo
 from dreamfoca.pipeline.config import load_config
-from dreamfoca.vision.encoder import FrozenVision, VisionConfig, load_vision
-from dreamfoca.worldmodel.checkpoint import load_video_model
+from dreamfoca.vision.encoder import FrozenVision, VisionConfig
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
 from dreamfoca.worldmodel.train import LatentEpisode, flow_loss, make_batch, rollout
 
@@ -31,12 +32,15 @@ def main() -> None:
     ap.add_argument("--guidance", type=float, nargs="+", default=[1.0, 1.5])
     ap.add_argument("--train-batch", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--checkpoint-dir", default="")
+    ap.add_argument("--pretrain-dir", default="", help="a pretrain stage dir (V)")
+    ap.add_argument("--video-dir", default="", help="a pretrain_video stage dir (the base video model)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    if args.checkpoint_dir:
-        vision = load_vision(Path(args.checkpoint_dir) / "vision.pt")
-        model, _ = load_video_model(Path(args.checkpoint_dir) / "video_base.pt")
+    if bool(args.pretrain_dir) != bool(args.video_dir):
+        raise SystemExit("--pretrain-dir and --video-dir go together (V and the base model trained on it)")
+    if args.pretrain_dir:
+        vision = Pretrain(Path(args.pretrain_dir)).vision
+        model = PretrainVideo(Path(args.video_dir)).load(Pretrain(Path(args.pretrain_dir)).vision_hash)
     else:
         cfg, _ = load_config({})  # default.yaml's sizes, random weights
         vision = FrozenVision(VisionConfig.from_cfg(cfg)).eval()

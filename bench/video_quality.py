@@ -35,7 +35,7 @@ import torch
 
 import stages  # noqa: F401  (registers the stages' rules)
 from dreamfoca.annotate.caption import training_prompt
-from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain
+from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, Pretrain, PretrainVideo
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.frames import episode_slices, load_video_frames
 from dreamfoca.data.grounder import gripper_centroids
@@ -141,7 +141,8 @@ def main() -> None:
     args = ap.parse_args()
     base_args = ["stage=finetune_video", f"profile={args.profile}", f"regime={args.regime}", *args.overrides]
     c, _ = load_config(dict(kv.split("=", 1) for kv in base_args[1:]))
-    dirs = {s: stage_dir(base_args, s, args.outputs) for s in ("pretrain", "demos", "annotate", "finetune_video")}
+    dirs = {s: stage_dir(base_args, s, args.outputs) for s in ("pretrain", "pretrain_video", "demos", "annotate",
+                                                                "finetune_video")}
     if not (dirs["finetune_video"] / "done.json").exists():
         raise SystemExit(f"not built yet: {dirs['finetune_video']}; run stage=finetune_video first")
     w = c.worldmodel
@@ -157,7 +158,8 @@ def main() -> None:
     composite = args.composite if args.composite is not None else w.composite
     own_sampling = (steps, guidance, composite, args.on) == (w.sample_steps, w.guidance, None, "heldout")
     start = time.time()
-    summary, _ = evaluate_heldout({"finetuned": model, "base": pre.video_base()}, pre.vision, held,
+    base = PretrainVideo(dirs["pretrain_video"]).load(pre.vision_hash)
+    summary, _ = evaluate_heldout({"finetuned": model, "base": base}, pre.vision, held,
                                   w.eval_keyframes, w.stride, steps, guidance, c.seed, composite)
     ceiling = reconstruction_ceiling(pre.vision, held, w.eval_keyframes, w.stride)
     oracle = oracle_ceiling(held, w.eval_keyframes, w.stride, c.sim.image_size, c.sim.max_steps)

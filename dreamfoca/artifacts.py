@@ -42,8 +42,7 @@ class Artifact:
 
 
 class Pretrain(Artifact):
-    """Stage `pretrain`: the frozen encoder V (computing on `device`; it takes and gives tensors on any device)
-    and the base video model."""
+    """Stage `pretrain`: the frozen encoder V (computing on `device`; it takes and gives tensors on any device)."""
 
     def __init__(self, root: Path, device: str = "cpu"):
         super().__init__(root)
@@ -57,13 +56,17 @@ class Pretrain(Artifact):
     def vision_hash(self) -> str:
         return self.json("metrics.json")["vision_hash"]
 
-    def video_base(self):
-        """The base video model, checked against V."""
+
+class PretrainVideo(Artifact):
+    """Stage `pretrain_video`: the base video model."""
+
+    def load(self, vision_hash: str):
+        """The base video model, checked against the V it is used with."""
         from dreamfoca.worldmodel.checkpoint import load_video_model
 
         path = self.root / "video_base.pt"
         model, extra = load_video_model(path)
-        require_same_vision(extra, self.vision_hash, path, "pretrain")
+        require_same_vision(extra, vision_hash, path, "pretrain_video")
         return model
 
 

@@ -11,5 +11,6 @@ from stages import (  # noqa: F401
     play,
     policy,
     pretrain,
+    pretrain_video,
     synthesize,
 )

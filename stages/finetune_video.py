@@ -15,7 +15,7 @@ import torch
 from PIL import Image
 
 from dreamfoca.annotate.caption import training_prompt
-from dreamfoca.artifacts import Annotations, Demos, Pretrain
+from dreamfoca.artifacts import Annotations, Demos, Pretrain, PretrainVideo
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.plots import loss_curves, metric_lines
@@ -36,7 +36,8 @@ def run(ctx: StageContext) -> None:
     w = c.worldmodel
     torch.manual_seed(c.seed)
     pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
-    vision, vision_hash, base = pre.vision, pre.vision_hash, pre.video_base()
+    vision, vision_hash = pre.vision, pre.vision_hash
+    base = PretrainVideo(ctx.inputs["pretrain_video"]).load(vision_hash)
     demos = Demos(ctx.inputs["demos"])
     regime = demos.regime(c.regime)
     rows = Annotations(ctx.inputs["annotate"]).rows
@@ -95,7 +96,7 @@ def run(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="finetune_video", run=run, needs=("pretrain", "demos", "annotate"), version="3",
+    name="finetune_video", run=run, needs=("pretrain", "pretrain_video", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
           "worldmodel.grounding", "worldmodel.motion_weight",

@@ -90,8 +90,8 @@ def test_the_expert_solves_pretraining_tasks_of_every_kind(task):
 
 def test_the_base_vla_pretrains_on_the_multitask_suite(tmp_path):
     """`stage=pretrain_policy profile=smoke play.tasks=multitask`: the play stage records every pretraining task
-    (each in its own scene, the expert succeeding), V and the video model pretrain on it, and the base VLA
-    trains on all of its episodes."""
+    (each in its own scene, the expert succeeding), V pretrains on it, and the base VLA trains on all of its
+    episodes."""
     args = ["stage=pretrain_policy", "profile=smoke", "play.tasks=multitask"]
     assert main([*args, f"outputs={tmp_path}"]) == 0
     rows = Suite(stage_dir(args, "play", tmp_path)).rows

@@ -221,6 +221,20 @@ def test_train_seed_varies_the_training_stages_and_shares_every_upstream():
     assert glob["demos"] != null["demos"] and glob["pretrain"] != null["pretrain"]
 
 
+def test_a_video_model_change_leaves_v_and_every_policy_of_it_where_they_are():
+    """V and the base video model are separate stages: a base video model variant re-keys the video chain (and
+    what reads its videos) but not V, the base VLA or a policy trained on real demos only."""
+    for target in ("evaluate", "synthesize"):
+        before, after = _hashes({}, target), _hashes({"worldmodel.pretrain_steps": "7"}, target)
+        moved = {n for n in before if before[n] != after[n]}
+        assert moved == (set() if target == "evaluate" else {"pretrain_video", "finetune_video", "synthesize"})
+    dg, dg7 = _hashes({"evaluate.policy": "phase2"}, "evaluate"), \
+        _hashes({"evaluate.policy": "phase2", "worldmodel.pretrain_steps": "7"}, "evaluate")
+    assert {n for n in dg if dg[n] != dg7[n]} == {"pretrain_video", "finetune_video", "synthesize", "phase1",
+                                                  "phase2", "evaluate"}
+    assert "pretrain_video" not in _hashes({"evaluate.policy": "baseline"}, "evaluate")
+
+
 def test_a_null_key_hashes_like_an_absent_one():
     rule = dag.Rule("r", lambda ctx: None, keys=("seed", "train_seed"))
     without = dag.Rule("r", lambda ctx: None, keys=("seed",))

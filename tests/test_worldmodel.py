@@ -251,10 +251,15 @@ def test_critic_reads_the_goal_from_real_final_frames():
 def test_pretrain_finetune_synthesize_chain(smoke_synth):
     outputs = smoke_synth
     smoke = ["stage=synthesize", "profile=smoke"]
-    pre, ft, syn = (stage_dir(smoke, s, outputs) for s in ("pretrain", "finetune_video", "synthesize"))
+    pre, base, ft, syn = (stage_dir(smoke, s, outputs)
+                          for s in ("pretrain", "pretrain_video", "finetune_video", "synthesize"))
     pm = json.loads((pre / "metrics.json").read_text())
     assert set(pm["vision_recon_psnr_heldout"]) == {"agentview", "wrist"}
-    assert not list(pre.glob("*state.pt")) + list(ft.glob("*state.pt"))  # the models supersede the resume states
+    bm = json.loads((base / "metrics.json").read_text())
+    assert bm["vision_hash"] == pm["vision_hash"] and bm["heldout_episodes"] == pm["heldout_episodes"] > 0
+    assert np.isfinite(bm["val_loss"])
+    # the models supersede the resume states
+    assert not list(pre.glob("*state.pt")) + list(base.glob("*state.pt")) + list(ft.glob("*state.pt"))
     fm = json.loads((ft / "metrics.json").read_text())
     assert set(fm["heldout"]) == {"finetuned", "base", "copy_first_frame"}
     assert all(len(v["psnr_moving"]) == len(v["gripper_found"]) == 4 for v in fm["heldout"].values())
@@ -279,16 +284,17 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
 def test_grounded_base_pretrains_on_play_maps_and_fine_tunes_without_new_channels(smoke_synth, capsys):
     """worldmodel.base_grounding=true: the base reads grounding maps from pretraining on, and fine-tuning keeps
     its weights for them instead of adding zero-initialised ones."""
-    from dreamfoca.artifacts import Pretrain
+    from dreamfoca.artifacts import Pretrain, PretrainVideo
     from dreamfoca.worldmodel.checkpoint import load_video_model
     from dreamfoca.worldmodel.grounding import CHANNELS
 
     outputs = smoke_synth
     args = ["stage=finetune_video", "profile=smoke", "worldmodel.base_grounding=true"]
     assert main([*args, f"outputs={outputs}"]) == 0
-    pre, ft = (stage_dir(args, s, outputs) for s in ("pretrain", "finetune_video"))
-    assert pre != stage_dir(args[:2], "pretrain", outputs)  # its own base, beside the default one
-    base = Pretrain(pre).video_base()
+    pre, video, ft = (stage_dir(args, s, outputs) for s in ("pretrain", "pretrain_video", "finetune_video"))
+    assert video != stage_dir(args[:2], "pretrain_video", outputs)  # its own base, beside the default one
+    assert pre == stage_dir(args[:2], "pretrain", outputs)  # on the same V
+    base = PretrainVideo(video).load(Pretrain(pre).vision_hash)
     assert base.cfg.grounding_channels == CHANNELS
     c = base.cfg.latent_channels
     assert base.stem.weight[:, 2 * c: 2 * c + 2 * CHANNELS].abs().sum() > 0  # pretraining learned to read them

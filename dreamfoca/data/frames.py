@@ -43,3 +43,10 @@ def load_video_frames(ds, key: str) -> np.ndarray:
 
 def episode_slices(ds) -> list[slice]:
     return [slice(int(e["dataset_from_index"]), int(e["dataset_to_index"])) for e in ds.meta.episodes]
+
+
+def pretrain_heldout(n_episodes: int) -> tuple[list[int], list[int]]:
+    """(train, held-out) episode indices of the play suite: every tenth episode is held out from both V and the
+    base video model, for their metrics."""
+    val = [i for i in range(n_episodes) if i % 10 == 9] or [n_episodes - 1]
+    return [i for i in range(n_episodes) if i not in val] or val, val
