@@ -20,7 +20,8 @@ from tqdm import tqdm
 
 from dreamfoca.artifacts import Evaluation
 from dreamfoca.atomic import write_json_atomic, write_text_atomic
-from dreamfoca.eval.report import bar_plots, render_report, write_results_csv
+from dreamfoca.data.regimes import regime_size
+from dreamfoca.eval.report import bar_plots, regime_curve, render_report, write_results_csv
 from dreamfoca.pipeline.config import ConfigError, closest, training_seed
 from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, build_seconds, done_record, plan, register
 from dreamfoca.pipeline.executor import Cell, run_cells
@@ -172,6 +173,9 @@ def run(ctx: StageContext) -> None:
     labels = {m: METHODS[m][0] for m in methods}
     write_results_csv(rows, ctx.out_dir / "results.csv")
     bar_plots(rows, methods, labels, regimes, ctx.out_dir)
+    if len(regimes) > 1:
+        regime_curve(rows, methods, labels, {g: regime_size(g, c.demos.episodes_per_task) for g in regimes},
+                     ctx.out_dir)
     text = render_report(rows, methods, labels, regimes, cells, trials, PAIRS)
     if novel_cells:  # the same policies on the prompt-only tasks: their own table, paired stats included
         n_rows, n_cells, n_trials = _collect(novel_cells, outputs)

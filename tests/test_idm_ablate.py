@@ -165,6 +165,27 @@ def test_ablate_dry_run_lists_cells_and_seeds_share_the_upstream(smoke_synth, ca
     assert "idm=missing" in next(ln for ln in seed1 if ln.startswith("cell igm"))
 
 
+def test_a_grid_over_regimes_plots_success_against_the_demos_per_task(smoke_synth):
+    """`ablate.regimes=[40,100]`: one cell per regime on the nested demo subsets, and the success-vs-demos
+    curve at each regime's demos per task (what regimes.json holds)."""
+    from dreamfoca.artifacts import Demos
+    from dreamfoca.data.regimes import regime_size
+
+    outputs = smoke_synth
+    args = ["stage=ablate", "profile=smoke", "ablate.methods=[baseline]", "ablate.regimes=[40,100]"]
+    assert main([*args, f"outputs={outputs}"]) == 0
+    ab = stage_dir(args, "ablate", outputs)
+    with open(ab / "results.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert sorted({int(r["regime"]) for r in rows}) == [40, 100] and len(rows) == 2 * 10
+    assert len({r["policy_dir"] for r in rows}) == 2  # a policy per regime
+    demos = Demos(stage_dir(args, "demos", outputs))
+    for g, per_task in ((40, 2), (100, 3)):  # smoke: 3 demos per task
+        assert regime_size(g, 3) == per_task and len(demos.regime(g)) == 10 * per_task
+    assert regime_size(10, 3) == 1 and regime_size(10, 50) == 5
+    assert (ab / "success_vs_demos.png").stat().st_size > 0
+
+
 def test_baseline_scratch_is_the_from_random_init_control_of_a_pretrained_grid(tmp_path):
     """Under policy.init=pretrained, `baseline_scratch` is the same recipe without the base VLA (so no
     pretrain_policy upstream); under scratch it is the baseline's own cell."""

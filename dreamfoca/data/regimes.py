@@ -12,6 +12,11 @@ import math
 import numpy as np
 
 
+def regime_size(percent: int, episodes: int) -> int:
+    """Demos of a task in a regime: `percent` % of its `episodes`, rounded up, at least one."""
+    return max(1, math.ceil(percent / 100 * episodes - 1e-9))
+
+
 def regime_subsets(episodes_by_task: dict[str, list[int]], regimes: list[int], seed: int) -> dict[str, list[int]]:
     """regime (as str) -> sorted dataset episode indices; at least one episode per task."""
     out: dict[str, list[int]] = {str(r): [] for r in regimes}
@@ -19,6 +24,5 @@ def regime_subsets(episodes_by_task: dict[str, list[int]], regimes: list[int], s
         task_seed = int(hashlib.sha256(f"{seed}:{task}".encode()).hexdigest()[:8], 16)
         order = np.random.default_rng(task_seed).permutation(len(indices))
         for r in regimes:
-            k = max(1, math.ceil(r / 100 * len(indices) - 1e-9))
-            out[str(r)] += [indices[i] for i in order[:k]]
+            out[str(r)] += [indices[i] for i in order[:regime_size(r, len(indices))]]
     return {r: sorted(v) for r, v in out.items()}

@@ -171,3 +171,33 @@ def bar_plots(rows: list[dict], methods: list[str], labels: dict[str, str], regi
         ax.legend(fontsize=7)
         ax.set_title(f"per task, regime {g}%")
         _save(fig, out / f"per_task_regime{g}.png")
+
+
+def regime_curve(rows: list[dict], methods: list[str], labels: dict[str, str], demos_per_task: dict[int, int],
+                 out: Path) -> None:
+    """Success against the number of demos per task (the paper's stress test): per method, the mean over seeds
+    of the mean over tasks, with the Wilson 95 % interval of the pooled trials, at each regime."""
+    regimes = sorted(demos_per_task)
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    for m in methods:
+        means = cell_means([r for r in rows if r["method"] == m])
+        mu, lo, hi = [], [], []
+        for g in regimes:
+            cell = [r for r in rows if r["method"] == m and r["regime"] == g]
+            k, n = sum(r["successes"] for r in cell), sum(r["trials"] for r in cell)
+            mu.append(np.mean(list(means.get((m, g), {0: np.nan}).values())))
+            a, b = wilson_interval(k, n) if n else (np.nan, np.nan)
+            lo.append(mu[-1] - a)
+            hi.append(b - mu[-1])
+        x = [demos_per_task[g] for g in regimes]
+        ax.errorbar(x, mu, yerr=[np.clip(lo, 0, None), np.clip(hi, 0, None)], marker="o", capsize=3, label=labels[m])
+    ax.set_xscale("log")
+    ax.set_xticks([demos_per_task[g] for g in regimes],
+                  [f"{demos_per_task[g]}\n({g} %)" for g in regimes])
+    ax.minorticks_off()
+    ax.set_xlabel("demos per task (regime)")
+    ax.set_ylabel("mean success over tasks")
+    ax.set_ylim(0, 1.05)
+    ax.legend(fontsize=7)
+    ax.set_title("success vs demos (Wilson 95 % of the pooled trials)")
+    _save(fig, out / "success_vs_demos.png")
