@@ -72,6 +72,7 @@ worldmodel:            # the video model, in V's latent space
   finetune_steps: 3000
   finetune_lr: 0.0005
   motion_weight: null  # fine-tuning's extra loss weight on the latent cells that move (null: none; see motion_weights)
+  base_motion_weight: null # the same weight in the base video model's pretraining (null: none)
   sample_steps: 8      # Euler steps per chunk
   guidance: 8.0        # classifier-free guidance weight (1 = off); chosen by the critic's kept count on the quick
                        # regime-10 synthesize plan (README, world model section)
