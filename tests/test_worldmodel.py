@@ -281,6 +281,22 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
     assert (syn / "contact_sheet.png").exists() and len(list((syn / "previews").glob("*.mp4"))) == 2
 
 
+def test_a_motion_weighted_base_is_another_base_on_the_same_v(smoke_synth):
+    """worldmodel.base_motion_weight re-keys (and retrains) the base video model only, with the weighted loss."""
+    from dreamfoca.artifacts import Pretrain, PretrainVideo
+
+    outputs = smoke_synth
+    args = ["stage=pretrain_video", "profile=smoke", "worldmodel.base_motion_weight=3"]
+    assert main([*args, f"outputs={outputs}"]) == 0
+    video, plain = stage_dir(args, "pretrain_video", outputs), stage_dir(args[:2], "pretrain_video", outputs)
+    assert video != plain and stage_dir(args, "pretrain", outputs) == stage_dir(args[:2], "pretrain", outputs)
+    v = Pretrain(stage_dir(args, "pretrain", outputs)).vision_hash
+    weighted, unweighted = PretrainVideo(video).load(v), PretrainVideo(plain).load(v)
+    assert weighted.cfg == unweighted.cfg
+    diff = [(a - b).abs().max().item() for a, b in zip(weighted.parameters(), unweighted.parameters(), strict=True)]
+    assert max(diff) > 1e-4  # the same init and batches, another loss
+
+
 def test_grounded_base_pretrains_on_play_maps_and_fine_tunes_without_new_channels(smoke_synth, capsys):
     """worldmodel.base_grounding=true: the base reads grounding maps from pretraining on, and fine-tuning keeps
     its weights for them instead of adding zero-initialised ones."""
