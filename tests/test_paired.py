@@ -84,3 +84,6 @@ def test_report_has_the_paired_table_and_sample_std():
     seeds = [np.mean([r["success_rate"] for r in rows if r["method"] == "foca_imp" and r["seed"] == s])
              for s in range(3)]
     assert f"± {seed_std(seeds):.3f}" in text and seed_std(seeds) == pytest.approx(np.std(seeds, ddof=1))
+    one = render_report([r for r in rows if r["seed"] == 0], ["foca_imp"], labels, [10], [])
+    (row,) = [ln for ln in one.splitlines() if ln.startswith("| FOCA(Imp) |")]
+    assert "±" not in row and f"(s0: {seeds[0]:.3f})" in row  # one seed has no spread to show

@@ -63,7 +63,8 @@ def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], 
             k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
             lo, hi = wilson_interval(k, n)
             listed = ", ".join(f"s{s}: {v:.3f}" for s, v in sorted(seeds.items()))
-            cols.append(f"{np.mean(vals):.3f} ± {seed_std(vals):.3f} [{lo:.2f}, {hi:.2f}] ({listed})")
+            spread = f" ± {seed_std(vals):.3f}" if len(vals) > 1 else ""  # no spread from one seed
+            cols.append(f"{np.mean(vals):.3f}{spread} [{lo:.2f}, {hi:.2f}] ({listed})")
         lines.append(f"| {labels[m]} | " + " | ".join(cols) + " |")
     if trials:
         lines += paired_section(trials, [(a, b) for a, b in pairs if a in methods and b in methods], labels, regimes)
