@@ -179,7 +179,7 @@ def test_a_grid_over_regimes_plots_success_against_the_demos_per_task(smoke_synt
         rows = list(csv.DictReader(f))
     assert sorted({int(r["regime"]) for r in rows}) == [40, 100] and len(rows) == 2 * 10
     assert len({r["policy_dir"] for r in rows}) == 2  # a policy per regime
-    demos = Demos(stage_dir(args, "demos", outputs))
+    demos = Demos(stage_dir(["stage=demos", "profile=smoke"], "demos", outputs))  # the cells' demos
     for g, per_task in ((40, 2), (100, 3)):  # smoke: 3 demos per task
         assert regime_size(g, 3) == per_task and len(demos.regime(g)) == 10 * per_task
     assert regime_size(10, 3) == 1 and regime_size(10, 50) == 5
