@@ -39,8 +39,8 @@ def main() -> None:
     if bool(args.pretrain_dir) != bool(args.video_dir):
         raise SystemExit("--pretrain-dir and --video-dir go together (V and the base model trained on it)")
     if args.pretrain_dir:
-        vision = Pretrain(Path(args.pretrain_dir)).vision
-        model = PretrainVideo(Path(args.video_dir)).load(Pretrain(Path(args.pretrain_dir)).vision_hash)
+        pre = Pretrain(Path(args.pretrain_dir))
+        vision, model = pre.vision, PretrainVideo(Path(args.video_dir)).load(pre.vision_hash)
     else:
         cfg, _ = load_config({})  # default.yaml's sizes, random weights
         vision = FrozenVision(VisionConfig.from_cfg(cfg)).eval()

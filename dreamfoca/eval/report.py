@@ -38,6 +38,12 @@ def seed_std(values: list[float]) -> float:
     return float(np.std(values, ddof=1)) if len(values) > 1 else 0.0
 
 
+def pooled_interval(rows: list[dict], method: str, regime: int) -> tuple[float, float]:
+    """Wilson 95 % interval of every trial of (method, regime), all seeds and tasks pooled."""
+    mine = [r for r in rows if r["method"] == method and r["regime"] == regime]
+    return wilson_interval(sum(r["successes"] for r in mine), sum(r["trials"] for r in mine))
+
+
 def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], regimes: list[int],
                   cells: list[dict], trials: dict[tuple[str, int], Trials] | None = None,
                   pairs: list[tuple[str, str]] = (), title: str = "# dreamfoca ablation") -> str:
@@ -59,9 +65,7 @@ def render_report(rows: list[dict], methods: list[str], labels: dict[str, str], 
                 cols.append("–")
                 continue
             vals = list(seeds.values())
-            mine = [r for r in rows if r["method"] == m and r["regime"] == g]
-            k, n = sum(r["successes"] for r in mine), sum(r["trials"] for r in mine)
-            lo, hi = wilson_interval(k, n)
+            lo, hi = pooled_interval(rows, m, g)
             listed = ", ".join(f"s{s}: {v:.3f}" for s, v in sorted(seeds.items()))
             spread = f" ± {seed_std(vals):.3f}" if len(vals) > 1 else ""  # no spread from one seed
             cols.append(f"{np.mean(vals):.3f}{spread} [{lo:.2f}, {hi:.2f}] ({listed})")
@@ -184,10 +188,8 @@ def regime_curve(rows: list[dict], methods: list[str], labels: dict[str, str], d
         means = cell_means([r for r in rows if r["method"] == m])
         mu, lo, hi = [], [], []
         for g in regimes:
-            cell = [r for r in rows if r["method"] == m and r["regime"] == g]
-            k, n = sum(r["successes"] for r in cell), sum(r["trials"] for r in cell)
             mu.append(np.mean(list(means.get((m, g), {0: np.nan}).values())))
-            a, b = wilson_interval(k, n) if n else (np.nan, np.nan)
+            a, b = pooled_interval(rows, m, g) if means.get((m, g)) else (np.nan, np.nan)
             lo.append(mu[-1] - a)
             hi.append(b - mu[-1])
         x = [demos_per_task[g] for g in regimes]
