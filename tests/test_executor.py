@@ -198,3 +198,19 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
     assert "3 cells, " in log and "stages to build on Ray" in log and "cells done 3 / running 0 / left 0 of 3" in log
     assert "ETA" in log.split("stages to build on Ray")[1].splitlines()[0]  # from the shared stages built before
     assert re.search(r"stages built (\d+) / running 0 / left 0 of \1\n", log)  # the last stage's line
+
+
+def test_a_ray_cluster_started_here_runs_its_workers_at_the_drivers_priority(monkeypatch):
+    """Ray starts workers at niceness 15 by default, which starves a grid beside any other process; the
+    cluster the executor starts on this machine runs them at the driver's niceness instead."""
+    ray = pytest.importorskip("ray")
+    from dreamfoca.pipeline.executor import start_ray
+
+    monkeypatch.delenv("RAY_worker_niceness", raising=False)
+    start_ray("", {})
+    try:
+        # a lambda travels by value: the workers cannot import this test module
+        niceness = ray.remote(lambda: os.nice(0)).options(num_cpus=0)
+        assert ray.get(niceness.remote()) == os.nice(0)
+    finally:
+        ray.shutdown()

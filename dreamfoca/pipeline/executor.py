@@ -183,6 +183,17 @@ def ready_stages(nodes: dict[Path, StageNode], built: set[Path], submitted: set[
     return sorted(ready, key=lambda n: -len(downstream(n.stage.out_dir)))
 
 
+def start_ray(address: str, env: dict[str, str]) -> None:
+    """Connect to the cluster at `address`, or start one on this machine when it is empty. A cluster started
+    here owns the machine: Ray's default worker niceness (15) would starve every stage beside any other process,
+    so its workers run at the driver's priority unless `RAY_worker_niceness` says otherwise."""
+    import ray
+
+    if not address:
+        os.environ.setdefault("RAY_worker_niceness", "0")
+    ray.init(address=address or None, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+
+
 def _run_on_ray(cells: list[Cell], report: Callable[[str], None], register: str, cpus_per_cell: int,
                 gpus_per_cell: float, address: str) -> None:
     import ray
@@ -201,8 +212,7 @@ def _run_on_ray(cells: list[Cell], report: Callable[[str], None], register: str,
     env["PYTHONPATH"] = os.pathsep.join([here, *filter(None, [os.environ.get("PYTHONPATH")])])
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(address=address or None, include_dashboard=False, log_to_driver=False,
-                 runtime_env={"env_vars": env})
+        start_ray(address, env)
     try:
         _submit(nodes, [c for c in cells if c.todo], progress, report, register, cpus_per_cell, gpus_per_cell)
     finally:
