@@ -164,8 +164,10 @@ def run(ctx: StageContext) -> None:
         ctx.logger.info(line)
         tqdm.write(line)
 
+    # a round is one regime's one training seed, every method: a grid stopped part-way leaves whole tables
+    rounds = {key: k for k, key in enumerate(dict.fromkeys((g, seed) for _, g, seed, *_ in grid_cells))}
     run_cells([Cell(f"{m} regime {g} seed {seed}{' novel' if cells is novel_cells else ''}", planned[-1].rule.name,
-                    cfg, planned)
+                    cfg, planned, rounds[g, seed])
                for cells in (grid_cells, novel_cells) for m, g, seed, _, cfg, planned in cells],
               a.executor, report, register="stages", cpus_per_cell=a.cpus_per_cell, gpus_per_cell=a.gpus_per_cell,
               address=c.ray.address)

@@ -101,11 +101,12 @@ def test_a_resumed_stage_counts_the_seconds_of_its_interrupted_attempts(tmp_path
 def test_the_ray_grid_builds_each_missing_stage_once_when_its_needs_are_built(tmp_path):
     """The grid's stage graph for two seeds of baseline, IGM and FOCA(D.G.) from nothing: shared upstream stages
     are one node listing every cell that plans them, a node needs exactly the missing stages its rule reads, and
-    the ready stage with the most stages waiting on it goes first (IDM and phase 1 before a cell's own training)."""
+    one training seed's stages all go before the next seed's, and within a seed the ready stage with the most
+    stages waiting on it goes first (IDM and phase 1 before a cell's own training)."""
     from stages.ablate import grid
 
     cfg, _ = load_config({"profile": "smoke", "seeds": "2", "ablate.methods": "[baseline,igm,foca_dg]"})
-    cells = [Cell(f"{m} {seed}", planned[-1].rule.name, c, planned)
+    cells = [Cell(f"{m} {seed}", planned[-1].rule.name, c, planned, round=seed)
              for m, _, seed, _, c, planned in grid(cfg, tmp_path)]
     nodes = stage_graph(cells)
     planned_dirs = [p.out_dir for c in cells for p in c.planned]
@@ -129,6 +130,9 @@ def test_the_ray_grid_builds_each_missing_stage_once_when_its_needs_are_built(tm
     names = [nodes[d].stage.rule.name for d in order]
     assert names.index("idm") < names.index("baseline") and names.index("phase1") < names.index("baseline")
     assert names[-1] == "evaluate"
+    rounds = [min(c.round for c in nodes[d].cells) for d in order]
+    assert rounds == sorted(rounds) and rounds.count(0) > rounds.count(1) > 0  # seed 0's table (and upstream) first
+    assert order.index(idms[1].stage.out_dir) > max(k for k, r in enumerate(rounds) if r == 0)
 
 
 def _rows(path: Path) -> list[dict]:

@@ -30,12 +30,15 @@ _WORKER_ENV = ("MUJOCO_GL", "HF_HUB_OFFLINE", "HF_HOME", "HF_LEROBOT_HOME", "PYO
 
 @dataclass(eq=False)
 class Cell:
-    """One target to build: a label for progress lines, the target stage, its config, its plan."""
+    """One target to build: a label for progress lines, the target stage, its config, its plan, and its round:
+    the Ray executor finishes the cells of a lower round first (one training seed's whole table before the next
+    seed's), so a grid stopped part-way leaves complete rounds rather than a scatter of cells."""
 
     label: str
     target: str
     cfg: DictConfig
     planned: list[PlannedStage]
+    round: int = 0
 
     @property
     def todo(self) -> list[PlannedStage]:
@@ -167,8 +170,9 @@ def stage_graph(cells: list[Cell]) -> dict[Path, StageNode]:
 
 
 def ready_stages(nodes: dict[Path, StageNode], built: set[Path], submitted: set[Path]) -> list[StageNode]:
-    """The nodes not yet submitted whose needed stages are all built: those with the most stages waiting on
-    them first (the IDM and phase 1 that whole families of cells need), then in plan order."""
+    """The nodes not yet submitted whose needed stages are all built: those of the earliest round first (the
+    lowest of the cells planning them), within a round those with the most stages waiting on them (the IDM and
+    phase 1 that whole families of cells need), then in plan order."""
     below: dict[Path, set[Path]] = {}
 
     def downstream(d: Path) -> set[Path]:
@@ -180,7 +184,7 @@ def ready_stages(nodes: dict[Path, StageNode], built: set[Path], submitted: set[
         return below[d]
 
     ready = [n for d, n in nodes.items() if d not in submitted and n.needs <= built]
-    return sorted(ready, key=lambda n: -len(downstream(n.stage.out_dir)))
+    return sorted(ready, key=lambda n: (min(c.round for c in n.cells), -len(downstream(n.stage.out_dir))))
 
 
 def start_ray(address: str, env: dict[str, str]) -> None:
