@@ -13,7 +13,7 @@ _WORD = re.compile(r"[a-z0-9]+")
 def tokenize(texts: list[str], vocab: int, max_len: int) -> tuple[torch.Tensor, torch.Tensor]:
     """(ids (B, L), valid (B, L) bool). Id 0 is padding; words map to 1..vocab−1 by CRC32.
 
-    Built as Python lists and converted once: element-wise tensor writes cost ~10 ms per training batch."""
+    Built as Python lists and converted once: element-wise tensor writes are slow enough to show in a training step."""
     rows, lengths = [], []
     for text in texts:
         words = _WORD.findall(text.lower())[:max_len] or ["<empty>"]

@@ -2,7 +2,7 @@
 
 A bag-of-words text embedding entering by FiLM tells a conv net *that* a red cube matters, not *where* it
 is, and 5 demos per task do not teach that binding: the fine-tuned model moved whichever cube demos move
-most (measured: own-instruction critic score 0.05, the swap test's other instruction 0.20). The colour
+most (the critic scored its videos higher on a swapped instruction than on their own). The colour
 grounder finds each named object in the real first frame of each view; its box, rasterised onto the
 latent grid as cell coverage, enters the video model as input channels: per sub-goal (first
 MAX_SUBGOALS), one channel for the object to move and one for its target (a receptacle, the base cube, or

@@ -20,8 +20,8 @@ class HashedBagTextEncoder(nn.Module):
     """Two bags: the first sentence (the instruction, by the caption template) and the rest (the setting).
 
     One bag over the whole prompt drowns the 6-10 instruction words in the ~40 words of scene description,
-    and the video model then ignores which object the instruction names (measured: a swapped instruction
-    changed the generated video by < 0.3/255 on average).
+    and the video model then ignores which object the instruction names (a swapped instruction leaves the
+    generated video all but unchanged).
     """
 
     def __init__(self, dim: int = 64, buckets: int = 4096):
