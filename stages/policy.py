@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import torch
 
-from dreamfoca.artifacts import Demos, PolicyArtifact, Pretrain, Synthetic
+from dreamfoca.artifacts import Demos, PolicyArtifact, Pretrain, Suite, Synthetic
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.policy.configuration import FM, FocaConfig, LossSpecError, PolicyConfig, Terms
@@ -49,7 +49,7 @@ def _train(ctx: StageContext, model: VLA, data, terms: Terms, steps: int, extra:
 def run_pretrain_policy(ctx: StageContext) -> None:
     c = ctx.cfg
     pre, inputs = _inputs(ctx)
-    data = inputs.dataset(ctx.inputs["play"] / "dataset")
+    data = inputs.dataset(Suite(ctx.inputs["play"]).dataset)
     torch.manual_seed(c.seed)
     model = VLA(PolicyConfig.for_terms(c, FM))
     set_state_stats(model, data)
