@@ -218,4 +218,3 @@ def test_a_ray_cluster_started_here_runs_its_workers_at_the_drivers_priority(mon
         assert ray.get(niceness.remote()) == os.nice(0)
     finally:
         ray.shutdown()
-        os.environ.pop("RAY_worker_niceness", None)  # what start_ray set; monkeypatch restores a value it removed

@@ -193,9 +193,9 @@ def start_ray(address: str, env: dict[str, str]) -> None:
     so its workers run at the driver's priority unless `RAY_worker_niceness` says otherwise."""
     import ray
 
-    if not address:
-        os.environ.setdefault("RAY_worker_niceness", "0")
-    ray.init(address=address or None, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env})
+    own = {"worker_niceness": 0} if not address and "RAY_worker_niceness" not in os.environ else None
+    ray.init(address=address or None, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env},
+             _system_config=own)
 
 
 def _run_on_ray(cells: list[Cell], report: Callable[[str], None], register: str, cpus_per_cell: int,
