@@ -52,8 +52,8 @@ register(Rule(
     name="evaluate", run=run, needs=("pretrain", "demos"), dynamic_needs=_needs, version="2",
     doc="closed-loop success of evaluate.policy on held-out initial states, per task with Wilson 95% CIs",
     keys=("seed", "train_seed", "sim.image_size", *TrialsConfig.keys(), "evaluate.policy", "evaluate.suite",
-          "synth.novel_tasks",
           "policy.execute", "policy.flow_steps"),
+    dynamic_keys=lambda cfg: ("synth.novel_tasks",) if cfg.evaluate.suite == "novel" else (),
     runtime_keys=("evaluate.envs",),
     outputs=("metrics.json", "trials.csv", "success.png", "videos"),
 ))

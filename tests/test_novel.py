@@ -60,6 +60,12 @@ def test_a_smoke_ablation_learns_novel_tasks_from_their_videos_only(smoke_synth,
         assert metrics["suite"] == "novel" and set(metrics["per_task"]) == set(NOVEL_TASKS)
         target = next(t for t in cells if t["method"] == c["method"] and t is not c)
         assert target["policy_dir"] == c["policy_dir"]  # the same policy, scored on other tasks
+    # a target-task evaluation ignores synth.novel_tasks, so a policy that reads no videos keeps its evaluation
+    baseline = next(c for c in cells if c["method"] == "baseline" and c not in novel_cells)
+    eval_args = ["stage=evaluate", "profile=smoke",
+                 *(f"{k}={'null' if v is None else v}" for k, v in baseline["overrides"].items())]
+    assert stage_dir(eval_args, "evaluate", outputs) == outputs / baseline["evaluate_dir"]
+    assert stage_dir([*eval_args, "synth.novel_tasks=all"], "evaluate", outputs) == outputs / baseline["evaluate_dir"]
     with open(ablate / "results_novel.csv") as f:
         assert {r["task"] for r in csv.DictReader(f)} == set(NOVEL_TASKS)
     report = (ablate / "report.md").read_text()

@@ -235,6 +235,21 @@ def test_a_video_model_change_leaves_v_and_every_policy_of_it_where_they_are():
     assert "pretrain_video" not in _hashes({"evaluate.policy": "baseline"}, "evaluate")
 
 
+def test_novel_tasks_re_key_the_novel_suite_evaluation_and_the_video_chain_only():
+    """A target-task evaluation ignores `synth.novel_tasks` (a key only the novel suite reads): the baseline keeps
+    its evaluation when novel tasks are added, a policy on the videos moves with them, and a novel-suite
+    evaluation follows the list."""
+    novel = {"synth.novel_tasks": "all"}
+    assert _hashes({}, "evaluate") == _hashes(novel, "evaluate")
+    dg, dg_novel = _hashes({"evaluate.policy": "phase2"}, "evaluate"), \
+        _hashes({"evaluate.policy": "phase2", **novel}, "evaluate")
+    assert {n for n in dg if dg[n] != dg_novel[n]} == {"synthesize", "phase1", "phase2", "evaluate"}
+    suite = {"evaluate.suite": "novel"}
+    one = _hashes({**suite, "synth.novel_tasks": "[novel_goal_blue_basket]"}, "evaluate")
+    assert one["evaluate"] != _hashes({**suite, **novel}, "evaluate")["evaluate"]
+    assert one["baseline"] == _hashes({}, "evaluate")["baseline"]
+
+
 def test_a_null_key_hashes_like_an_absent_one():
     rule = dag.Rule("r", lambda ctx: None, keys=("seed", "train_seed"))
     without = dag.Rule("r", lambda ctx: None, keys=("seed",))

@@ -73,7 +73,7 @@ def print_config(rule_name: str, cfg, planned) -> str:
     lines = [f"# stage {rule_name}: {target.out_dir} ({target.status})"]
     if rule.runtime_keys:
         lines.append(f"# runtime (not hashed): {', '.join(rule.runtime_keys)}")
-    lines.append(OmegaConf.to_yaml(select(cfg, [*rule.keys, *rule.runtime_keys])).rstrip())
+    lines.append(OmegaConf.to_yaml(select(cfg, [*rule.keys_for(cfg), *rule.runtime_keys])).rstrip())
     return "\n".join(lines)
 
 

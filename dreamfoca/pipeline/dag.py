@@ -46,6 +46,9 @@ class Rule:
     distributed: bool = False
     # needs that depend on the config (evaluate's policy=..., init=scratch): cfg -> extra/replacement needs
     dynamic_needs: Callable[[DictConfig], tuple[str, ...]] | None = None
+    # keys read only under some configs (evaluate reads synth.novel_tasks on the novel suite alone): cfg -> keys
+    # hashed and shown to the stage beyond `keys`, so a config the stage ignores there re-keys nothing
+    dynamic_keys: Callable[[DictConfig], tuple[str, ...]] | None = None
     # what a dry run of this stage would also run, beyond its needs (ablate: its cells): (cfg, outputs) -> lines
     dry_run_lines: Callable[[DictConfig, Path], list[str]] | None = None
     # checks of the stage's own values (ablate: its method names), run on the whole config when it loads
@@ -53,6 +56,9 @@ class Rule:
 
     def needs_for(self, cfg: DictConfig) -> tuple[str, ...]:
         return self.dynamic_needs(cfg) if self.dynamic_needs is not None else self.needs
+
+    def keys_for(self, cfg: DictConfig) -> tuple[str, ...]:
+        return (*self.keys, *(self.dynamic_keys(cfg) if self.dynamic_keys is not None else ()))
 
 
 @dataclass
@@ -123,7 +129,7 @@ def _drop_nulls(values: Any) -> Any:
 def stage_hash(rule: Rule, cfg: DictConfig, upstream: dict[str, str]) -> str:
     """Of the stage's name, version, declared key values and upstream hashes. A null key hashes like an absent
     one, so adding an optional key (default null) to a stage keeps every existing result valid."""
-    values = _drop_nulls(OmegaConf.to_container(select(cfg, list(rule.keys)), resolve=True))
+    values = _drop_nulls(OmegaConf.to_container(select(cfg, list(rule.keys_for(cfg))), resolve=True))
     files = {f: file_digest(f) for f in rule.files}
     blob = json.dumps({"stage": rule.name, "version": rule.version, "config": values, "upstream": upstream,
                        **({"files": files} if files else {})}, sort_keys=True)
@@ -307,7 +313,7 @@ def sweep_temporaries(out_dir: Path) -> list[Path]:
 def _run_stage(p: PlannedStage, cfg: DictConfig, dirs: dict[str, Path], workers: int, rank: int) -> None:
     needs = p.rule.needs_for(cfg)
     logger = _file_logger(p.out_dir, p.rule.name) if rank == 0 else logging.getLogger(f"dreamfoca.rank{rank}")
-    view = select(cfg, [*p.rule.keys, *p.rule.runtime_keys])
+    view = select(cfg, [*p.rule.keys_for(cfg), *p.rule.runtime_keys])
     tracker = make_tracker(cfg.get("tracking") if rank == 0 else None, p.out_dir.parents[1], p.rule.name, p.hash,
                            OmegaConf.to_container(view, resolve=True))
     from dreamfoca.devices import resolve
@@ -344,7 +350,7 @@ def describe_rules() -> str:
         lines.append(f"{name}: {r.doc}")
         dyn = " (+ depends on the config)" if r.dynamic_needs else ""
         lines.append(f"  needs:   {', '.join(r.needs) or '-'}{dyn}")
-        lines.append(f"  keys:    {', '.join(r.keys) or '-'}")
+        lines.append(f"  keys:    {', '.join(r.keys) or '-'}{' (+ depends on the config)' if r.dynamic_keys else ''}")
         if r.runtime_keys:
             lines.append(f"  runtime: {', '.join(r.runtime_keys)} (not hashed)")
         lines.append(f"  outputs: {', '.join(r.outputs) or '-'}")
