@@ -116,9 +116,10 @@ def _collect(cells: list[tuple], outputs: Path) -> tuple[list[dict], list[dict],
         ev = planned[-1].out_dir
         evaluation = Evaluation(ev)
         metrics = evaluation.metrics
+        policy = _relative(_in_plan(metrics["policy_dir"], planned), outputs)
         trials.setdefault((m, g), {}).update(evaluation.seeded_trials(seed))
         entries.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
-                        "evaluate_dir": _relative(ev, outputs), "policy_dir": _relative(metrics["policy_dir"], outputs),
+                        "evaluate_dir": _relative(ev, outputs), "policy_dir": policy,
                         "trials": metrics["trials"], "successes": metrics["successes"],
                         "stages": [_stage_time(p, outputs) for p in planned]})
         for task, r in metrics["per_task"].items():
@@ -126,7 +127,7 @@ def _collect(cells: list[tuple], outputs: Path) -> tuple[list[dict], list[dict],
                          "successes": r["successes"], "trials": r["trials"],
                          "success_rate": r["success_rate"], "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
                          "evaluate_dir": _relative(ev, outputs),
-                         "policy_dir": _relative(metrics["policy_dir"], outputs)})
+                         "policy_dir": policy})
     return rows, entries, trials
 
 
@@ -141,6 +142,17 @@ def dry_run_lines(c: DictConfig, outputs: Path) -> list[str]:
 def _relative(path: Path | str, outputs: Path) -> str:
     """A stage dir as `<stage>/<hash>`, relative to the outputs root: the same on every machine."""
     return str(Path(path).resolve().relative_to(outputs.resolve()))
+
+
+def _in_plan(recorded: str, planned: list[PlannedStage]) -> Path:
+    """A path an evaluation recorded (absolute, under the outputs root it was built in, which may since have
+    been moved or copied) as the same place under this plan's stage dirs: matched by its `<stage>/<hash>`."""
+    parts = Path(recorded).parts
+    for p in planned:
+        for i in range(len(parts) - 1):
+            if parts[i:i + 2] == (p.rule.name, p.hash):
+                return p.out_dir.joinpath(*parts[i + 2:])
+    raise ValueError(f"{recorded} is in none of the cell's stage dirs; rebuild its evaluation (force=true)")
 
 
 def _stage_time(p: PlannedStage, outputs: Path) -> dict:

@@ -66,6 +66,8 @@ def test_a_smoke_ablation_learns_novel_tasks_from_their_videos_only(smoke_synth,
                  *(f"{k}={'null' if v is None else v}" for k, v in baseline["overrides"].items())]
     assert stage_dir(eval_args, "evaluate", outputs) == outputs / baseline["evaluate_dir"]
     assert stage_dir([*eval_args, "synth.novel_tasks=all"], "evaluate", outputs) == outputs / baseline["evaluate_dir"]
+    # that evaluation was built in the fixture's outputs and copied here: its policy is found under this root
+    assert (outputs / baseline["policy_dir"]).is_dir() and baseline["policy_dir"].startswith("baseline/")
     with open(ablate / "results_novel.csv") as f:
         assert {r["task"] for r in csv.DictReader(f)} == set(NOVEL_TASKS)
     report = (ablate / "report.md").read_text()
