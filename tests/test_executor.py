@@ -182,7 +182,8 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
                         break
             time.sleep(0.01)
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    # at the driver's niceness, as a cluster the executor starts: Ray's default of 15 starves it on a busy machine
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _system_config={"worker_niceness": 0})
     watcher = threading.Thread(target=kill_one_worker_mid_training, daemon=True)
     watcher.start()
     try:
