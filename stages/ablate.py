@@ -116,18 +116,17 @@ def _collect(cells: list[tuple], outputs: Path) -> tuple[list[dict], list[dict],
         ev = planned[-1].out_dir
         evaluation = Evaluation(ev)
         metrics = evaluation.metrics
-        policy = _relative(_in_plan(metrics["policy_dir"], planned), outputs)
+        evaluate_dir, policy = _relative(ev, outputs), _relative(_in_plan(metrics["policy_dir"], planned), outputs)
         trials.setdefault((m, g), {}).update(evaluation.seeded_trials(seed))
         entries.append({"method": m, "regime": g, "seed": seed, "overrides": overrides,
-                        "evaluate_dir": _relative(ev, outputs), "policy_dir": policy,
+                        "evaluate_dir": evaluate_dir, "policy_dir": policy,
                         "trials": metrics["trials"], "successes": metrics["successes"],
                         "stages": [_stage_time(p, outputs) for p in planned]})
         for task, r in metrics["per_task"].items():
             rows.append({"method": m, "regime": g, "seed": seed, "task": task,
                          "successes": r["successes"], "trials": r["trials"],
                          "success_rate": r["success_rate"], "ci95_lo": r["ci95"][0], "ci95_hi": r["ci95"][1],
-                         "evaluate_dir": _relative(ev, outputs),
-                         "policy_dir": policy})
+                         "evaluate_dir": evaluate_dir, "policy_dir": policy})
     return rows, entries, trials
 
 
