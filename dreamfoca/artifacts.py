@@ -37,6 +37,20 @@ class Artifact:
     def json(self, name: str) -> Any:
         return json.loads((self.root / name).read_text())
 
+    @cached_property
+    def done(self) -> dict:
+        """The stage's completion record: its config subset and the upstream dirs it was built from."""
+        return self.json("done.json")
+
+    def upstream(self, stage: str) -> Path:
+        """The `stage` dir this one was built from, looked up beside this one (`<outputs>/<stage>/<hash>`), so
+        an outputs tree that was copied or moved still resolves."""
+        recorded = self.done["upstream"].get(stage)
+        if recorded is None:
+            raise ArtifactError(f"{self.root} was not built from a {stage} stage (its upstream: "
+                                f"{', '.join(self.done['upstream'])}); pass the dir of a stage that was")
+        return self.root.parent.parent / stage / Path(recorded).name
+
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.root})"
 

@@ -5,6 +5,9 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import subprocess
+import sys
+from pathlib import Path
 
 from dreamfoca.artifacts import Evaluation, Synthetic
 from dreamfoca.data.lerobot_io import open_dataset
@@ -73,3 +76,20 @@ def test_a_smoke_ablation_learns_novel_tasks_from_their_videos_only(smoke_synth,
     report = (ablate / "report.md").read_text()
     novel = report[report.index(NOVEL_TITLE):]
     assert "| FOCA(D.G.) | baseline | " in novel and "| FOCA(D.G.) | FOCA(D.G.) oracle videos | " in novel
+    # evaluation videos of chosen trials: the replay reproduces each recorded outcome, and the outputs are untouched
+    igm = next(c for c in novel_cells if c["method"] == "igm")
+    recorded = Evaluation(outputs / igm["evaluate_dir"]).trials()
+    before = sorted(p.relative_to(outputs) for p in outputs.rglob("*"))
+    videos = tmp_path / "videos"
+    script = Path(__file__).resolve().parents[1] / "bench" / "eval_videos.py"
+    subprocess.run([sys.executable, str(script), "--outputs", str(outputs), "--evaluate", igm["evaluate_dir"],
+                    "--successes", "1", "--failures", "1", "--out", str(videos)], check=True)
+    summary = json.loads((videos / "videos.json").read_text())
+    assert summary["policy_dir"] == igm["policy_dir"]
+    wanted = {(t, w) for (t, _), w in recorded.items()}  # every task's outcomes that occurred, one trial each
+    assert {(r["task"], int(r["recorded_success"])) for r in summary["trials"]} == wanted
+    for r in summary["trials"]:
+        assert recorded[r["task"], r["seed"]] == r["recorded_success"] == r["replayed_success"], r
+        assert (videos / r["video"]).stat().st_size > 0
+    assert summary["reproduced"] == len(summary["trials"]) and (videos / "filmstrip.png").exists()
+    assert sorted(p.relative_to(outputs) for p in outputs.rglob("*")) == before

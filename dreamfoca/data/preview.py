@@ -33,6 +33,26 @@ def first_last_montage(episodes: list[Episode], path: Path, title: str = "", sca
         sheet.save(tmp)
 
 
+def filmstrip(rows: list[tuple[str, np.ndarray]], path: Path, title: str = "", frames: int = 8,
+              scale: int = 2) -> None:
+    """One captioned row per (caption, (T, H, W, 3) video): `frames` evenly spaced frames, first and last
+    included."""
+    from PIL import Image, ImageDraw
+
+    h, w = rows[0][1].shape[1:3]
+    pw, ph, cap = w * scale, h * scale, 14
+    sheet = Image.new("RGB", (frames * (pw + 4) + 4, len(rows) * (ph + cap + 4) + 20), "white")
+    draw = ImageDraw.Draw(sheet)
+    draw.text((4, 4), title, fill="black")
+    for r, (caption, video) in enumerate(rows):
+        y = 20 + r * (ph + cap + 4)
+        draw.text((4, y), caption, fill="black")
+        for col, t in enumerate(np.linspace(0, len(video) - 1, frames).round().astype(int)):
+            sheet.paste(Image.fromarray(video[t]).resize((pw, ph), Image.NEAREST), (4 + col * (pw + 4), y + cap))
+    with atomic_path(path, keep_suffix=True) as tmp:
+        sheet.save(tmp)
+
+
 def frame_grid(frames: list[np.ndarray], cols: int) -> np.ndarray:
     """Tile equally sized HWC frames into one image (rows filled left to right)."""
     h, w, c = frames[0].shape

@@ -99,17 +99,23 @@ def plan_trials(suite: Suite, demos: Demos, tasks: dict, cfg: TrialsConfig, rows
     return TrialPlan(trials, horizons, seeds, set(first_seed[: cfg.videos]))
 
 
+def write_trial_videos(trials: list[Trial], out_dir: Path) -> list[Path]:
+    """One agentview | wrist mp4 per recorded trial, named `<task>_seed<seed>_<success|failure>.mp4`."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for t in trials:
+        path = out_dir / f"{t.task}_seed{t.seed}_{'success' if t.success else 'failure'}.mp4"
+        write_preview_mp4({cam: np.stack(t.frames[cam]) for cam in CAMERAS}, path, CONTROL_HZ)
+        paths.append(path)
+    return paths
+
+
 def write_evaluation(out_dir: Path, plan: TrialPlan, title: str, fields: dict) -> dict:
     """metrics.json (per-task successes and Wilson intervals), trials.csv, success.png and the recorded mp4s."""
     trials = plan.trials
     summary = summarise(trials)
     videos = out_dir / "videos"
-    videos.mkdir(exist_ok=True)
-    for i in sorted(plan.record):
-        t = trials[i]
-        outcome = "success" if t.success else "failure"
-        write_preview_mp4({cam: np.stack(t.frames[cam]) for cam in CAMERAS},
-                          videos / f"{t.task}_seed{t.seed}_{outcome}.mp4", CONTROL_HZ)
+    write_trial_videos([trials[i] for i in sorted(plan.record)], videos)
     buf = io.StringIO()
     writer = csv.writer(buf)
     writer.writerow(["task", "seed", "success", "steps"])
