@@ -157,7 +157,7 @@ def _descends_from_us(proc) -> bool:
         return False
 
 
-def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth, tmp_path):
+def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth, tmp_path, monkeypatch):
     """A local 2-CPU Ray cluster runs three cells of the smoke grid (shared stages reused, the cells' own stages
     rebuilt) while one worker is killed mid-training: Ray retries the cell, training resumes from its state,
     and results.csv equals the local executor's at the same torch thread count, every stage dir done."""
@@ -182,8 +182,11 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
                         break
             time.sleep(0.01)
 
-    # at the driver's niceness, as a cluster the executor starts: Ray's default of 15 starves it on a busy machine
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, _system_config={"worker_niceness": 0})
+    from dreamfoca.pipeline.executor import start_ray
+
+    # the executor's own cluster, at the driver's niceness: Ray's default of 15 starves it on a busy machine
+    monkeypatch.delenv("RAY_worker_niceness", raising=False)
+    start_ray("", {}, num_cpus=2)
     watcher = threading.Thread(target=kill_one_worker_mid_training, daemon=True)
     watcher.start()
     try:

@@ -187,15 +187,16 @@ def ready_stages(nodes: dict[Path, StageNode], built: set[Path], submitted: set[
     return sorted(ready, key=lambda n: (min(c.round for c in n.cells), -len(downstream(n.stage.out_dir))))
 
 
-def start_ray(address: str, env: dict[str, str]) -> None:
-    """Connect to the cluster at `address`, or start one on this machine when it is empty. A cluster started
-    here owns the machine: Ray's default worker niceness (15) would starve every stage beside any other process,
-    so its workers run at the driver's priority unless `RAY_worker_niceness` says otherwise."""
+def start_ray(address: str, env: dict[str, str], num_cpus: int | None = None) -> None:
+    """Connect to the cluster at `address`, or start one on this machine when it is empty (with `num_cpus`, all
+    of the machine's when None). A cluster started here owns the machine: Ray's default worker niceness (15)
+    would starve every stage beside any other process, so its workers run at the driver's priority unless
+    `RAY_worker_niceness` says otherwise."""
     import ray
 
     own = {"worker_niceness": 0} if not address and "RAY_worker_niceness" not in os.environ else None
-    ray.init(address=address or None, include_dashboard=False, log_to_driver=False, runtime_env={"env_vars": env},
-             _system_config=own)
+    ray.init(address=address or None, num_cpus=None if address else num_cpus, include_dashboard=False,
+             log_to_driver=False, runtime_env={"env_vars": env}, _system_config=own)
 
 
 def _run_on_ray(cells: list[Cell], report: Callable[[str], None], register: str, cpus_per_cell: int,
