@@ -159,6 +159,8 @@ igm:
   synthetic_fraction: 0.5  # share of each IGM minibatch drawn from the pseudo-labelled synthetic data
   pseudo_source: synthetic # synthetic (the synthesize stage's videos) | real (the IDM's labels of the regime's own
                            # demo videos, at the same keyframe stride: labelling and mixing without new content)
+  replay_filter: null      # true: train only on the videos whose pseudo-actions, replayed open loop in the simulator
+                           # from the video's initial state, achieve its instruction; null: on every labelled video
 
 seeds: 1               # ablate: training seeds seed, seed+1, ... per cell
 ablate:

@@ -20,7 +20,7 @@ from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.data.recording import Episode
 from dreamfoca.eval.plots import loss_curves
-from dreamfoca.eval.replay import ReplayJob, replay_consistency
+from dreamfoca.eval.replay import ReplayJob, replay_success, replay_summary
 from dreamfoca.idm.label import LabellingError, dataset_videos, label_error, label_video, video_seed
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
 from dreamfoca.idm.train import action_error, idm_optimisation, train_idm
@@ -106,31 +106,38 @@ def _label_sources(ctx: StageContext, pre: Pretrain, stride: int):
 
 
 def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
-    """Label every video of `igm.pseudo_source` with the IDM, actions dropped where they were real. Writes
-    `pseudo_dataset` at control rate, each keyframe held over `stride` steps (samples start on keyframes only,
-    see `run_igm`), and measures the labels' replay consistency (`dreamfoca.eval.replay`)."""
+    """Label every video of `igm.pseudo_source` with the IDM, actions dropped where they were real, and replay
+    each video's labels open loop in the simulator (`dreamfoca.eval.replay`). Writes `pseudo_dataset` at
+    control rate, each keyframe held over `stride` steps (samples start on keyframes only, see `run_igm`): every
+    labelled video, or with `igm.replay_filter` only those whose replay achieves their instruction."""
     c = ctx.cfg
     idm, _ = IDMArtifact(ctx.inputs["idm"]).load(pre.vision_hash)
     stride = c.worldmodel.stride
     rows, videos, count = _label_sources(ctx, pre, stride)
-    magnitudes = []
-    replays: list[ReplayJob] = []
+    outcomes: list[tuple[str, bool]] = []
+    speeds: list[float] = []
 
     def episodes():
         for k, lat, frames, roi in videos:
             actions, states = label_video(idm, lat, stride, seed=video_seed(training_seed(c), k))
-            hold = np.minimum(np.arange(len(actions)) // stride, len(lat) - 1)
-            magnitudes.append(float(np.linalg.norm(actions[:, :3], axis=1).mean()))
             r = rows[k]
-            replays.append(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
+            ok = replay_success(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
+            outcomes.append((r["instruction"], ok))
+            if not ok and c.igm.replay_filter:
+                continue
+            hold = np.minimum(np.arange(len(actions)) // stride, len(lat) - 1)
+            speeds.append(float(np.linalg.norm(actions[:, :3], axis=1).mean()))
             yield Episode(task_name=r["source_task"], instruction=r["instruction"], seed=r["seed"], success=True,
                           images={cam: frames[cam][hold] for cam in CAMERAS}, state=states, action=actions,
                           roi={cam: roi[cam][hold] for cam in CAMERAS}, meta={"source_episode": k})
     n = write_dataset(episodes(), ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
                       overwrite=True, total=count, desc="pseudo-labelled dataset")
+    if n == 0:
+        raise LabellingError(f"none of the {len(outcomes)} labelled videos replays to its instruction, so "
+                             "igm.replay_filter=true leaves nothing to train on; set igm.replay_filter=null")
     return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "pseudo_source": c.igm.pseudo_source,
-               "mean_pseudo_speed": float(np.mean(magnitudes)),
-               "replay_consistency": replay_consistency(replays)}
+               "mean_pseudo_speed": float(np.mean(speeds)), "labelled_videos": len(outcomes),
+               "replay_filter": bool(c.igm.replay_filter), "replay_consistency": replay_summary(outcomes)}
 
 
 def run_igm(ctx: StageContext) -> None:
@@ -173,6 +180,7 @@ register(Rule(
     version="4", dynamic_needs=_igm_needs,
     doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
     keys=("seed", "train_seed", "regime", "sim.image_size", *PolicyConfig.keys(), "policy.batch", "policy.lr",
-          "policy.steps", "policy.init", "igm.synthetic_fraction", "igm.pseudo_source", "worldmodel.stride"),
+          "policy.steps", "policy.init", "igm.synthetic_fraction", "igm.pseudo_source", "igm.replay_filter",
+          "worldmodel.stride"),
     runtime_keys=("policy.checkpoint_every",), outputs=("policy.pt", "metrics.json", "loss.png", "pseudo_dataset"),
     distributed=True))

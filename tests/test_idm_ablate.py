@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -251,3 +252,25 @@ def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
     assert real["pseudo_source"] == "real" and real["pseudo_episodes"] == len(json.loads(
         (demos / "regimes.json").read_text())["regimes"]["100"])
     assert real["replay_consistency"]["videos"] == real["pseudo_episodes"]
+
+
+def test_igm_replay_filter_trains_only_on_the_videos_whose_labels_replay(smoke_synth):
+    """`igm.replay_filter=true` on the oracle's videos: every video is labelled and replayed as without it, and
+    the pseudo-labelled dataset keeps exactly the videos whose replay achieved their instruction."""
+    from dreamfoca.data.lerobot_io import open_dataset
+
+    smoke = ["profile=smoke", "synthesize.source=oracle", "igm.pseudo_source=synthetic", f"outputs={smoke_synth}"]
+    plain, filtered = ["stage=igm", *smoke], ["stage=igm", *smoke, "igm.replay_filter=true"]
+    assert main(plain) == 0 and main(filtered) == 0
+    every = json.loads((stage_dir(plain, "igm", smoke_synth) / "metrics.json").read_text())
+    out = stage_dir(filtered, "igm", smoke_synth)
+    kept = json.loads((out / "metrics.json").read_text())
+    assert out != stage_dir(plain, "igm", smoke_synth) and kept["replay_filter"] and not every["replay_filter"]
+    assert kept["replay_consistency"] == every["replay_consistency"]  # the same labels, replayed the same way
+    replay = kept["replay_consistency"]
+    assert kept["labelled_videos"] == replay["videos"] == every["pseudo_episodes"]
+    assert 0 < kept["pseudo_episodes"] == replay["achieved"] < replay["videos"]
+    ds = open_dataset(out / "pseudo_dataset")
+    assert ds.meta.total_episodes == replay["achieved"]
+    per_instruction = Counter(task for tasks in ds.meta.episodes["tasks"] for task in tasks)
+    assert per_instruction == {k: v["achieved"] for k, v in replay["per_instruction"].items() if v["achieved"]}

@@ -48,9 +48,14 @@ def replay_success(job: ReplayJob) -> bool:
 
 def replay_consistency(jobs: Iterable[ReplayJob]) -> dict:
     """The share of videos whose replay achieves their instruction, overall and per instruction."""
+    return replay_summary((job.instruction, replay_success(job)) for job in jobs)
+
+
+def replay_summary(outcomes: Iterable[tuple[str, bool]]) -> dict:
+    """`replay_consistency` of replays already run: (instruction, achieved) per video."""
     per: dict[str, list[bool]] = {}
-    for job in jobs:
-        per.setdefault(job.instruction, []).append(replay_success(job))
+    for instruction, ok in outcomes:
+        per.setdefault(instruction, []).append(ok)
     outcomes = [ok for oks in per.values() for ok in oks]
     return {"videos": len(outcomes), "achieved": int(sum(outcomes)),
             "share": round(sum(outcomes) / len(outcomes), 4) if outcomes else None,

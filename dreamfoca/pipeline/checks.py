@@ -162,6 +162,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "idm.horizon": POS, "idm.objective": one_of("regression", "flow"), "idm.steps": POS, "idm.batch": POS,
     "idm.lr": positive, "idm.heldout_per_task": POS,
     "igm.synthetic_fraction": fraction, "igm.pseudo_source": one_of("synthetic", "real"),
+    "igm.replay_filter": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "seeds": POS,
     "ablate.regimes": lambda v: None if v == [] else _regimes(v),
     "ablate.executor": one_of("local", "ray"), "ablate.cpus_per_cell": POS, "ablate.gpus_per_cell": NONNEG,
