@@ -18,10 +18,17 @@ from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Suite, Synthetic
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import write_dataset
-from dreamfoca.data.recording import Episode
 from dreamfoca.eval.plots import loss_curves
-from dreamfoca.eval.replay import ReplayJob, replay_success, replay_summary
-from dreamfoca.idm.label import LabellingError, dataset_videos, label_error, label_video, video_seed
+from dreamfoca.eval.replay import replay_summary
+from dreamfoca.idm.label import (
+    LabelledVideo,
+    LabellingError,
+    dataset_videos,
+    label_error,
+    label_video,
+    pseudo_episodes,
+    video_seed,
+)
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
 from dreamfoca.idm.train import action_error, idm_optimisation, train_idm
 from dreamfoca.pipeline.config import training_seed
@@ -107,37 +114,28 @@ def _label_sources(ctx: StageContext, pre: Pretrain, stride: int):
 
 def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
     """Label every video of `igm.pseudo_source` with the IDM, actions dropped where they were real, and replay
-    each video's labels open loop in the simulator (`dreamfoca.eval.replay`). Writes `pseudo_dataset` at
-    control rate, each keyframe held over `stride` steps (samples start on keyframes only, see `run_igm`): every
-    labelled video, or with `igm.replay_filter` only those whose replay achieves their instruction."""
+    each video's labels open loop in the simulator. Writes `pseudo_dataset` at control rate, each keyframe held
+    over `stride` steps (samples start on keyframes only, see `run_igm`): every labelled video, or with
+    `igm.replay_filter` only those whose replay achieves their instruction (`pseudo_episodes`)."""
     c = ctx.cfg
     idm, _ = IDMArtifact(ctx.inputs["idm"]).load(pre.vision_hash)
     stride = c.worldmodel.stride
     rows, videos, count = _label_sources(ctx, pre, stride)
-    outcomes: list[tuple[str, bool]] = []
-    speeds: list[float] = []
+    log: list[LabelledVideo] = []
 
-    def episodes():
-        for k, lat, frames, roi in videos:
-            actions, states = label_video(idm, lat, stride, seed=video_seed(training_seed(c), k))
-            r = rows[k]
-            ok = replay_success(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
-            outcomes.append((r["instruction"], ok))
-            if not ok and c.igm.replay_filter:
-                continue
-            hold = np.minimum(np.arange(len(actions)) // stride, len(lat) - 1)
-            speeds.append(float(np.linalg.norm(actions[:, :3], axis=1).mean()))
-            yield Episode(task_name=r["source_task"], instruction=r["instruction"], seed=r["seed"], success=True,
-                          images={cam: frames[cam][hold] for cam in CAMERAS}, state=states, action=actions,
-                          roi={cam: roi[cam][hold] for cam in CAMERAS}, meta={"source_episode": k})
-    n = write_dataset(episodes(), ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
+    def label(k: int, keyframes: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        return label_video(idm, keyframes, stride, seed=video_seed(training_seed(c), k))
+
+    episodes = pseudo_episodes(videos, rows, stride, label, bool(c.igm.replay_filter), log)
+    n = write_dataset(episodes, ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
                       overwrite=True, total=count, desc="pseudo-labelled dataset")
     if n == 0:
-        raise LabellingError(f"none of the {len(outcomes)} labelled videos replays to its instruction, so "
+        raise LabellingError(f"none of the {len(log)} labelled videos replays to its instruction, so "
                              "igm.replay_filter=true leaves nothing to train on; set igm.replay_filter=null")
     return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "pseudo_source": c.igm.pseudo_source,
-               "mean_pseudo_speed": float(np.mean(speeds)), "labelled_videos": len(outcomes),
-               "replay_filter": bool(c.igm.replay_filter), "replay_consistency": replay_summary(outcomes)}
+               "mean_pseudo_speed": float(np.mean([v.speed for v in log if v.kept])), "labelled_videos": len(log),
+               "replay_filter": bool(c.igm.replay_filter),
+               "replay_consistency": replay_summary((v.instruction, v.achieved) for v in log)}
 
 
 def run_igm(ctx: StageContext) -> None:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import json
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -254,23 +253,64 @@ def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
     assert real["replay_consistency"]["videos"] == real["pseudo_episodes"]
 
 
-def test_igm_replay_filter_trains_only_on_the_videos_whose_labels_replay(smoke_synth):
-    """`igm.replay_filter=true` on the oracle's videos: every video is labelled and replayed as without it, and
-    the pseudo-labelled dataset keeps exactly the videos whose replay achieved their instruction."""
-    from dreamfoca.data.lerobot_io import open_dataset
+def test_replay_filter_keeps_exactly_the_videos_whose_labels_replay(smoke_synth):
+    """Known answer: demo videos labelled with the expert's own actions replay to their instruction, the same
+    videos labelled as standing still do not. With the filter only the former become episodes, with their true
+    actions and each keyframe held over the stride; without it every video does. Either way all are logged."""
+    from dreamfoca.artifacts import Demos, Pretrain
+    from dreamfoca.data.frames import load_video_frames
+    from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
+    from dreamfoca.idm.label import dataset_videos, pseudo_episodes
+    from dreamfoca.sim.env import CAMERAS
 
+    args = ["stage=igm", "profile=smoke", f"outputs={smoke_synth}"]
+    demos, pre = Demos(stage_dir(args, "demos", smoke_synth)), Pretrain(stage_dir(args, "pretrain", smoke_synth))
+    ds = open_dataset(demos.dataset, check_videos=False)
+    actions = np.asarray(ds.hf_dataset["action"], dtype=np.float32)
+    bounds = {k: (int(e["dataset_from_index"]), int(e["dataset_to_index"])) for k, e in enumerate(ds.meta.episodes)}
+    rows = {r["episode_index"]: {**r, "source_task": r["task_name"], "demo_seed": int(r["seed"])} for r in demos.rows}
+    picked, stride = list(rows)[:4], 2
+
+    def label(k, keyframes):  # the expert's actions for even videos, standing still for odd ones
+        truth = actions[bounds[k][0]:bounds[k][1]][:(len(keyframes) - 1) * stride + 1]
+        return (truth if k % 2 == 0 else np.zeros_like(truth)), np.zeros_like(truth)
+
+    runs = {}
+    for replay_filter in (True, False):
+        videos = dataset_videos(demos.dataset, pre.vision, pre.vision_hash, smoke_synth / "_cache" / "features", picked,
+                                stride)
+        log = []
+        runs[replay_filter] = list(pseudo_episodes(videos, rows, stride, label, replay_filter, log)), log
+    kept, log = runs[True]
+    assert [v.index for v in log] == picked and [v.achieved for v in log] == [k % 2 == 0 for k in picked]
+    assert [v.kept for v in log] == [v.achieved for v in log] and runs[False][1][0].speed == log[0].speed
+    assert [e.meta["source_episode"] for e in kept] == [k for k in picked if k % 2 == 0]
+    cam = CAMERAS[0]
+    frames = load_video_frames(ds, IMAGE_KEY.format(cam))
+    for e in kept:
+        k = e.meta["source_episode"]
+        lo = bounds[k][0]
+        t = np.arange(len(e.action))
+        assert np.array_equal(e.action, actions[lo:lo + len(t)]) and e.instruction == rows[k]["instruction"]
+        assert np.array_equal(e.images[cam], frames[lo + t // stride * stride])  # keyframes held over the stride
+    everything, every_log = runs[False]
+    assert [e.meta["source_episode"] for e in everything] == picked and all(v.kept for v in every_log)
+    assert [v.achieved for v in every_log] == [v.achieved for v in log]
+
+
+def test_igm_replay_filter_that_keeps_nothing_is_a_one_line_error(smoke_synth, capfd):
+    """At the smoke profile no oracle video's IDM labels replay to its instruction: the filtered stage stops
+    with a one-line error naming the fix and is not marked done; the unfiltered stage is untouched."""
     smoke = ["profile=smoke", "synthesize.source=oracle", "igm.pseudo_source=synthetic", f"outputs={smoke_synth}"]
     plain, filtered = ["stage=igm", *smoke], ["stage=igm", *smoke, "igm.replay_filter=true"]
-    assert main(plain) == 0 and main(filtered) == 0
+    assert main(plain) == 0
     every = json.loads((stage_dir(plain, "igm", smoke_synth) / "metrics.json").read_text())
+    assert every["replay_filter"] is False and every["labelled_videos"] == every["pseudo_episodes"]
+    assert every["replay_consistency"]["achieved"] == 0  # the premise of this test
+    capfd.readouterr()
+    assert main(filtered) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"error: none of the {every['labelled_videos']} labelled videos replays to its instruction, "
+                       "so igm.replay_filter=true leaves nothing to train on; set igm.replay_filter=null")
     out = stage_dir(filtered, "igm", smoke_synth)
-    kept = json.loads((out / "metrics.json").read_text())
-    assert out != stage_dir(plain, "igm", smoke_synth) and kept["replay_filter"] and not every["replay_filter"]
-    assert kept["replay_consistency"] == every["replay_consistency"]  # the same labels, replayed the same way
-    replay = kept["replay_consistency"]
-    assert kept["labelled_videos"] == replay["videos"] == every["pseudo_episodes"]
-    assert 0 < kept["pseudo_episodes"] == replay["achieved"] < replay["videos"]
-    ds = open_dataset(out / "pseudo_dataset")
-    assert ds.meta.total_episodes == replay["achieved"]
-    per_instruction = Counter(task for tasks in ds.meta.episodes["tasks"] for task in tasks)
-    assert per_instruction == {k: v["achieved"] for k, v in replay["per_instruction"].items() if v["achieved"]}
+    assert out != stage_dir(plain, "igm", smoke_synth) and not (out / "done.json").exists()

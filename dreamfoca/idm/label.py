@@ -3,12 +3,14 @@
 Synthetic videos are keyframes every `stride` control steps. Windows start at every keyframe j (control step
 c = j·stride), pair (c, c+H) — both keyframes, so H must be a multiple of the stride — and predict a_c..a_{c+H-1}.
 Each control step's label is the mean over the windows that cover it; windows are processed in start order
-with a noise stream seeded per video, so labels are deterministic.
+with a noise stream seeded per video, so labels are deterministic. `pseudo_episodes` turns labelled videos into
+training episodes, replaying each one's labels in the simulator (`dreamfoca.eval.replay`) on the way.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +18,9 @@ import torch
 
 from dreamfoca.data.frames import load_video_frames
 from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, open_dataset
+from dreamfoca.data.recording import Episode
 from dreamfoca.errors import UserFacingError
+from dreamfoca.eval.replay import ReplayJob, replay_success
 from dreamfoca.idm.model import InverseDynamics
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.vision.encoder import FrozenVision
@@ -104,3 +108,40 @@ def dataset_videos(root: Path, vision: FrozenVision, vision_hash: str, cache: Pa
         rows = np.arange(lo, hi, step)
         yield (k, latents[k][::step], {cam: frames[cam][rows] for cam in CAMERAS},
                {cam: rois[cam][rows] for cam in CAMERAS})
+
+
+Video = tuple[int, torch.Tensor, dict[str, np.ndarray], dict[str, np.ndarray]]  # as `dataset_videos` yields
+
+
+@dataclass(frozen=True)
+class LabelledVideo:
+    """What became of one labelled video: its instruction, whether its labels replayed to it, the labels' mean
+    hand speed |a_xyz| and whether it went into the pseudo-labelled set."""
+
+    index: int
+    instruction: str
+    achieved: bool
+    speed: float
+    kept: bool
+
+
+def pseudo_episodes(videos: Iterable[Video], rows: dict[int, dict], stride: int,
+                    label: Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]], replay_filter: bool,
+                    log: list[LabelledVideo]) -> Iterator[Episode]:
+    """Label each video (`label(index, keyframes) -> (actions, states)` at control rate), replay its labels open
+    loop from its source demo's initial state (row: source_task, demo_seed, instruction, seed) and yield it as an
+    episode, each keyframe held over `stride` control steps: every video, or with `replay_filter` only those
+    whose replay achieves their instruction. Every video, kept or not, is appended to `log`."""
+    for k, lat, frames, roi in videos:
+        actions, states = label(k, lat)
+        r = rows[k]
+        ok = replay_success(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
+        kept = ok or not replay_filter
+        log.append(LabelledVideo(k, r["instruction"], ok, float(np.linalg.norm(actions[:, :3], axis=1).mean()),
+                                 kept))
+        if not kept:
+            continue
+        hold = np.minimum(np.arange(len(actions)) // stride, len(lat) - 1)
+        yield Episode(task_name=r["source_task"], instruction=r["instruction"], seed=r["seed"], success=True,
+                      images={cam: frames[cam][hold] for cam in CAMERAS}, state=states, action=actions,
+                      roi={cam: roi[cam][hold] for cam in CAMERAS}, meta={"source_episode": k})
