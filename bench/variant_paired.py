@@ -1,6 +1,8 @@
 """A config variant against the current config, cell by cell: closed-loop success of each method's ablation cell
 with and without the variant's overrides, and their paired difference on the same trials (plus the variant
-against the reference baseline). `--common` overrides apply to both sides.
+against the reference baseline). `--common` overrides apply to both sides. The bootstrap interval counts trial
+noise only, so each difference also reports the sd of its per-seed values and the training seeds a 3-point
+difference would need (`dreamfoca.eval.paired.seeds_needed`).
 
 It reads cells that are built and builds nothing: run the variant's cells first, e.g.
 `runner.py stage=ablate profile=quick regime=10 ablate.methods=[foca_dg,igm] worldmodel.motion_weight=3`.
@@ -21,7 +23,7 @@ import yaml
 import stages  # noqa: F401  (registers the stages' rules)
 from dreamfoca.artifacts import Evaluation
 from dreamfoca.atomic import write_json_atomic
-from dreamfoca.eval.paired import Trials, paired_difference
+from dreamfoca.eval.paired import Trials, paired_difference, seeds_needed
 from dreamfoca.pipeline.config import load_config, training_seed
 from stages.ablate import cell
 
@@ -37,9 +39,13 @@ def _paired(a: Trials | None, b: Trials | None) -> dict | None:
     if a is None or b is None:
         return None
     p = paired_difference(a, b)
+    tasks = len({k[1] for k in a.keys() & b.keys()})
+    # the interval counts trial noise only; the seed-to-seed spread of a retrained pair shows in these two
+    between = None if p.between_var != p.between_var else round(100 * p.between_var ** 0.5, 1)
     return {"diff_points": round(100 * p.diff, 1), "ci95_points": [round(100 * p.lo, 1), round(100 * p.hi, 1)],
             "verdict": p.verdict, "per_seed_points": {str(k): round(100 * v, 1) for k, v in p.per_seed.items()},
-            "trials": p.trials}
+            "trials": p.trials, "per_seed_sd_points": between,
+            "seeds_for_3_points": seeds_needed(p, 0.03, p.trials // (len(p.per_seed) * tasks), tasks)}
 
 
 def main() -> None:
