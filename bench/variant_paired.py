@@ -15,6 +15,7 @@ A cell not built yet is listed as such.
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import _bench
@@ -39,13 +40,12 @@ def _paired(a: Trials | None, b: Trials | None) -> dict | None:
     if a is None or b is None:
         return None
     p = paired_difference(a, b)
-    tasks = len({k[1] for k in a.keys() & b.keys()})
     # the interval counts trial noise only; the seed-to-seed spread of a retrained pair shows in these two
-    between = None if p.between_var != p.between_var else round(100 * p.between_var ** 0.5, 1)
+    between = None if math.isnan(p.between_var) else round(100 * math.sqrt(p.between_var), 1)
     return {"diff_points": round(100 * p.diff, 1), "ci95_points": [round(100 * p.lo, 1), round(100 * p.hi, 1)],
             "verdict": p.verdict, "per_seed_points": {str(k): round(100 * v, 1) for k, v in p.per_seed.items()},
             "trials": p.trials, "per_seed_sd_points": between,
-            "seeds_for_3_points": seeds_needed(p, 0.03, p.trials // (len(p.per_seed) * tasks), tasks)}
+            "seeds_for_3_points": seeds_needed(p, 0.03, p.trials_per_task, p.tasks)}
 
 
 def main() -> None:

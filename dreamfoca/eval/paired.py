@@ -33,8 +33,14 @@ class Paired:
     hi: float
     per_seed: dict[int, float]   # the difference in mean success over tasks, per training seed
     trials: int                  # paired trials
+    tasks: int                   # tasks the trials cover
     within_var: float            # mean within-stratum variance of the per-trial difference
     between_var: float           # sample variance (ddof = 1) of the per-seed differences; nan for one seed
+
+    @property
+    def trials_per_task(self) -> int:
+        """Paired trials per task and training seed."""
+        return self.trials // max(1, self.tasks * len(self.per_seed))
 
     @property
     def verdict(self) -> str:
@@ -60,7 +66,7 @@ def paired_difference(a: Trials, b: Trials, resamples: int = 10_000, seed: int =
     within = float(np.mean([d.var(ddof=1) if len(d) > 1 else 0.0 for d in diffs]))
     between = float(np.var(list(per_seed.values()), ddof=1)) if len(per_seed) > 1 else float("nan")
     return Paired(diff=float(np.mean([d.mean() for d in diffs])), lo=float(lo), hi=float(hi), per_seed=per_seed,
-                  trials=len(keys), within_var=within, between_var=between)
+                  trials=len(keys), tasks=len({task for _, task in strata}), within_var=within, between_var=between)
 
 
 def seeds_needed(p: Paired, effect: float, trials_per_task: int, tasks: int, z_alpha: float = 1.959964,

@@ -110,9 +110,7 @@ def paired_section(trials: dict[tuple[str, int], Trials], pairs: list[tuple[str,
             if (a, g) not in trials or (b, g) not in trials:
                 continue
             p = paired_difference(trials[(a, g)], trials[(b, g)])
-            tasks = len({k[1] for k in trials[(a, g)]})
-            per_task = p.trials // max(1, tasks * len(p.per_seed))
-            need = [seeds_needed(p, effect, n, tasks) for n in (per_task, 50)]
+            need = [seeds_needed(p, effect, n, p.tasks) for n in (p.trials_per_task, 50)]
             need_s = " / ".join("–" if n is None else str(n) for n in need)
             per_seed = ", ".join(f"s{s}: {100 * v:+.1f}" for s, v in p.per_seed.items())
             lines.append(f"| {labels[a]} | {labels[b]} | {g} | {100 * p.diff:+.1f} | [{100 * p.lo:+.1f}, "

@@ -93,8 +93,11 @@ def label_error(model: InverseDynamics, episodes: list[tuple[torch.Tensor, np.nd
             "magnitude_ratio_xyz": pred_speed / max(true_speed, 1e-8), "stride": stride}
 
 
+Video = tuple[int, torch.Tensor, dict[str, np.ndarray], dict[str, np.ndarray]]  # index, latents, frames, boxes
+
+
 def dataset_videos(root: Path, vision: FrozenVision, vision_hash: str, cache: Path, episodes: list[int] | None,
-                   step: int) -> Iterator[tuple[int, torch.Tensor, dict[str, np.ndarray], dict[str, np.ndarray]]]:
+                   step: int) -> Iterator[Video]:
     """Per episode (index, V latents, frames, boxes) of every `step`-th row: a synthetic set as written (step 1),
     real demo videos at the synthetic videos' keyframe stride."""
     ds = open_dataset(root, required=[IMAGE_KEY.format(cam) for cam in CAMERAS], check_videos=False)
@@ -108,9 +111,6 @@ def dataset_videos(root: Path, vision: FrozenVision, vision_hash: str, cache: Pa
         rows = np.arange(lo, hi, step)
         yield (k, latents[k][::step], {cam: frames[cam][rows] for cam in CAMERAS},
                {cam: rois[cam][rows] for cam in CAMERAS})
-
-
-Video = tuple[int, torch.Tensor, dict[str, np.ndarray], dict[str, np.ndarray]]  # as `dataset_videos` yields
 
 
 @dataclass(frozen=True)
