@@ -1,7 +1,7 @@
 """Video-model speed on this machine: generated frames/s (both views, decoded to pixels) and training step time.
 
     python bench/synth_speed.py [--batch 32] [--keyframes 24] [--guidance 1.5]
-        [--pretrain-dir outputs/pretrain/<hash> --video-dir outputs/pretrain_video/<hash>]
+        [--pretrain-dir outputs/pretrain/<hash> --video-dir outputs/pretrain_video/<hash>] [--out result.json]
 
 Speed does not depend on the weights, so by default it times a freshly built model of the default config;
 pass the `pretrain` and `pretrain_video` stage dirs to time the trained V and base model instead.
@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from dreamfoca.artifacts import Pretrain, PretrainVideo
+from dreamfoca.atomic import write_json_atomic
 from dreamfoca.pipeline.config import load_config
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
@@ -34,6 +35,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--pretrain-dir", default="", help="a pretrain stage dir (V)")
     ap.add_argument("--video-dir", default="", help="a pretrain_video stage dir (the base video model)")
+    ap.add_argument("--out", default="", help="also write the result here (JSON)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if bool(args.pretrain_dir) != bool(args.video_dir):
@@ -78,6 +80,8 @@ def main() -> None:
             times.append(time.perf_counter() - start)
     result["train_step_s"] = round(float(np.median(times)), 4)
     print(json.dumps(result, indent=2))
+    if args.out:
+        write_json_atomic(Path(args.out), result)
 
 
 if __name__ == "__main__":
