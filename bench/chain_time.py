@@ -1,0 +1,59 @@
+"""How long a built chain of stages took: each planned stage's own `done.json` seconds, and their sum.
+
+It reads stages that are built and builds nothing. The seconds are whatever the build met, so time a chain on a
+quiet machine (nothing else on the cores) for a figure worth reporting; `finished` shows when each ran.
+
+    python bench/chain_time.py --outputs /work/quick_outputs --profile quick --regime 10 \\
+        --stages pretrain,pretrain_video,finetune_video,synthesize --out docs/results/chain.json [key=value ...]
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import _bench
+
+import stages  # noqa: F401  (registers the stages' rules)
+from dreamfoca.atomic import write_json_atomic
+from dreamfoca.pipeline import dag
+from dreamfoca.pipeline.config import load_config
+
+
+def chain_seconds(outputs: Path, target: str, names: list[str], overrides: dict[str, str]) -> dict:
+    """{stage: {dir, seconds, finished}} for `names` in `target`'s plan, plus the total; a stage that is not
+    built yet stops with its directory named."""
+    cfg, _ = load_config(overrides)
+    planned = {p.rule.name: p.out_dir for p in dag.plan(target, cfg, outputs)}
+    missing = [n for n in names if n not in planned]
+    if missing:
+        raise SystemExit(f"not in the plan of stage={target}: {', '.join(missing)}")
+    rows = {}
+    for name in names:
+        done = planned[name] / "done.json"
+        if not done.exists():
+            raise SystemExit(f"not built yet: {planned[name]}; run runner.py stage={name} with the same overrides")
+        record = json.loads(done.read_text())
+        rows[name] = {"dir": str(planned[name].relative_to(outputs)), "seconds": record["seconds"],
+                      "finished": record["finished"]}
+    return {"stages": rows, "total_seconds": round(sum(r["seconds"] for r in rows.values()), 1),
+            "total_minutes": round(sum(r["seconds"] for r in rows.values()) / 60, 1)}
+
+
+def main() -> None:
+    ap = _bench.tree_parser(__doc__)
+    ap.add_argument("--stages", required=True, help="comma-separated stage names, upstream of --target or it")
+    ap.add_argument("--target", default="synthesize", help="the stage whose plan names the dirs")
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
+    args = ap.parse_args()
+    overrides = {"profile": args.profile, "regime": str(args.regime),
+                 **dict(kv.split("=", 1) for kv in args.overrides)}
+    result = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides,
+              **chain_seconds(args.outputs, args.target, args.stages.split(","), overrides)}
+    write_json_atomic(args.out, result)
+    print(json.dumps(result, indent=1))
+
+
+if __name__ == "__main__":
+    main()
