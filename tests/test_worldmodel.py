@@ -279,6 +279,20 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
         assert "action" not in ds.features and "observation.state" not in ds.features
         assert ds.num_episodes == len(kept) and ds.fps == 5
     assert (syn / "contact_sheet.png").exists() and len(list((syn / "previews").glob("*.mp4"))) == 2
+    # bench/chain_time.py: the chain's own done.json seconds and their sum; a chain not built is named
+    script, names = REPO / "bench" / "chain_time.py", "pretrain,pretrain_video,finetune_video,synthesize"
+    out = outputs.parent / "chain.json"
+    subprocess.run([sys.executable, str(script), "--outputs", str(outputs), "--profile", "smoke", "--stages", names,
+                    "--out", str(out)], check=True, capture_output=True)
+    chain = json.loads(out.read_text())
+    recorded = {d.parent.name: json.loads((d / "done.json").read_text())["seconds"] for d in (pre, base, ft, syn)}
+    assert {n: r["seconds"] for n, r in chain["stages"].items()} == recorded
+    assert chain["stages"]["synthesize"]["dir"] == str(syn.relative_to(outputs))
+    assert chain["total_seconds"] == round(sum(recorded.values()), 1) > 0
+    other = subprocess.run([sys.executable, str(script), "--outputs", str(outputs), "--profile", "smoke",
+                            "--stages", names, "--out", str(out), "synth.rollouts_per_episode=7"],
+                           capture_output=True, text=True)
+    assert other.returncode != 0 and other.stderr.strip().splitlines()[-1].startswith("not built yet: ")
 
 
 def test_a_motion_weighted_base_is_another_base_on_the_same_v(smoke_synth):
