@@ -42,12 +42,13 @@ def chain_seconds(outputs: Path, target: str, names: list[str], overrides: dict[
 
 def main() -> None:
     ap = _bench.tree_parser(__doc__)
+    ap.set_defaults(regime=None)  # the profile's own regime unless given
     ap.add_argument("--stages", required=True, help="comma-separated stage names, upstream of --target or it")
     ap.add_argument("--target", default="synthesize", help="the stage whose plan names the dirs")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
-    overrides = {"profile": args.profile, "regime": str(args.regime),
+    overrides = {"profile": args.profile, **({} if args.regime is None else {"regime": str(args.regime)}),
                  **dict(kv.split("=", 1) for kv in args.overrides)}
     result = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides,
               **chain_seconds(args.outputs, args.target, args.stages.split(","), overrides)}
