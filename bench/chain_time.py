@@ -1,7 +1,9 @@
 """How long a built chain of stages took: each planned stage's own `done.json` seconds, and their sum.
 
-It reads stages that are built and builds nothing. The seconds are whatever the build met, so time a chain on a
-quiet machine (nothing else on the cores) for a figure worth reporting; `finished` shows when each ran.
+It reads stages that are built and builds nothing. `seconds` is the attempt that finished a stage;
+`build_seconds` adds its interrupted attempts (`dag.build_seconds`), the cost of a build that resumed from a
+resume state, an overcount for one that restarted from nothing. The seconds are whatever the build met, so time
+a chain on a quiet machine (nothing else on the cores) for a figure worth reporting; `finished` shows when each ran.
 
     python bench/chain_time.py --outputs /work/quick_outputs --profile quick --regime 10 \\
         --stages pretrain,pretrain_video,finetune_video,synthesize --out docs/results/chain.json [key=value ...]
@@ -16,28 +18,29 @@ import _bench
 
 import stages  # noqa: F401  (registers the stages' rules)
 from dreamfoca.atomic import write_json_atomic
-from dreamfoca.pipeline import dag
-from dreamfoca.pipeline.config import load_config
+from dreamfoca.pipeline.config import ConfigError, load_config, parse_cli
+from dreamfoca.pipeline.dag import build_seconds, done_record, plan
 
 
 def chain_seconds(outputs: Path, target: str, names: list[str], overrides: dict[str, str]) -> dict:
-    """{stage: {dir, seconds, finished}} for `names` in `target`'s plan, plus the total; a stage that is not
-    built yet stops with its directory named."""
+    """{stage: {dir, seconds, build_seconds, finished}} for `names` in `target`'s plan, plus the totals; a stage
+    that is not built yet stops with its directory named."""
     cfg, _ = load_config(overrides)
-    planned = {p.rule.name: p.out_dir for p in dag.plan(target, cfg, outputs)}
+    planned = {p.rule.name: p for p in plan(target, cfg, outputs)}
     missing = [n for n in names if n not in planned]
     if missing:
         raise SystemExit(f"not in the plan of stage={target}: {', '.join(missing)}")
     rows = {}
     for name in names:
-        done = planned[name] / "done.json"
-        if not done.exists():
-            raise SystemExit(f"not built yet: {planned[name]}; run runner.py stage={name} with the same overrides")
-        record = json.loads(done.read_text())
-        rows[name] = {"dir": str(planned[name].relative_to(outputs)), "seconds": record["seconds"],
-                      "finished": record["finished"]}
-    return {"stages": rows, "total_seconds": round(sum(r["seconds"] for r in rows.values()), 1),
-            "total_minutes": round(sum(r["seconds"] for r in rows.values()) / 60, 1)}
+        p = planned[name]
+        if p.needs_run:
+            raise SystemExit(f"not built yet: {p.out_dir}; run runner.py stage={name} with the same overrides")
+        record = done_record(p.out_dir)
+        rows[name] = {"dir": str(p.out_dir.relative_to(outputs)), "seconds": record["seconds"],
+                      "build_seconds": build_seconds(p.out_dir), "finished": record["finished"]}
+    total = sum(r["seconds"] for r in rows.values())
+    return {"stages": rows, "total_seconds": round(total, 1), "total_minutes": round(total / 60, 1),
+            "total_build_seconds": round(sum(r["build_seconds"] for r in rows.values()), 1)}
 
 
 def main() -> None:
@@ -48,10 +51,13 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
-    overrides = {"profile": args.profile, **({} if args.regime is None else {"regime": str(args.regime)}),
-                 **dict(kv.split("=", 1) for kv in args.overrides)}
-    result = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides,
-              **chain_seconds(args.outputs, args.target, args.stages.split(","), overrides)}
+    try:
+        overrides = {"profile": args.profile, **({} if args.regime is None else {"regime": str(args.regime)}),
+                     **parse_cli(args.overrides)}
+        chain = chain_seconds(args.outputs, args.target, args.stages.split(","), overrides)
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
+    result = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides, **chain}
     write_json_atomic(args.out, result)
     print(json.dumps(result, indent=1))
 
