@@ -141,6 +141,9 @@ class VideoModel(nn.Module):
         self.head = nn.Sequential(nn.GroupNorm(8, hdim), nn.SiLU(), nn.Conv2d(hdim, k * c, 3, padding=1))
         if cfg.lora_rank > 0:
             self.add_lora(cfg.lora_rank)
+        # channels-last weights and activations: oneDNN's convolutions on the small grid run faster in that
+        # layout (bench/synth_speed.py); loading a state dict keeps it
+        self.to(memory_format=torch.channels_last)
 
     def add_lora(self, rank: int) -> None:
         """Freeze every weight and wrap each conv with a LoRA adapter."""
@@ -149,7 +152,7 @@ class VideoModel(nn.Module):
         for module in list(self.modules()):
             for name, child in list(module.named_children()):
                 if isinstance(child, nn.Conv2d) and not isinstance(module, LoRAConv2d):
-                    setattr(module, name, LoRAConv2d(child, rank))
+                    setattr(module, name, LoRAConv2d(child, rank).to(memory_format=torch.channels_last))
 
     def text_embedding(self, prompts: list[str] | None, batch: int) -> torch.Tensor:
         if prompts is None:
@@ -174,7 +177,7 @@ class VideoModel(nn.Module):
         other = z0.flip(1)
         maps = self.grounding_input(grounding, b, h, w, x_tau.device)
         parts = [z0, other, *maps, x_tau.reshape(b, views, k * c, h, w)]
-        inp = torch.cat(parts, dim=2).reshape(b * views, -1, h, w)
+        inp = torch.cat(parts, dim=2).reshape(b * views, -1, h, w).contiguous(memory_format=torch.channels_last)
         base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
         cond = self.cond(base).repeat_interleave(views, dim=0)
         cond = cond + self.view_emb(torch.arange(views, device=x_tau.device).repeat(b))
