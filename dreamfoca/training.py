@@ -3,7 +3,8 @@
 `fit` owns the optimiser (AdamW), the learning-rate schedule, gradient clipping, the non-finite-loss stop,
 progress (tqdm, log lines, an experiment tracker), checkpoint / resume and DistributedDataParallel:
 
-- Resumable: with a `state_path`, every `checkpoint_every` steps the model, optimiser, schedule, step, loss
+- Resumable: with a `state_path`, every `checkpoint_every` steps (and, in a single process, whenever
+  `checkpoint_seconds` have passed since the last one) the model, optimiser, schedule, step, loss
   history and both RNG states go there atomically; a rerun continues from it and ends with the same
   parameters as an uninterrupted run.
 - A non-finite loss stops training with an error naming the step; the last good state is kept.
@@ -37,6 +38,7 @@ from dreamfoca.tracking import Track
 Objective = Callable[[Any], tuple[torch.Tensor, dict[str, torch.Tensor]]]
 SCHEDULES = ("warmup_cosine", "one_cycle")
 RESUME_EVERY = 500  # steps between the resume states of V, the video model and the IDM (a kill loses fewer)
+RESUME_SECONDS = 120.0  # and at most this much training lost to a kill, whatever a step costs
 
 
 class TrainingDiverged(UserFacingError, RuntimeError):
@@ -51,7 +53,9 @@ class Optimisation:
     steps, then cosine decay to 0) or `one_cycle` (torch's OneCycleLR, its warm-up over `warmup` of the steps, with
     momentum cycling). clip: max global gradient norm (None: no clipping). fused: AdamW's fused kernel (the same
     update rule, one kernel per step). weight_decay: AdamW's decoupled decay. checkpoint_every: steps between
-    resume states (with a state path; None: only at the end). log_every: steps between log lines."""
+    resume states (with a state path; None: only at the end). checkpoint_seconds: also write one when this many
+    seconds of training have passed since the last (single process only: under DDP every rank must agree when;
+    None: by steps alone). log_every: steps between log lines."""
 
     steps: int
     lr: float
@@ -61,6 +65,7 @@ class Optimisation:
     fused: bool
     weight_decay: float = 1e-4
     checkpoint_every: int | None = None
+    checkpoint_seconds: float | None = RESUME_SECONDS
     log_every: int = 100
 
     def __post_init__(self) -> None:
@@ -138,7 +143,8 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
     if distributed and size > 1:  # DDP must see the forward that computes the losses, so its gradient hooks fire
         net = nn.parallel.DistributedDataParallel(objective, find_unused_parameters=True)
     model.train()
-    started = time.time()
+    started = saved = time.time()
+    by_time = opt.checkpoint_seconds is not None and size == 1
     bar = tqdm(range(start_step, opt.steps), desc=desc, initial=start_step, total=opt.steps, disable=rank != 0)
     for step in bar:
         loss, values = net(to_device(sample(rng), device))
@@ -159,8 +165,10 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
             bar.set_postfix_str(recent, refresh=False)
             _log(log, rank, f"{desc} step {step} {recent} ({time.time() - started:.0f}s)")
         if state_path is not None and ((opt.checkpoint_every and done % opt.checkpoint_every == 0)
+                                       or (by_time and time.time() - saved >= opt.checkpoint_seconds)
                                        or done == opt.steps):
             _checkpoint(model, optimizer, sched, rng, history, done, state_path, rank, size)
+            saved = time.time()
     model.eval()
     model.to("cpu")
     return history

@@ -22,7 +22,7 @@ from dreamfoca.policy.data import PolicyData, load_policy_data
 from dreamfoca.policy.model import VLA
 from dreamfoca.policy.train import policy_optimisation, train_policy
 from dreamfoca.sim.tasks import TARGET_TASKS
-from dreamfoca.training import TrainingDiverged
+from dreamfoca.training import Optimisation, TrainingDiverged, fit
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -190,6 +190,47 @@ def test_resume_gives_the_same_parameters_as_an_uninterrupted_run(tmp_path):
     assert len(history["total"]) == 16
     for (name, a), b in zip(straight.state_dict().items(), resumed.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
+
+
+def test_a_time_based_resume_state_bounds_what_a_kill_loses(tmp_path):
+    """With no step interval, `checkpoint_seconds` alone writes the resume states: at 0 s after every step, so a
+    run stopped during step 5 resumes from step 5 and ends with the uninterrupted weights; by steps alone a kill
+    before the end leaves no state at all."""
+    class Interrupt(Exception):
+        pass
+
+    def stop_at(step: int):
+        def track(s: int, _values: dict) -> None:
+            if s == step:
+                raise Interrupt
+        return track
+
+    x, y = torch.randn(32, 3, generator=torch.Generator().manual_seed(0)), torch.randn(32, 1)
+
+    def run(state: Path | None, seconds: float | None, track=None) -> torch.nn.Linear:
+        torch.manual_seed(0)
+        net = torch.nn.Linear(3, 1)
+
+        def objective(idx: np.ndarray):
+            loss = torch.nn.functional.mse_loss(net(x[idx]), y[idx])
+            return loss, {"loss": loss}
+        opt = Optimisation(steps=8, lr=1e-2, schedule="warmup_cosine", warmup=0.1, clip=1.0, fused=False,
+                           checkpoint_every=None, checkpoint_seconds=seconds)
+        fit(net, objective, lambda r: r.integers(0, 32, 8), opt, np.random.default_rng(0), state_path=state,
+            track=track)
+        return net
+
+    straight = run(None, None)
+    with pytest.raises(Interrupt):
+        run(tmp_path / "steps.pt", None, stop_at(5))
+    assert not (tmp_path / "steps.pt").exists()
+    with pytest.raises(Interrupt):
+        run(tmp_path / "timed.pt", 0.0, stop_at(5))
+    assert torch.load(tmp_path / "timed.pt", weights_only=False)["step"] == 5
+    resumed = run(tmp_path / "timed.pt", 0.0)
+    assert torch.equal(straight.weight, resumed.weight) and torch.equal(straight.bias, resumed.bias)
+    torch.manual_seed(0)
+    assert not torch.equal(straight.weight, torch.nn.Linear(3, 1).weight)  # and training did move them
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):

@@ -26,7 +26,7 @@ def train_vision(frames: np.ndarray, cfg: VisionConfig, steps: int, batch: int, 
                  ) -> tuple[FrozenVision, list[float]]:
     """Train V (encoder + decoder) as an autoencoder on uint8 frames, foreground-weighted; then fix its latent
     statistics and freeze it. With `state_path` it resumes from (and keeps) a resume state there, written every
-    `checkpoint_every` steps."""
+    `checkpoint_every` steps and every `RESUME_SECONDS`."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
     model = FrozenVision(cfg)

@@ -100,7 +100,7 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
                       motion_weight: float = 0.0) -> list[float]:
     """Train the video model's trainable parameters in place (flow matching on keyframe residuals, weighted
     toward moving cells by `motion_weight`). With `state_path` it resumes from (and keeps) a resume state there,
-    written every `checkpoint_every` steps."""
+    written every `checkpoint_every` steps and every `RESUME_SECONDS`."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
