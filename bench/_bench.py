@@ -1,6 +1,7 @@
 """What every bench script shares, imported before anything of the project: the checkout the script sits in on
 `sys.path` (the scripts import `dreamfoca` and `stages` from it), Hugging Face offline and MuJoCo headless unless
-the caller set them, and the arguments that name a finished outputs tree and the grid point to read."""
+the caller set them, the arguments that name a finished outputs tree and the grid point to read, and the config
+those arguments and the script's `key=value` overrides give."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import argparse
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
@@ -26,3 +28,21 @@ def tree_parser(doc: str | None, seeds: bool = False) -> argparse.ArgumentParser
     if seeds:
         ap.add_argument("--seeds", type=int, default=1, help="training seeds, from the config's seed up")
     return ap
+
+
+def bench_config(overrides: list[str], **given: Any) -> tuple[Any, dict[str, str]]:
+    """(the config, the override pairs) of `given` (the parser's --profile, --regime, ...; None: left out) then the
+    script's `key=value` arguments, parsed and checked as runner.py does: a malformed argument, a key given twice
+    or an unknown key exits with a one-line error."""
+    from dreamfoca.pipeline.config import ConfigError, load_config, parse_cli
+
+    for arg in overrides:
+        key = arg.split("=", 1)[0].strip()
+        if key in given:
+            raise SystemExit(f"error: {key} is this script's --{key} option; drop {arg} and pass --{key} instead")
+    try:
+        pairs = parse_cli([f"{k}={v}" for k, v in given.items() if v is not None] + list(overrides))
+        cfg, _ = load_config(dict(pairs))  # load_config takes the control keys (profile, ...) out of its dict
+    except ConfigError as e:
+        raise SystemExit(f"error: {e}") from None
+    return cfg, pairs

@@ -15,17 +15,16 @@ import json
 from pathlib import Path
 
 import _bench
+from omegaconf import DictConfig
 
 import stages  # noqa: F401  (registers the stages' rules)
 from dreamfoca.atomic import write_json_atomic
-from dreamfoca.pipeline.config import ConfigError, load_config, parse_cli
 from dreamfoca.pipeline.dag import build_seconds, done_record, plan
 
 
-def chain_seconds(outputs: Path, target: str, names: list[str], overrides: dict[str, str]) -> dict:
+def chain_seconds(outputs: Path, target: str, names: list[str], cfg: DictConfig) -> dict:
     """{stage: {dir, seconds, build_seconds, finished}} for `names` in `target`'s plan, plus the totals; a stage
     that is not built yet stops with its directory named."""
-    cfg, _ = load_config(overrides)
     planned = {p.rule.name: p for p in plan(target, cfg, outputs)}
     missing = [n for n in names if n not in planned]
     if missing:
@@ -51,12 +50,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
-    try:
-        overrides = {"profile": args.profile, **({} if args.regime is None else {"regime": str(args.regime)}),
-                     **parse_cli(args.overrides)}
-        chain = chain_seconds(args.outputs, args.target, args.stages.split(","), overrides)
-    except ConfigError as e:
-        raise SystemExit(f"error: {e}") from None
+    cfg, _ = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
+    chain = chain_seconds(args.outputs, args.target, args.stages.split(","), cfg)
     result = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides, **chain}
     write_json_atomic(args.out, result)
     print(json.dumps(result, indent=1))

@@ -20,7 +20,7 @@ import _bench
 from dreamfoca.artifacts import Evaluation
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.eval.paired import paired_difference
-from dreamfoca.pipeline.config import load_config, training_seed
+from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.executor import Cell, run_cells
 from stages.ablate import cell
 
@@ -40,8 +40,8 @@ def main() -> None:
         import torch
 
         torch.set_num_threads(args.threads)
-    pairs = dict(kv.split("=", 1) for kv in args.overrides)
-    c, _ = load_config({"profile": args.profile, "regime": str(args.regime), **pairs})
+    c, pairs = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
+    pairs = {k: v for k, v in pairs.items() if k not in ("profile", "regime")}  # the script's own overrides
     fractions = [float(f) for f in args.fractions.split(",")]
     if 0.0 not in fractions:
         fractions.insert(0, 0.0)  # the reference every other point is paired with

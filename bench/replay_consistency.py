@@ -29,7 +29,7 @@ from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.replay import ReplayJob, replay_consistency
 from dreamfoca.idm.label import dataset_videos, label_video, video_seed
 from dreamfoca.pipeline.cli import stage_dir
-from dreamfoca.pipeline.config import load_config, training_seed
+from dreamfoca.pipeline.config import training_seed
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import TARGET_TASKS
 
@@ -65,8 +65,8 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
-    base = [f"profile={args.profile}", f"regime={args.regime}", *args.overrides]
-    c, _ = load_config(dict(kv.split("=", 1) for kv in base))
+    c, pairs = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
+    base = [f"{k}={v}" for k, v in pairs.items()]
     igm = ["stage=igm", *base]
     dirs = {s: stage_dir(igm, s, args.outputs) for s in ("pretrain", "demos", "idm", "synthesize")}
     dirs["oracle"] = stage_dir([*igm, "synthesize.source=oracle"], "synthesize", args.outputs)

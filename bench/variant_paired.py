@@ -19,13 +19,13 @@ import math
 from pathlib import Path
 
 import _bench
-import yaml
+from omegaconf import OmegaConf
 
 import stages  # noqa: F401  (registers the stages' rules)
 from dreamfoca.artifacts import Evaluation
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.eval.paired import Trials, paired_difference, seeds_needed
-from dreamfoca.pipeline.config import load_config, training_seed
+from dreamfoca.pipeline.config import training_seed
 from stages.ablate import cell
 
 
@@ -57,9 +57,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("variant", nargs="+", help="the variant's key=value overrides")
     args = ap.parse_args()
-    variant = {k: yaml.safe_load(v) for k, v in (kv.split("=", 1) for kv in args.variant)}  # typed, as the runner reads
-    common = dict(kv.split("=", 1) for kv in args.common)
-    c, _ = load_config({"profile": args.profile, "regime": str(args.regime), **common})
+    c, given = _bench.bench_config(args.common, profile=args.profile, regime=args.regime)
+    common = {k: v for k, v in given.items() if k not in ("profile", "regime")}
+    varied, merged = _bench.bench_config(args.variant, **given)  # checks the variant's keys, types its values
+    variant = {k: OmegaConf.select(varied, k) for k in merged if k not in given}
     seeds = [training_seed(c) + k for k in range(args.seeds)]
 
     def dirs(method: str, extra: dict) -> dict[int, Path]:

@@ -43,7 +43,6 @@ from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
 from dreamfoca.data.recording import Episode
 from dreamfoca.pipeline.cli import stage_dir
-from dreamfoca.pipeline.config import load_config
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.vision.encoder import to_tensor, to_uint8
@@ -139,8 +138,8 @@ def main() -> None:
                     help="the stage's held-out episodes, or the regime's demos the model was fine-tuned on")
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
-    base_args = ["stage=finetune_video", f"profile={args.profile}", f"regime={args.regime}", *args.overrides]
-    c, _ = load_config(dict(kv.split("=", 1) for kv in base_args[1:]))
+    c, pairs = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
+    base_args = ["stage=finetune_video", *(f"{k}={v}" for k, v in pairs.items())]
     dirs = {s: stage_dir(base_args, s, args.outputs) for s in ("pretrain", "pretrain_video", "demos", "annotate",
                                                                 "finetune_video")}
     if not (dirs["finetune_video"] / "done.json").exists():

@@ -83,6 +83,28 @@ def test_wrong_type_names_expected_type(capsys):
         load_config(parse_cli(["regime=30"]))
 
 
+def test_bench_scripts_read_overrides_as_the_runner_does():
+    """bench/_bench.bench_config: the parser's options first, then key=value overrides typed by the config; each
+    mistake a one-line `error:` exit that names the fix."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+    import _bench
+
+    cfg, pairs = _bench.bench_config(["worldmodel.finetune_steps=3000"], profile="quick", regime=10, seeds=None)
+    assert pairs == {"profile": "quick", "regime": "10", "worldmodel.finetune_steps": "3000"}
+    assert cfg.worldmodel.finetune_steps == 3000 and cfg.regime == 10 and cfg.demos.episodes_per_task == 50
+    for argv, message in [(["worldmodel.finetune_stepz=3"], "unknown config key 'worldmodel.finetune_stepz'"),
+                          (["worldmodel.finetune_steps"], "is not key=value"),
+                          (["worldmodel.finetune_steps=3", "worldmodel.finetune_steps=4"], "is given twice"),
+                          (["worldmodel.finetune_steps=abc"], "expects int"),
+                          (["regime=5"], "regime is this script's --regime option; drop regime=5")]:
+        with pytest.raises(SystemExit) as stop:
+            _bench.bench_config(argv, profile="quick", regime=10)
+        assert str(stop.value).startswith("error: ") and message in str(stop.value) and "\n" not in str(stop.value)
+
+
 def test_unknown_stage_and_profile(capsys):
     assert main(["stage=dmeos"]) == 2
     err = capsys.readouterr().err
