@@ -20,7 +20,7 @@ from dreamfoca.annotate.caption import conditioning_prompt, synthesis_prompt, va
 from dreamfoca.annotate.grounded import GroundedAnnotator
 from dreamfoca.annotate.openai_backend import AnnotationError, OpenAIAnnotator, sample_indices
 from dreamfoca.annotate.sections import render_sections
-from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
+from dreamfoca.data.lerobot_io import IMAGE_KEY, numeric_column, open_dataset
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import ALL_TASKS
 
@@ -34,10 +34,6 @@ def system_prompt() -> str:
 
 def _episode_bounds(ds) -> list[tuple[int, int]]:
     return [(int(e["dataset_from_index"]), int(e["dataset_to_index"])) for e in ds.meta.episodes]
-
-
-def _column(ds, key: str, start: int, end: int) -> np.ndarray:
-    return np.stack([np.asarray(v, dtype=np.float32) for v in ds.hf_dataset[start:end][key]])
 
 
 def content_hash(instruction: str, state: np.ndarray, action: np.ndarray | None,
@@ -74,11 +70,14 @@ def annotate_dataset(dataset_root: Path, sidecar: list[dict] | None, annotator: 
     fps = int(ds.fps)
     task_names = {int(i): str(name) for name, i in zip(ds.meta.tasks.index, ds.meta.tasks["task_index"], strict=True)}
 
+    states, task_index = numeric_column(ds, "observation.state"), numeric_column(ds, "task_index")
+    actions = numeric_column(ds, "action") if has_action else None
+
     def one(ep: int) -> dict:
         start, end = bounds[ep]
-        instruction = task_names[int(ds.hf_dataset[start]["task_index"])]
-        state = _column(ds, "observation.state", start, end)
-        action = _column(ds, "action", start, end) if has_action else None
+        instruction = task_names[int(task_index[start])]
+        state = states[start:end]
+        action = actions[start:end] if actions is not None else None
         row = by_index.get(ep, {})
         if annotator.name == "grounded":
             if "task_name" not in row or row["task_name"] not in ALL_TASKS or action is None:

@@ -17,6 +17,7 @@ import shutil
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
+import numpy as np
 from tqdm import tqdm
 
 from dreamfoca.data.recording import Episode
@@ -235,6 +236,14 @@ def open_dataset(root: Path | str, required: Iterable[str] = (), delta_timestamp
     logging.getLogger("lerobot").setLevel(logging.WARNING)
     return LeRobotDataset(repo_id=f"local/{root.name}", root=root, delta_timestamps=delta_timestamps,
                           video_backend=video_backend or default_video_backend())
+
+
+def numeric_column(ds, key: str) -> np.ndarray:
+    """Feature `key` of every row of an opened dataset as float32 (N, ...), converted from its Arrow table in one
+    batch. `np.asarray(ds.hf_dataset[key])` walks the column row by row through LeRobot's torch transform instead,
+    about a hundred times slower on a play suite's rows (bench/dataset_read_speed.py)."""
+    rows = ds.hf_dataset.with_format("numpy", columns=[key])[:]
+    return np.asarray(rows[key], dtype=np.float32)
 
 
 def check_video_files(root: Path, info: dict) -> None:

@@ -17,7 +17,7 @@ import numpy as np
 import torch
 
 from dreamfoca.data.frames import load_video_frames
-from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, open_dataset
+from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, numeric_column, open_dataset
 from dreamfoca.data.recording import Episode
 from dreamfoca.errors import UserFacingError
 from dreamfoca.eval.replay import ReplayJob, replay_success
@@ -103,7 +103,7 @@ def dataset_videos(root: Path, vision: FrozenVision, vision_hash: str, cache: Pa
     ds = open_dataset(root, required=[IMAGE_KEY.format(cam) for cam in CAMERAS], check_videos=False)
     latents = encoded_dataset(root, vision, vision_hash, cache)
     frames = {cam: load_video_frames(ds, IMAGE_KEY.format(cam)) for cam in CAMERAS}
-    rois = {cam: np.asarray(ds.hf_dataset[ROI_KEY.format(cam)], dtype=np.float32) for cam in CAMERAS}
+    rois = {cam: numeric_column(ds, ROI_KEY.format(cam)) for cam in CAMERAS}
     bounds = [(int(e["dataset_from_index"]), int(e["dataset_to_index"])) for e in ds.meta.episodes]
     picked = list(range(len(bounds))) if episodes is None else list(episodes)
     for k in picked:

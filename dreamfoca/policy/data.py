@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from dreamfoca.data.frames import episode_slices
-from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, DatasetError, open_dataset
+from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, DatasetError, numeric_column, open_dataset
 from dreamfoca.policy.configuration import FocaConfig
 from dreamfoca.policy.foca import future_indices, sample_future_offsets
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
@@ -86,7 +86,7 @@ def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_d
     def column(key: str) -> torch.Tensor | None:
         if key not in cols:
             return None
-        values = torch.tensor(np.asarray(ds.hf_dataset[key], dtype=np.float32))
+        values = torch.from_numpy(numeric_column(ds, key))
         return torch.cat([values[slices[i]] for i in picked]) if picked else values[:0]
 
     roi = None

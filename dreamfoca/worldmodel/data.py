@@ -16,7 +16,7 @@ from dreamfoca.annotate.caption import conditioning_prompt
 from dreamfoca.annotate.grounded import GroundedAnnotator
 from dreamfoca.atomic import atomic_path
 from dreamfoca.data.frames import episode_slices, load_video_frames
-from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
+from dreamfoca.data.lerobot_io import IMAGE_KEY, numeric_column, open_dataset
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import ALL_TASKS
 from dreamfoca.vision.encoder import FrozenVision
@@ -55,8 +55,7 @@ def suite_prompts(rows: list[dict], states: list[np.ndarray], actions: list[np.n
 
 def state_action_columns(root: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
     ds = open_dataset(root, check_videos=False)
-    states = np.asarray(ds.hf_dataset["observation.state"], dtype=np.float32)
-    actions = np.asarray(ds.hf_dataset["action"], dtype=np.float32)
+    states, actions = numeric_column(ds, "observation.state"), numeric_column(ds, "action")
     slices = episode_slices(ds)
     return [states[s] for s in slices], [actions[s] for s in slices]
 
