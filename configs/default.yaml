@@ -73,6 +73,9 @@ worldmodel:            # the video model, in V's latent space
   finetune_lr: 0.0005
   motion_weight: null  # fine-tuning's extra loss weight on the latent cells that move (null: none; see motion_weights)
   base_motion_weight: null # the same weight in the base video model's pretraining (null: none)
+  finetune_play_share: null # share of every fine-tuning minibatch drawn from the base's play episodes in the
+                       # regime's scenes (their grounded prompts and maps), so the few demos specialise the base
+                       # without replacing what the play data taught it (null: the demos only)
   sample_steps: 8      # Euler steps per chunk
   guidance: 8.0        # classifier-free guidance weight (1 = off); chosen by the critic's kept count on the quick
                        # regime-10 synthesize plan (README, world model section)

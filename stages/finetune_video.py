@@ -15,16 +15,16 @@ import torch
 from PIL import Image
 
 from dreamfoca.annotate.caption import training_prompt
-from dreamfoca.artifacts import Annotations, Demos, Pretrain, PretrainVideo
+from dreamfoca.artifacts import Annotations, ArtifactError, Demos, Pretrain, PretrainVideo, Suite
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.plots import loss_curves, metric_lines
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
-from dreamfoca.sim.tasks import SCENES, TARGET_TASKS
+from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
 from dreamfoca.worldmodel.checkpoint import save_video_model
 from dreamfoca.worldmodel.critic import Critic
-from dreamfoca.worldmodel.data import encoded_dataset, first_frames, latent_episodes
+from dreamfoca.worldmodel.data import encoded_dataset, first_frames, latent_episodes, suite_episodes
 from dreamfoca.worldmodel.evaluation import SWAP_MAX_KEYFRAMES, evaluate_heldout, swap_test
 from dreamfoca.worldmodel.grounding import CHANNELS, episode_maps, instruction_maps
 from dreamfoca.worldmodel.model import with_grounding
@@ -50,6 +50,18 @@ def run(ctx: StageContext) -> None:
         maps = {i: instruction_maps(firsts[i], rows[i]["task"], SCENES[TARGET_TASKS[rows[i]["task_name"]].scene],
                                     grid) for i in regime}
     train_eps = latent_episodes(latents, prompts, regime, maps)
+    play_eps = None
+    if w.finetune_play_share:  # the base's play episodes in the regime's scenes, the same V features and maps
+        play = Suite(PretrainVideo(ctx.inputs["pretrain_video"]).upstream("play"))
+        scenes = {TARGET_TASKS[rows[i]["task_name"]].scene for i in regime}
+        chosen = [r["episode_index"] for r in play.rows if ALL_TASKS[r["task_name"]].scene in scenes]
+        if not chosen:
+            raise ArtifactError(f"{play.root} has no play episode in the regime's scenes ({', '.join(sorted(scenes))})"
+                                f"; set play.tasks=multitask or worldmodel.finetune_play_share=null")
+        play_eps = suite_episodes(play.dataset, play.rows, vision, vision_hash, ctx.feature_cache, w.grounding,
+                                  chosen)
+        ctx.logger.info(f"fine-tuning on {len(regime)} demos and {len(play_eps)} play episodes of their scenes "
+                        f"({w.finetune_play_share:.0%} of each minibatch)")
 
     # a base pretrained with grounding (worldmodel.base_grounding) reads the maps already
     model = with_grounding(base, CHANNELS) if w.grounding and not base.cfg.grounding_channels else copy.deepcopy(base)
@@ -62,7 +74,8 @@ def run(ctx: StageContext) -> None:
                                seed=c.seed, log=ctx.logger.info, desc=f"finetune video ({w.variant})",
                                track=ctx.tracker.writer("video_finetune"), device=ctx.device,
                                state_path=ctx.out_dir / "train_state.pt",  # a killed stage resumes here
-                               motion_weight=w.motion_weight or 0.0)
+                               motion_weight=w.motion_weight or 0.0, extra=play_eps,
+                               extra_share=w.finetune_play_share or 0.0)
     model_hash = save_video_model(ctx.out_dir / "video.pt", model,
                                   extra={"vision_hash": vision_hash, "regime": c.regime, "variant": w.variant})
 
@@ -85,6 +98,7 @@ def run(ctx: StageContext) -> None:
         ctx.out_dir / "heldout_preview.png")
     write_json_atomic(ctx.out_dir / "metrics.json", {
         "regime": c.regime, "variant": w.variant, "train_episodes": len(regime), "trainable_params": trainable,
+        "play_episodes": len(play_eps or []), "play_share": w.finetune_play_share or 0.0,
         "model_hash": model_hash, "vision_hash": vision_hash, "grounding": bool(w.grounding),
         "train_loss_before": before, "train_loss_after": validation_loss(model, train_eps),
         "heldout_val_loss": {"finetuned": validation_loss(model, held_latent),
@@ -99,7 +113,7 @@ register(Rule(
     name="finetune_video", run=run, needs=("pretrain", "pretrain_video", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
-          "worldmodel.grounding", "worldmodel.motion_weight",
+          "worldmodel.grounding", "worldmodel.motion_weight", "worldmodel.finetune_play_share",
           "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch", "worldmodel.stride",
           "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.heldout_per_task",
           "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),

@@ -13,16 +13,9 @@ from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.frames import pretrain_heldout
 from dreamfoca.eval.plots import loss_curves
 from dreamfoca.pipeline.dag import Rule, StageContext, register
-from dreamfoca.sim.tasks import ALL_TASKS
 from dreamfoca.worldmodel.checkpoint import save_video_model
-from dreamfoca.worldmodel.data import (
-    encoded_dataset,
-    first_frames,
-    latent_episodes,
-    state_action_columns,
-    suite_prompts,
-)
-from dreamfoca.worldmodel.grounding import CHANNELS, goal_maps
+from dreamfoca.worldmodel.data import suite_episodes
+from dreamfoca.worldmodel.grounding import CHANNELS
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
 from dreamfoca.worldmodel.train import train_video_model, validation_loss
 
@@ -32,19 +25,11 @@ def run(ctx: StageContext) -> None:
     w = c.worldmodel
     torch.manual_seed(c.seed)
     pre, play = Pretrain(ctx.inputs["pretrain"], ctx.device), Suite(ctx.inputs["play"])
-    latents = encoded_dataset(play.dataset, pre.vision, pre.vision_hash, ctx.feature_cache)
-    train_eps, val_eps = pretrain_heldout(len(latents))  # V's held-out episodes
-    states, actions = state_action_columns(play.dataset)
-    prompts = suite_prompts(play.rows, states, actions)
     grounded = bool(w.base_grounding)
+    episodes = suite_episodes(play.dataset, play.rows, pre.vision, pre.vision_hash, ctx.feature_cache, grounded)
+    train_eps, val_eps = pretrain_heldout(len(episodes))  # V's held-out episodes
     model = VideoModel(VideoModelConfig.from_cfg(c, grounding_channels=CHANNELS if grounded else 0))
-    maps = None
-    if grounded:  # each episode's first-frame maps of its task's declared sub-goals (as fine-tuning builds them)
-        grid = latents[0].shape[-1]
-        firsts = first_frames(play.dataset, list(range(len(latents))))
-        maps = {i: goal_maps(firsts[i], ALL_TASKS[play.rows[i]["task_name"]].subgoals, grid)
-                for i in range(len(latents))}
-    losses = train_video_model(model, latent_episodes(latents, prompts, train_eps, maps), steps=w.pretrain_steps,
+    losses = train_video_model(model, [episodes[i] for i in train_eps], steps=w.pretrain_steps,
                                batch=w.batch, lr=w.pretrain_lr, seed=c.seed, log=ctx.logger.info,
                                desc="base video model", track=ctx.tracker.writer("video_base"), device=ctx.device,
                                state_path=ctx.out_dir / "train_state.pt",  # a killed stage resumes here
@@ -53,7 +38,7 @@ def run(ctx: StageContext) -> None:
     loss_curves({"base video model": losses}, ctx.out_dir / "loss.png", "pretrain_video: base video model")
     write_json_atomic(ctx.out_dir / "metrics.json", {
         "model_hash": video_hash, "vision_hash": pre.vision_hash,
-        "val_loss": validation_loss(model, latent_episodes(latents, prompts, val_eps, maps)),
+        "val_loss": validation_loss(model, [episodes[i] for i in val_eps]),
         "final_train_loss": float(np.mean(losses[-50:])),
         "train_episodes": len(train_eps), "heldout_episodes": len(val_eps),
     })

@@ -28,7 +28,7 @@ from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
 from dreamfoca.worldmodel.model import VideoModel
-from dreamfoca.worldmodel.train import LatentEpisode, motion_weights, rollout, train_video_model
+from dreamfoca.worldmodel.train import LatentEpisode, make_batch, motion_weights, rollout, train_video_model
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -159,6 +159,44 @@ def test_motion_weights_put_the_moving_cell_on_a_par_with_the_static_ones():
     assert w[0, 0, 1, 0, 2, 5] == pytest.approx(1 + 2.0 * 64, rel=1e-3)  # its change is 64x the keyframe's mean change
     w[0, 0, 1, 0, 2, 5] = 1.0
     assert torch.all(w == 1.0)  # static cells, and keyframes without motion, weigh 1
+
+
+def test_a_play_share_of_the_fine_tuning_batch_comes_from_the_play_episodes():
+    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+    model = VideoModel(cfg)
+    demos = [LatentEpisode(torch.full((5, 2, 4, 8, 8), float(i)), f"demo {i}") for i in range(2)]
+    play = [LatentEpisode(torch.full((5, 2, 4, 8, 8), 10.0 + i), f"play {i}") for i in range(3)]
+    z0, _, prompts, _, _ = make_batch(demos, model, 16, np.random.default_rng(0), text_dropout=0.0, cond_noise=0.0,
+                                      extra=play, extra_share=0.25)
+    from_play = [p.startswith("play") for p in prompts]
+    assert sum(from_play) == 4  # round(0.25 x 16)
+    mask = torch.tensor(from_play)
+    assert torch.all(z0[mask] >= 10) and torch.all(z0[~mask] < 2)  # each sample's frames are its episode's
+    alone = make_batch(demos, model, 16, np.random.default_rng(0), text_dropout=0.0, cond_noise=0.0)
+    assert alone[2][:12] == prompts[:12]  # the demo draws come first and are a batch's draws from the demos alone
+    assert {p for p in alone[2]} == {"demo 0", "demo 1"}
+
+
+def test_fine_tuning_with_a_play_share_reads_the_bases_play_episodes_of_the_demos_scenes(smoke_synth, capsys):
+    """worldmodel.finetune_play_share: fine-tuning mixes in the play episodes (of the base's own play stage) whose
+    scene has a demo; a play suite with none of them is a config error before anything runs."""
+    from dreamfoca.sim.tasks import ALL_TASKS
+
+    outputs = smoke_synth
+    play = "play.tasks=[play_reach_red,pre_object_stack_red_green,pre_object_push_red_front]"  # 1 episode each
+    args = ["stage=finetune_video", "profile=smoke", play, "worldmodel.finetune_play_share=0.5"]
+    assert main([*args, f"outputs={outputs}"]) == 0
+    metrics = json.loads((stage_dir(args, "finetune_video", outputs) / "metrics.json").read_text())
+    rows = [json.loads(line) for line in (stage_dir(args, "play", outputs) / "episodes.jsonl").read_text().splitlines()]
+    in_scene = [r for r in rows if ALL_TASKS[r["task_name"]].scene == "object"]
+    assert len(in_scene) == 2 and len(rows) == 3  # the object scene's two tasks, not the play scene's reach
+    assert metrics["play_episodes"] == 2 and metrics["play_share"] == 0.5
+    capsys.readouterr()
+    assert main(["stage=finetune_video", "profile=smoke", "worldmodel.finetune_play_share=0.5",
+                 f"outputs={outputs}"]) == 2
+    assert "play.tasks=multitask" in capsys.readouterr().err  # smoke's play suite is the play scene's alone
+    assert main([*args[:3], "worldmodel.finetune_play_share=1.5", f"outputs={outputs}"]) == 2
+    assert "worldmodel.finetune_play_share=1.5 must be in (0, 1)" in capsys.readouterr().err
 
 
 def test_compositing_keeps_the_real_first_frame_where_the_decoded_video_is_still():

@@ -143,6 +143,8 @@ VALUE_CHECKS: dict[str, Check] = {
     else "must be a positive integer (heads), or null for none",
     "worldmodel.composite": lambda v: None if v is None or positive(v) is None else "must be positive, or null",
     "worldmodel.base_grounding": lambda v: None if v in (None, True, False) else "must be true, false or null",
+    "worldmodel.finetune_play_share": lambda v: None if v is None or (_number(v) and 0 < v < 1)
+    else "must be in (0, 1), or null for the demos only",
     "synthesize.source": one_of("worldmodel", "oracle"),
     "synth.novel_tasks": _novel,
     "synth.rollouts_per_episode": POS, "synth.max_keyframes": POS, "synth.batch": POS, "synth.previews": NONNEG,
@@ -191,7 +193,20 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
         bad.append(("worldmodel.grounding", "true when worldmodel.base_grounding is (fine-tuning reads the maps)"))
     if cfg.idm.horizon % cfg.worldmodel.stride:
         bad.append(("idm.horizon", f"a multiple of worldmodel.stride={cfg.worldmodel.stride}"))
+    if cfg.worldmodel.finetune_play_share and not _play_scenes_overlap(cfg):
+        bad.append(("worldmodel.finetune_play_share", "null unless play.tasks has tasks in the demos' scenes "
+                                                      "(play.tasks=multitask has)"))
     return bad
+
+
+def _play_scenes_overlap(cfg: DictConfig) -> bool:
+    from dreamfoca.sim.tasks import TARGET_TASKS, pretraining_tasks, resolve_tasks
+
+    def spec(v: Any) -> str | list[str]:
+        return v if isinstance(v, str) else list(v)
+
+    demo_scenes = {t.scene for t in resolve_tasks(spec(cfg.demos.tasks), TARGET_TASKS)}
+    return any(t.scene in demo_scenes for t in pretraining_tasks(spec(cfg.play.tasks)))
 
 
 def value_errors(flat: dict[str, Any], cfg: DictConfig) -> list[str]:

@@ -20,6 +20,7 @@ from dreamfoca.data.lerobot_io import IMAGE_KEY, numeric_column, open_dataset
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import ALL_TASKS
 from dreamfoca.vision.encoder import FrozenVision
+from dreamfoca.worldmodel.grounding import goal_maps
 from dreamfoca.worldmodel.train import LatentEpisode
 
 
@@ -65,6 +66,24 @@ def latent_episodes(latents: list[torch.Tensor], prompts: list[str], indices: li
     """LatentEpisodes for `indices` (default all); `grounding` maps an episode index to its first-frame maps."""
     idx = range(len(latents)) if indices is None else indices
     return [LatentEpisode(latents[i], prompts[i], None if grounding is None else grounding[i]) for i in idx]
+
+
+def suite_episodes(root: Path, rows: list[dict], vision: FrozenVision, vision_hash: str, cache_dir: Path,
+                   grounded: bool, indices: list[int] | None = None) -> list[LatentEpisode]:
+    """A suite's (play's) episodes `indices` (default all) for the video model: V features, grounded prompts and,
+    with `grounded`, each episode's first-frame maps of its task's declared sub-goals (as fine-tuning builds
+    them from an instruction)."""
+    latents = encoded_dataset(root, vision, vision_hash, cache_dir)
+    idx = list(range(len(latents))) if indices is None else list(indices)
+    states, actions = state_action_columns(root)
+    prompts = dict(zip(idx, suite_prompts([rows[i] for i in idx], [states[i] for i in idx],
+                                          [actions[i] for i in idx]), strict=True))
+    maps = None
+    if grounded:
+        grid = latents[0].shape[-1]
+        firsts = first_frames(root, idx)
+        maps = {i: goal_maps(firsts[i], ALL_TASKS[rows[i]["task_name"]].subgoals, grid) for i in idx}
+    return [LatentEpisode(latents[i], prompts[i], None if maps is None else maps[i]) for i in idx]
 
 
 def first_frames(root: Path, episodes: list[int]) -> dict[int, dict[str, np.ndarray]]:

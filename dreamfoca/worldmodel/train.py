@@ -30,17 +30,24 @@ def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.nd
 
 
 def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng: np.random.Generator,
-               text_dropout: float = 0.1, cond_noise: float = 0.3):
+               text_dropout: float = 0.1, cond_noise: float = 0.3, extra: list[LatentEpisode] | None = None,
+               extra_share: float = 0.0):
     """(z0, residual targets, prompts, conditioning noise, grounding maps or None); a dropped prompt (None)
-    drops its grounding maps too (zeros), so the unconditional branch of guidance knows no instruction."""
+    drops its grounding maps too (zeros), so the unconditional branch of guidance knows no instruction.
+
+    With `extra`, round(`extra_share` x batch) of the samples come from those episodes, the rest from
+    `episodes` (without, the draws are exactly those of a batch from `episodes` alone)."""
     cfg = model.cfg
     g = cfg.grounding_channels
-    if g and any(ep.grounding is None for ep in episodes):
+    n_extra = round(extra_share * batch) if extra else 0
+    if g and any(ep.grounding is None for ep in [*episodes, *(extra or [])]):
         raise ValueError("the video model reads grounding maps but some episodes have none; "
                          "build them with grounding.instruction_maps")
+    chosen = [episodes[e] for e in rng.integers(0, len(episodes), batch - n_extra)]
+    if n_extra:
+        chosen += [extra[e] for e in rng.integers(0, len(extra), n_extra)]
     z0s, targets, prompts, sigmas, maps = [], [], [], [], []
-    for e in rng.integers(0, len(episodes), batch):
-        ep = episodes[e]
+    for ep in chosen:
         t = int(rng.integers(0, len(ep.latents)))
         idx = chunk_targets(len(ep.latents), t, cfg.keyframes, cfg.stride)
         z0s.append(ep.latents[t])
@@ -97,10 +104,12 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
                       seed: int, log: Callable[[str], None] | None = None,
                       desc: str = "video model", track: Track | None = None, device: str = "cpu",
                       state_path: Path | None = None, checkpoint_every: int = RESUME_EVERY,
-                      motion_weight: float = 0.0) -> list[float]:
+                      motion_weight: float = 0.0, extra: list[LatentEpisode] | None = None,
+                      extra_share: float = 0.0) -> list[float]:
     """Train the video model's trainable parameters in place (flow matching on keyframe residuals, weighted
-    toward moving cells by `motion_weight`). With `state_path` it resumes from (and keeps) a resume state there,
-    written every `checkpoint_every` steps and every `RESUME_SECONDS`."""
+    toward moving cells by `motion_weight`; `extra_share` of every minibatch from the `extra` episodes). With
+    `state_path` it resumes from (and keeps) a resume state there, written every `checkpoint_every` steps and
+    every `RESUME_SECONDS`."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
@@ -110,8 +119,11 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
 
     opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False,
                        checkpoint_every=checkpoint_every)
-    history = fit(model, objective, lambda r: make_batch(episodes, model, batch, r), opt, rng,
-                  state_path=state_path, desc=desc, log=log, track=track,
+
+    def batches(r: np.random.Generator):
+        return make_batch(episodes, model, batch, r, extra=extra, extra_share=extra_share)
+
+    history = fit(model, objective, batches, opt, rng, state_path=state_path, desc=desc, log=log, track=track,
                   hint="lower the video model's learning rate", device=device)
     return history["loss"]
 
