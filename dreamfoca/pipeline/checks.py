@@ -59,12 +59,17 @@ def _losses(v: Any) -> str | None:
     return None
 
 
+def _task_spec(v: Any) -> str | list[str]:
+    """A task-list config value as `sim.tasks` takes it: a name / family string, or a plain list of names."""
+    return v if isinstance(v, str) else list(v)
+
+
 def _tasks(suite_name: str) -> Check:
     def check(v: Any) -> str | None:
         from dreamfoca.sim.tasks import TARGET_TASKS, pretraining_tasks, resolve_tasks
 
         try:
-            spec = v if isinstance(v, str) else list(v)
+            spec = _task_spec(v)
             resolve_tasks(spec, TARGET_TASKS) if suite_name == "target" else pretraining_tasks(spec)
         except ValueError as e:
             return f"names {e}"
@@ -78,7 +83,7 @@ def _novel(v: Any) -> str | None:
     if v is not None and not isinstance(v, (str, list)):
         return "must be null, all or a list of novel task names"
     try:
-        novel_tasks(v if v is None or isinstance(v, str) else list(v))
+        novel_tasks(None if v is None else _task_spec(v))
     except ValueError as e:
         return f"names {e}"
     return None
@@ -201,12 +206,8 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
 
 def _play_scenes_overlap(cfg: DictConfig) -> bool:
     from dreamfoca.sim.tasks import TARGET_TASKS, pretraining_tasks, resolve_tasks
-
-    def spec(v: Any) -> str | list[str]:
-        return v if isinstance(v, str) else list(v)
-
-    demo_scenes = {t.scene for t in resolve_tasks(spec(cfg.demos.tasks), TARGET_TASKS)}
-    return any(t.scene in demo_scenes for t in pretraining_tasks(spec(cfg.play.tasks)))
+    demo_scenes = {t.scene for t in resolve_tasks(_task_spec(cfg.demos.tasks), TARGET_TASKS)}
+    return any(t.scene in demo_scenes for t in pretraining_tasks(_task_spec(cfg.play.tasks)))
 
 
 def value_errors(flat: dict[str, Any], cfg: DictConfig) -> list[str]:
