@@ -20,6 +20,7 @@ from dreamfoca.sim.tasks import (
     SCENE_TASKS,
     SCENES,
     TARGET_TASKS,
+    novel_tasks,
     pretraining_tasks,
     semantics,
 )
@@ -70,6 +71,16 @@ def test_novel_tasks_are_demonstrated_nowhere_yet_speak_the_target_grammar():
         assert t.scene in ("object", "spatial", "goal", "long") and _read(t) == list(t.subgoals), t.name
         assert t.instruction not in words and semantics(t.subgoals) not in meaning, t.name
     assert not set(NOVEL_TASKS) & {t.name for t in demonstrated}
+
+
+def test_novel_tasks_take_null_all_a_family_or_names():
+    """`synth.novel_tasks` reads as the other task lists: one name is a name, not a string of letters."""
+    assert novel_tasks(None) == [] and novel_tasks("all") == list(NOVEL_TASKS.values())
+    goal = [t.name for t in novel_tasks("novel_goal")]
+    assert goal and goal == [n for n, t in NOVEL_TASKS.items() if t.family == "novel_goal"]
+    assert [t.name for t in novel_tasks("novel_goal_blue_basket")] == ["novel_goal_blue_basket"]
+    assert [t.name for t in novel_tasks(["novel_goal_blue_basket"])] == ["novel_goal_blue_basket"]
+    load_config({"synth.novel_tasks": "novel_goal"})
 
 
 def test_play_tasks_all_stays_the_primitives_and_multitask_adds_the_scene_tasks():

@@ -28,6 +28,8 @@ def test_unknown_key_names_the_closest_keys(capsys):
     ("demos.episodes_per_task=-1", "demos.episodes_per_task=-1 must be a number >= 1"),
     ("sim.image_size=-4", "sim.image_size=-4 must be a multiple of 16, at least 32"),
     ("play.tasks=[play_reach_red, play_lift_purple]", "names unknown tasks ['play_lift_purple']"),
+    ("synth.novel_tasks=bogus", "synth.novel_tasks='bogus' names unknown tasks ['bogus']"),
+    ("synth.novel_tasks=novel_goal_blue_baskt", "did you mean novel_goal_blue_basket,"),
     ("critic.threshold=1.5", "critic.threshold=1.5 must be between 0 and 1"),
     ("foca.losses=fm+xp", "foca.losses='fm+xp' names unknown terms ['xp']"),
     ("foca.gamma=1.0", "foca.gamma=1.0 must be strictly between 0 and 1"),

@@ -257,10 +257,8 @@ ALL_TASKS: dict[str, Task] = {**TARGET_TASKS, **PRETRAIN_TASKS, **NOVEL_TASKS}
 
 
 def novel_tasks(spec: str | list[str] | None) -> list[Task]:
-    """The `synth.novel_tasks` value: null (none), `all`, or names from `NOVEL_TASKS`."""
-    if spec is None:
-        return []
-    return list(NOVEL_TASKS.values()) if spec == "all" else resolve_tasks(list(spec), NOVEL_TASKS)
+    """The `synth.novel_tasks` value: null (none), `all`, a family (`novel_goal`, ...) or names from `NOVEL_TASKS`."""
+    return [] if spec is None else resolve_tasks(spec, NOVEL_TASKS)
 
 
 def novel_variations(tasks: list[Task]) -> list[dict]:
