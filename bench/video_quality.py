@@ -15,7 +15,14 @@ world-model quality gates read:
 
 With `--on train` every figure is measured instead on the regime's own demos, the episodes the model was
 fine-tuned on (their recorded first frames, prompts and futures): a model that fails there under-fits rather
-than fails to generalise.
+than fails to generalise. `--heldout-per-task N` measures on N fresh expert episodes per task instead of the
+stage's `worldmodel.heldout_per_task`, for figures less at the mercy of a few episodes: the stage's own
+episodes come first, with the rollout seeds the stage gave them, then the next seeds of each task.
+
+Every result lists its episodes (`episode_ids`: task, seed) and each model's per-episode gripper-located share,
+so `bench/video_paired.py` can compare two models on the same episodes; `located_vs_base` / `located_vs_copy`
+are the fine-tuned model's paired differences from the base and from copy-first-frame on them (the mean over
+tasks of the per-episode difference, with a 95 % bootstrap interval stratified by task, `eval.paired`).
 
 Reads the stage (it must be done); writes nothing into the outputs tree.
 
@@ -42,6 +49,7 @@ from dreamfoca.data.grounder import gripper_centroids
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
 from dreamfoca.data.recording import Episode
+from dreamfoca.eval.paired import paired_difference
 from dreamfoca.pipeline.cli import stage_dir
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.tasks import TARGET_TASKS
@@ -126,6 +134,17 @@ def training_episodes(demos: Demos, rows: list[dict], regime: list[int]) -> list
              training_prompt(rows[i]), rows[i]["sections"]) for i in regime]
 
 
+def episode_trials(ids: list[tuple[str, int]], shares: list[float | None]) -> dict[tuple[int, str, int], float]:
+    """Per-episode shares as `eval.paired` trials (one stratum per task), leaving out episodes without a value."""
+    return {(0, task, seed): v for (task, seed), v in zip(ids, shares, strict=True) if v is not None}
+
+
+def _paired(ids: list[tuple[str, int]], a: list[float | None], b: list[float | None]) -> dict:
+    p = paired_difference(episode_trials(ids, a), episode_trials(ids, b))
+    return {"diff": round(p.diff, 4), "ci95": [round(p.lo, 4), round(p.hi, 4)], "verdict": p.verdict,
+            "episodes": p.trials, "tasks": p.tasks}
+
+
 def main() -> None:
     ap = _bench.tree_parser(__doc__)
     ap.add_argument("--out", type=Path, required=True)
@@ -136,6 +155,8 @@ def main() -> None:
                     "threshold (worldmodel.composite, which synthesize reads; the stage's own figures never are)")
     ap.add_argument("--on", choices=("heldout", "train"), default="heldout",
                     help="the stage's held-out episodes, or the regime's demos the model was fine-tuned on")
+    ap.add_argument("--heldout-per-task", type=int, help="fresh expert episodes per task (default: the stage's "
+                    "worldmodel.heldout_per_task; the stage's episodes are the first of them)")
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
     c, pairs = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
@@ -150,12 +171,20 @@ def main() -> None:
     rows = Annotations(dirs["annotate"]).rows
     regime = Demos(dirs["demos"]).regime(c.regime)
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)  # as the stage picks them
-    held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps) \
-        if args.on == "heldout" else training_episodes(Demos(dirs["demos"]), rows, regime)
+    per_task = args.heldout_per_task or w.heldout_per_task
+    if per_task < 1 or (args.on == "train" and args.heldout_per_task):
+        raise SystemExit("error: --heldout-per-task takes a count >= 1, and only with --on heldout")
+    if args.on == "train":
+        held = training_episodes(Demos(dirs["demos"]), rows, regime)
+    else:  # the stage's episodes first, in its order, so each keeps its rollout seed (evaluate_heldout: seed + i)
+        own = min(per_task, w.heldout_per_task)
+        held = heldout_episodes(tasks, own, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps) + \
+            heldout_episodes(tasks, per_task - own, w.heldout_seed_start + own, c.sim.image_size, c.sim.max_steps)
     steps = args.sample_steps or w.sample_steps
     guidance = w.guidance if args.guidance is None else args.guidance
     composite = args.composite if args.composite is not None else w.composite
-    own_sampling = (steps, guidance, composite, args.on) == (w.sample_steps, w.guidance, None, "heldout")
+    own_sampling = (steps, guidance, composite, args.on, per_task) == \
+        (w.sample_steps, w.guidance, None, "heldout", w.heldout_per_task)
     start = time.time()
     base = PretrainVideo(dirs["pretrain_video"]).load(pre.vision_hash)
     summary, _ = evaluate_heldout({"finetuned": model, "base": base}, pre.vision, held,
@@ -164,6 +193,9 @@ def main() -> None:
     oracle = oracle_ceiling(held, w.eval_keyframes, w.stride, c.sim.image_size, c.sim.max_steps)
     recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
     ft, copy = summary["finetuned"], summary["copy_first_frame"]
+    ids = [(ep.task_name, int(ep.seed)) for ep, _, _ in held
+           if min(w.eval_keyframes, (len(ep) - 1) // w.stride) >= 1]  # the episodes evaluate_heldout scores
+    located = {n: s["gripper_located_per_episode"] for n, s in summary.items()}
     swap = recorded["swap_test"]["finetuned"] if own_sampling else {}  # the stage's, at its own sampling only
     result = {
         "finetune_video_dir": str(dirs["finetune_video"].relative_to(args.outputs)), "model_hash": model_hash,
@@ -173,6 +205,8 @@ def main() -> None:
                      "the_stage's_own": own_sampling},
         "gripper_found_share": {n: s["gripper_found_share"] for n, s in summary.items()},
         "gripper_located_share": {n: s["gripper_located_share"] for n, s in summary.items()},
+        "located_vs_base": _paired(ids, located["finetuned"], located["base"]),
+        "located_vs_copy": _paired(ids, located["finetuned"], located["copy_first_frame"]),
         "psnr_moving_last": {n: s["psnr_moving"][-1] for n, s in summary.items()},
         "psnr_moving_finetuned_minus_copy": round(ft["psnr_moving"][-1] - copy["psnr_moving"][-1], 3),
         "ssim_last": {n: s["ssim"][-1] for n, s in summary.items()},
@@ -181,6 +215,7 @@ def main() -> None:
         "recomputed_equals_recorded": {k: summary["finetuned"][k] == recorded["heldout"]["finetuned"][k]
                                        for k in ("psnr", "ssim", "psnr_moving")} if own_sampling else None,
         "vision_reconstruction": _headline(ceiling), "oracle": _headline(oracle),
+        "episode_ids": ids, "gripper_located_per_episode": located,
         "heldout": {**summary, "vision_reconstruction": ceiling, "oracle": oracle},
         "seconds": round(time.time() - start, 1),
     }

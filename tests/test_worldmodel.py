@@ -333,6 +333,41 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
     assert other.returncode != 0 and other.stderr.strip().splitlines()[-1].startswith("not built yet: ")
 
 
+def test_video_quality_on_more_heldout_episodes_and_two_models_paired(smoke_synth):
+    """bench/video_quality.py with twice the stage's held-out episodes scores the stage's own first, exactly as
+    the stage did; bench/video_paired.py of a result against itself is 0, and of its fine-tuned model against its
+    base the result's own paired difference."""
+    outputs = smoke_synth
+    fm = json.loads((stage_dir(["stage=finetune_video", "profile=smoke"], "finetune_video", outputs)
+                     / "metrics.json").read_text())
+    n = fm["heldout_episodes"]
+    for v in fm["heldout"].values():
+        per = v["gripper_located_per_episode"]
+        assert len(per) == n and all(x is None or 0.0 <= x <= 1.0 for x in per)
+    vq, paired = outputs.parent / "vq.json", outputs.parent / "paired.json"
+    bench = REPO / "bench"
+    subprocess.run([sys.executable, str(bench / "video_quality.py"), "--outputs", str(outputs), "--profile", "smoke",
+                    "--heldout-per-task", "2", "--out", str(vq)], check=True, capture_output=True)
+    q = json.loads(vq.read_text())
+    assert len(q["episode_ids"]) == 2 * n and len({tuple(i) for i in q["episode_ids"]}) == 2 * n
+    assert len({task for task, _ in q["episode_ids"]}) == n  # smoke: one stage episode per task
+    for model in ("finetuned", "base", "copy_first_frame"):
+        assert q["gripper_located_per_episode"][model][:n] == fm["heldout"][model]["gripper_located_per_episode"]
+    assert q["located_vs_base"]["tasks"] == n and q["sampling"]["the_stage's_own"] is False
+
+    def compare(*args: str) -> dict:
+        subprocess.run([sys.executable, str(bench / "video_paired.py"), *args, "--out", str(paired)], check=True,
+                       capture_output=True)
+        return json.loads(paired.read_text())
+
+    same = compare(str(vq), str(vq))
+    assert same["diff"] == 0.0 and same["ci95"] == [0.0, 0.0] and same["verdict"] == "not separated"
+    assert compare(str(vq), str(vq), "--model-b", "base")["diff"] == q["located_vs_base"]["diff"]
+    missing = subprocess.run([sys.executable, str(bench / "video_paired.py"), str(vq), str(outputs / "nope.json"),
+                              "--out", str(paired)], capture_output=True, text=True)
+    assert missing.returncode != 0 and missing.stderr.strip().startswith("error: no result file")
+
+
 def test_a_motion_weighted_base_is_another_base_on_the_same_v(smoke_synth):
     """worldmodel.base_motion_weight re-keys (and retrains) the base video model only, with the weighted loss."""
     from dreamfoca.artifacts import Pretrain, PretrainVideo

@@ -43,9 +43,12 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
 
     `gripper_found` / `gripper_located` (per horizon) and their `_share` (all keyframes) are agentview-only: of
     the keyframes whose real frame shows the gripper (to the grounder), the share where the predicted frame shows
-    it too, and shows it where the real one is (`gripper_agreement`)."""
+    it too, and shows it where the real one is (`gripper_agreement`). `gripper_located_per_episode` is that share
+    per evaluated episode, in `episodes` order (None where the real frames never show the gripper), for paired
+    comparisons of two models on the same episodes."""
     per_model: dict[str, dict[str, list[list[float]]]] = {m: {} for m in [*models, "copy_first_frame"]}
     grip_counts = {m: {"found": 0, "located": 0} for m in per_model}
+    located_per_episode: dict[str, list[float | None]] = {m: [] for m in per_model}
     grip_real = 0
     previews: dict[str, np.ndarray] = {}
     for i, (ep, prompt, _) in enumerate(episodes):
@@ -75,6 +78,8 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
             for key, per_frame in agree.items():
                 grip_counts[name][key] += int(np.nansum(per_frame))
                 per_model[name].setdefault(f"gripper_{key}", []).append(per_frame.tolist() + pad)
+            shown = ~np.isnan(agree["located"])
+            located_per_episode[name].append(round(float(agree["located"][shown].mean()), 4) if shown.any() else None)
             if i == 0:
                 previews[name] = to_uint8(pred[:, 0])
         if i == 0:
@@ -86,6 +91,7 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     for name in summary:
         for key, n in grip_counts[name].items():
             summary[name][f"gripper_{key}_share"] = round(n / grip_real, 3) if grip_real else None
+        summary[name]["gripper_located_per_episode"] = located_per_episode[name]
     return summary, previews
 
 
