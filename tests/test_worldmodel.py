@@ -347,7 +347,7 @@ def test_video_quality_on_more_heldout_episodes_and_two_models_paired(smoke_synt
     vq, paired = outputs.parent / "vq.json", outputs.parent / "paired.json"
     bench = REPO / "bench"
     subprocess.run([sys.executable, str(bench / "video_quality.py"), "--outputs", str(outputs), "--profile", "smoke",
-                    "--heldout-per-task", "2", "--out", str(vq)], check=True, capture_output=True)
+                    "--regime", "100", "--heldout-per-task", "2", "--out", str(vq)], check=True, capture_output=True)
     q = json.loads(vq.read_text())
     assert len(q["episode_ids"]) == 2 * n and len({tuple(i) for i in q["episode_ids"]}) == 2 * n
     assert len({task for task, _ in q["episode_ids"]}) == n  # smoke: one stage episode per task
