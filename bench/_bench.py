@@ -46,3 +46,18 @@ def bench_config(overrides: list[str], **given: Any) -> tuple[Any, dict[str, str
     except ConfigError as e:
         raise SystemExit(f"error: {e}") from None
     return cfg, pairs
+
+
+def episode_trials(ids: list, shares: list[float | None]) -> dict[tuple[int, str, int], float]:
+    """Per-episode shares of (task, seed) episodes as `eval.paired` trials, one stratum per task, leaving out
+    the episodes without a value."""
+    return {(0, task, int(seed)): v for (task, seed), v in zip(ids, shares, strict=True) if v is not None}
+
+
+def paired_episodes(a: dict, b: dict) -> dict:
+    """`eval.paired.paired_difference` of two `episode_trials` (a - b) as a result file records it."""
+    from dreamfoca.eval.paired import paired_difference
+
+    p = paired_difference(a, b)
+    return {"diff": round(p.diff, 4), "ci95": [round(p.lo, 4), round(p.hi, 4)], "verdict": p.verdict,
+            "episodes": p.trials, "tasks": p.tasks}

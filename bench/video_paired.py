@@ -15,10 +15,9 @@ import argparse
 import json
 from pathlib import Path
 
-import _bench  # noqa: F401  (the checkout on sys.path)
+import _bench
 
 from dreamfoca.atomic import write_json_atomic
-from dreamfoca.eval.paired import paired_difference
 
 
 def episode_shares(result: dict, model: str, source: Path) -> dict[tuple[int, str, int], float]:
@@ -28,8 +27,7 @@ def episode_shares(result: dict, model: str, source: Path) -> dict[tuple[int, st
     shares = result["gripper_located_per_episode"]
     if model not in shares:
         raise SystemExit(f"error: {source} has no model {model!r}; it has {sorted(shares)}")
-    return {(0, task, int(seed)): v for (task, seed), v in zip(result["episode_ids"], shares[model], strict=True)
-            if v is not None}
+    return _bench.episode_trials(result["episode_ids"], shares[model])
 
 
 def main() -> None:
@@ -55,8 +53,6 @@ def main() -> None:
     if not shared:
         raise SystemExit(f"error: {args.a} and {args.b} share no episodes; measure both with the same "
                          "--heldout-per-task, tasks and seeds")
-    p = paired_difference(a, b)
-
     def task_mean(t: dict) -> float:
         by_task: dict[str, list[float]] = {}
         for k in shared:
@@ -65,8 +61,7 @@ def main() -> None:
 
     out = {"a": {"file": str(args.a), "model": args.model_a, "located": task_mean(a)},
            "b": {"file": str(args.b), "model": args.model_b, "located": task_mean(b)},
-           "episodes": p.trials, "tasks": p.tasks, "diff": round(p.diff, 4),
-           "ci95": [round(p.lo, 4), round(p.hi, 4)], "verdict": p.verdict}
+           **_bench.paired_episodes(a, b)}
     write_json_atomic(args.out, out)
     print(json.dumps(out, indent=1))
 

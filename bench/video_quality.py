@@ -49,7 +49,6 @@ from dreamfoca.data.grounder import gripper_centroids
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
 from dreamfoca.data.recording import Episode
-from dreamfoca.eval.paired import paired_difference
 from dreamfoca.pipeline.cli import stage_dir
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.tasks import TARGET_TASKS
@@ -134,17 +133,6 @@ def training_episodes(demos: Demos, rows: list[dict], regime: list[int]) -> list
              training_prompt(rows[i]), rows[i]["sections"]) for i in regime]
 
 
-def episode_trials(ids: list[tuple[str, int]], shares: list[float | None]) -> dict[tuple[int, str, int], float]:
-    """Per-episode shares as `eval.paired` trials (one stratum per task), leaving out episodes without a value."""
-    return {(0, task, seed): v for (task, seed), v in zip(ids, shares, strict=True) if v is not None}
-
-
-def _paired(ids: list[tuple[str, int]], a: list[float | None], b: list[float | None]) -> dict:
-    p = paired_difference(episode_trials(ids, a), episode_trials(ids, b))
-    return {"diff": round(p.diff, 4), "ci95": [round(p.lo, 4), round(p.hi, 4)], "verdict": p.verdict,
-            "episodes": p.trials, "tasks": p.tasks}
-
-
 def main() -> None:
     ap = _bench.tree_parser(__doc__)
     ap.add_argument("--out", type=Path, required=True)
@@ -193,9 +181,9 @@ def main() -> None:
     oracle = oracle_ceiling(held, w.eval_keyframes, w.stride, c.sim.image_size, c.sim.max_steps)
     recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
     ft, copy = summary["finetuned"], summary["copy_first_frame"]
-    ids = [(ep.task_name, int(ep.seed)) for ep, _, _ in held
-           if min(w.eval_keyframes, (len(ep) - 1) // w.stride) >= 1]  # the episodes evaluate_heldout scores
+    ids = [(ep.task_name, int(ep.seed)) for ep, _, _ in held]
     located = {n: s["gripper_located_per_episode"] for n, s in summary.items()}
+    trials = {n: _bench.episode_trials(ids, v) for n, v in located.items()}
     swap = recorded["swap_test"]["finetuned"] if own_sampling else {}  # the stage's, at its own sampling only
     result = {
         "finetune_video_dir": str(dirs["finetune_video"].relative_to(args.outputs)), "model_hash": model_hash,
@@ -205,8 +193,8 @@ def main() -> None:
                      "the_stage's_own": own_sampling},
         "gripper_found_share": {n: s["gripper_found_share"] for n, s in summary.items()},
         "gripper_located_share": {n: s["gripper_located_share"] for n, s in summary.items()},
-        "located_vs_base": _paired(ids, located["finetuned"], located["base"]),
-        "located_vs_copy": _paired(ids, located["finetuned"], located["copy_first_frame"]),
+        "located_vs_base": _bench.paired_episodes(trials["finetuned"], trials["base"]),
+        "located_vs_copy": _bench.paired_episodes(trials["finetuned"], trials["copy_first_frame"]),
         "psnr_moving_last": {n: s["psnr_moving"][-1] for n, s in summary.items()},
         "psnr_moving_finetuned_minus_copy": round(ft["psnr_moving"][-1] - copy["psnr_moving"][-1], 3),
         "ssim_last": {n: s["ssim"][-1] for n, s in summary.items()},

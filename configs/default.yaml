@@ -92,9 +92,9 @@ synthesize:
 synth:
   rollouts_per_episode: 4  # N samples per (source episode, prompt)
   use_variations: true     # also roll out annotate.prompt_variations on their source tasks' first frames
-  novel_tasks: null        # null (none) | all | a family (novel_goal, ...) | names from sim.tasks.NOVEL_TASKS: instructions demonstrated nowhere,
-                           # rolled out on the first frames of every regime demo in their scene; `ablate` then
-                           # also evaluates every cell on them
+  novel_tasks: null        # null (none) | all | a family (novel_goal, ...) | names from sim.tasks.NOVEL_TASKS:
+                           # instructions demonstrated nowhere, rolled out on the first frames of every regime
+                           # demo in their scene; `ablate` then also evaluates every cell on them
   max_keyframes: 32        # cap on a rollout's length, in keyframes
   batch: 32                # rollouts generated together (speed only)
   previews: 8              # mp4 previews and contact-sheet rows

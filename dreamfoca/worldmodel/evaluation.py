@@ -44,8 +44,8 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     `gripper_found` / `gripper_located` (per horizon) and their `_share` (all keyframes) are agentview-only: of
     the keyframes whose real frame shows the gripper (to the grounder), the share where the predicted frame shows
     it too, and shows it where the real one is (`gripper_agreement`). `gripper_located_per_episode` is that share
-    per evaluated episode, in `episodes` order (None where the real frames never show the gripper), for paired
-    comparisons of two models on the same episodes."""
+    per episode of `episodes`, in their order (None for an episode too short to score or whose real frames never
+    show the gripper), for paired comparisons of two models on the same episodes."""
     per_model: dict[str, dict[str, list[list[float]]]] = {m: {} for m in [*models, "copy_first_frame"]}
     grip_counts = {m: {"found": 0, "located": 0} for m in per_model}
     located_per_episode: dict[str, list[float | None]] = {m: [] for m in per_model}
@@ -54,6 +54,8 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     for i, (ep, prompt, _) in enumerate(episodes):
         k = min(keyframes, (len(ep) - 1) // stride)
         if k < 1:
+            for name in per_model:
+                located_per_episode[name].append(None)
             continue
         idx = np.arange(k + 1) * stride
         real = torch.stack([to_tensor(ep.images[c][idx]) for c in CAMERAS], dim=1)  # (K+1, 2, 3, H, W)
