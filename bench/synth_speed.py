@@ -72,7 +72,7 @@ def main() -> None:
     times = []
     for i in range(12):
         start = time.perf_counter()
-        loss = flow_loss(model, *make_batch(episodes, model, args.train_batch, rng))
+        loss = flow_loss(model, make_batch(episodes, model, args.train_batch, rng))
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -69,6 +69,8 @@ worldmodel:            # the video model, in V's latent space
   grounding: true      # fine-tuning adds instruction grounding maps (the named objects' boxes in the first frame)
   base_grounding: null # true: the base video model already learns from grounding maps, those of each play
                        # episode's declared sub-goals (needs grounding: true); null: fine-tuning adds them
+  track: null          # true: fine-tuning adds a gripper-track regressor, and the video model draws the agentview
+                       # gripper where its track puts it (worldmodel/track.py); null: the model places it itself
   finetune_steps: 3000
   finetune_lr: 0.0005
   motion_weight: null  # fine-tuning's extra loss weight on the latent cells that move (null: none; see motion_weights)

@@ -24,10 +24,11 @@ from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
 from dreamfoca.worldmodel.checkpoint import save_video_model
 from dreamfoca.worldmodel.critic import Critic
-from dreamfoca.worldmodel.data import encoded_dataset, first_frames, latent_episodes, suite_episodes
-from dreamfoca.worldmodel.evaluation import SWAP_MAX_KEYFRAMES, evaluate_heldout, swap_test
+from dreamfoca.worldmodel.data import encoded_dataset, first_frames, gripper_tracks, latent_episodes, suite_episodes
+from dreamfoca.worldmodel.evaluation import SWAP_MAX_KEYFRAMES, evaluate_heldout, swap_test, track_located
 from dreamfoca.worldmodel.grounding import CHANNELS, episode_maps, instruction_maps
-from dreamfoca.worldmodel.model import with_grounding
+from dreamfoca.worldmodel.model import with_grounding, with_track
+from dreamfoca.worldmodel.track import first_gripper
 from dreamfoca.worldmodel.train import train_video_model, validation_loss
 
 
@@ -49,7 +50,8 @@ def run(ctx: StageContext) -> None:
         firsts = first_frames(demos.dataset, regime)
         maps = {i: instruction_maps(firsts[i], rows[i]["task"], SCENES[TARGET_TASKS[rows[i]["task_name"]].scene],
                                     grid) for i in regime}
-    train_eps = latent_episodes(latents, prompts, regime, maps)
+    tracks = gripper_tracks(demos.dataset, ctx.feature_cache) if w.track else None
+    train_eps = latent_episodes(latents, prompts, regime, maps, tracks)
     play_eps = None
     if w.finetune_play_share:  # the base's play episodes in the regime's scenes, the same V features and maps
         play = Suite(PretrainVideo(ctx.inputs["pretrain_video"]).upstream("play"))
@@ -59,12 +61,14 @@ def run(ctx: StageContext) -> None:
             raise ArtifactError(f"{play.root} has no play episode in the regime's scenes ({', '.join(sorted(scenes))})"
                                 f"; set play.tasks=multitask or worldmodel.finetune_play_share=null")
         play_eps = suite_episodes(play.dataset, play.rows, vision, vision_hash, ctx.feature_cache, w.grounding,
-                                  chosen)
+                                  chosen, tracked=bool(w.track))
         ctx.logger.info(f"fine-tuning on {len(regime)} demos and {len(play_eps)} play episodes of their scenes "
                         f"({w.finetune_play_share:.0%} of each minibatch)")
 
     # a base pretrained with grounding (worldmodel.base_grounding) reads the maps already
     model = with_grounding(base, CHANNELS) if w.grounding and not base.cfg.grounding_channels else copy.deepcopy(base)
+    if w.track:
+        model = with_track(model)
     if w.variant == "lora":
         model.add_lora(w.lora_rank)
         model.cfg = replace(model.cfg, lora_rank=w.lora_rank)
@@ -82,7 +86,8 @@ def run(ctx: StageContext) -> None:
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
     held_latent = [latent_episodes([torch.stack([vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)],
-                                   [p], None, {0: episode_maps(ep, ep.instruction, grid)})[0] for ep, p, _ in held]
+                                   [p], None, {0: episode_maps(ep, ep.instruction, grid)},
+                                   [first_gripper(ep.images[CAMERAS[0]])])[0] for ep, p, _ in held]
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
                                          w.stride, w.sample_steps, w.guidance, c.seed)
     critic = Critic(Critic.calibrate([latents[i] for i in regime], w.stride))
@@ -100,6 +105,7 @@ def run(ctx: StageContext) -> None:
         "regime": c.regime, "variant": w.variant, "train_episodes": len(regime), "trainable_params": trainable,
         "play_episodes": len(play_eps or []), "play_share": w.finetune_play_share or 0.0,
         "model_hash": model_hash, "vision_hash": vision_hash, "grounding": bool(w.grounding),
+        "track": bool(w.track), **({"heldout_track_located": track_located(model, held_latent)} if w.track else {}),
         "train_loss_before": before, "train_loss_after": validation_loss(model, train_eps),
         "heldout_val_loss": {"finetuned": validation_loss(model, held_latent),
                              "base": validation_loss(base, held_latent)},
@@ -113,7 +119,7 @@ register(Rule(
     name="finetune_video", run=run, needs=("pretrain", "pretrain_video", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
-          "worldmodel.grounding", "worldmodel.motion_weight", "worldmodel.finetune_play_share",
+          "worldmodel.grounding", "worldmodel.track", "worldmodel.motion_weight", "worldmodel.finetune_play_share",
           "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch", "worldmodel.stride",
           "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.heldout_per_task",
           "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),

@@ -38,6 +38,7 @@ from dreamfoca.worldmodel.data import encoded_dataset, first_frames
 from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import instruction_maps
 from dreamfoca.worldmodel.oracle import oracle_video
+from dreamfoca.worldmodel.track import first_gripper
 from dreamfoca.worldmodel.train import rollout
 
 
@@ -140,7 +141,7 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
     batches = [(k, b) for k, b in batches if any(j["id"] in missing for j in b)]
     todo = [j for _, b in batches for j in b]
     firsts = first_frames(demos.dataset, sorted({j["source_episode"] for j in todo})) \
-        if (model.cfg.grounding_channels or w.composite is not None) and todo else {}
+        if (model.cfg.grounding_channels or model.cfg.track or w.composite is not None) and todo else {}
 
     def first(j: dict, cam: str) -> torch.Tensor | None:
         return to_tensor(firsts[j["source_episode"]][cam][None])[0] if w.composite is not None else None
@@ -152,11 +153,16 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
                                              SCENES[TARGET_TASKS[j["source_task"]].scene], model.cfg.grid)
                             for j in batch])
 
+    def gripper(batch: list[dict]) -> torch.Tensor | None:
+        if not model.cfg.track:
+            return None
+        return first_gripper(np.stack([firsts[j["source_episode"]][CAMERAS[0]] for j in batch]))
+
     bar = tqdm(total=len(missing), desc="synthesize")
     for k, batch in batches:
         z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
         lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, steps=w.sample_steps,
-                      guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch))
+                      guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch), gripper=gripper(batch))
         for j, lj in zip(batch, lat, strict=True):
             if j["id"] in missing:
                 frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))

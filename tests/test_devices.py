@@ -106,10 +106,10 @@ def test_the_video_model_trains_and_rolls_out_wherever_it_is():
     episodes = [LatentEpisode(torch.randn(9, 2, 8, 4, 4, generator=g), f"move {i}. context") for i in range(3)]
     batch = make_batch(episodes, model, 4, np.random.default_rng(0))
     model.to(META)
-    loss = flow_loss(model, *to_device(batch, META))
+    loss = flow_loss(model, to_device(batch, META))
     loss.backward()
     assert loss.is_meta
-    out = rollout(model, batch[0].to(META), ["move 0", "move 1", "move 1", "move 2"], keyframes=3, steps=2)
+    out = rollout(model, batch.z0.to(META), ["move 0", "move 1", "move 1", "move 2"], keyframes=3, steps=2)
     assert out.is_meta and out.shape == (4, 2, 4, 8, 4, 4)
 
 

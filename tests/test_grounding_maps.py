@@ -109,7 +109,8 @@ def test_make_batch_drops_grounding_with_the_text():
     model = VideoModel(replace(TINY, grounding_channels=CHANNELS))
     ep = LatentEpisode(torch.randn(5, 2, 4, 8, 8), "go", torch.ones(2, CHANNELS, 8, 8))
     rng = np.random.default_rng(0)
-    *_, prompts, _, maps = make_batch([ep], model, 64, rng, text_dropout=0.5)
+    b = make_batch([ep], model, 64, rng, text_dropout=0.5)
+    prompts, maps = b.prompts, b.grounding
     dropped = torch.tensor([p is None for p in prompts])
     assert 0 < dropped.sum() < 64
     assert (maps[dropped] == 0).all() and (maps[~dropped] == 1).all()

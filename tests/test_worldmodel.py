@@ -166,15 +166,16 @@ def test_a_play_share_of_the_fine_tuning_batch_comes_from_the_play_episodes():
     model = VideoModel(cfg)
     demos = [LatentEpisode(torch.full((5, 2, 4, 8, 8), float(i)), f"demo {i}") for i in range(2)]
     play = [LatentEpisode(torch.full((5, 2, 4, 8, 8), 10.0 + i), f"play {i}") for i in range(3)]
-    z0, _, prompts, _, _ = make_batch(demos, model, 16, np.random.default_rng(0), text_dropout=0.0, cond_noise=0.0,
-                                      extra=play, extra_share=0.25)
+    b = make_batch(demos, model, 16, np.random.default_rng(0), text_dropout=0.0, cond_noise=0.0, extra=play,
+                   extra_share=0.25)
+    z0, prompts = b.z0, b.prompts
     from_play = [p.startswith("play") for p in prompts]
     assert sum(from_play) == 4  # round(0.25 x 16)
     mask = torch.tensor(from_play)
     assert torch.all(z0[mask] >= 10) and torch.all(z0[~mask] < 2)  # each sample's frames are its episode's
     alone = make_batch(demos, model, 16, np.random.default_rng(0), text_dropout=0.0, cond_noise=0.0)
-    assert alone[2][:12] == prompts[:12]  # the demo draws come first and are a batch's draws from the demos alone
-    assert {p for p in alone[2]} == {"demo 0", "demo 1"}
+    assert alone.prompts[:12] == prompts[:12]  # the demo draws come first and are a batch's draws from the demos alone
+    assert {p for p in alone.prompts} == {"demo 0", "demo 1"}
 
 
 def test_fine_tuning_with_a_play_share_reads_the_bases_play_episodes_of_the_demos_scenes(smoke_synth, capsys):
@@ -405,6 +406,41 @@ def test_grounded_base_pretrains_on_play_maps_and_fine_tunes_without_new_channel
     assert tuned.cfg.grounding_channels == CHANNELS and tuned.stem.weight.shape == base.stem.weight.shape
     assert main([*args, "worldmodel.grounding=false", f"outputs={outputs}"]) == 2
     assert "worldmodel.grounding" in capsys.readouterr().err
+
+
+def test_a_tracked_video_model_fine_tunes_and_synthesizes_on_the_same_base(smoke_synth, capsys):
+    """worldmodel.track=true: fine-tuning adds the gripper-track regressor to the same base, records the track's
+    own held-out figure, and synthesize rolls it out from the demos' first gripper centroids."""
+    from dreamfoca.artifacts import Demos, Pretrain, PretrainVideo
+    from dreamfoca.data.frames import episode_slices, load_video_frames
+    from dreamfoca.data.grounder import gripper_centroids
+
+    outputs = smoke_synth
+    args = ["stage=synthesize", "profile=smoke", "worldmodel.track=true"]
+    assert main([*args, f"outputs={outputs}"]) == 0
+    ft = stage_dir(args, "finetune_video", outputs)
+    assert ft != stage_dir(args[:2], "finetune_video", outputs)
+    assert stage_dir(args, "pretrain_video", outputs) == stage_dir(args[:2], "pretrain_video", outputs)
+    tuned, _ = load_video_model(ft / "video.pt")
+    base = PretrainVideo(stage_dir(args, "pretrain_video", outputs)).load(
+        Pretrain(stage_dir(args, "pretrain", outputs)).vision_hash)
+    assert tuned.cfg.track and tuned.track is not None and not base.cfg.track
+    metrics = json.loads((ft / "metrics.json").read_text())
+    assert metrics["track"] is True and 0.0 <= metrics["heldout_track_located"] <= 1.0
+    assert metrics["heldout"]["finetuned"]["gripper_located_share"] is not None
+    dataset = Demos(stage_dir(args, "demos", outputs)).dataset
+    (cache,) = (outputs / "_cache" / "features").glob("gripper_*.pt")  # the demos' centroids, computed once
+    ds = open_dataset(dataset, check_videos=False)
+    first = episode_slices(ds)[0]
+    cached = torch.load(cache)[0]
+    assert len(cached) == first.stop - first.start
+    frames = load_video_frames(ds, "observation.images.agentview")[first][:3]
+    np.testing.assert_array_equal(cached[:3].numpy(), gripper_centroids(frames))
+    stats = json.loads((stage_dir(args, "synthesize", outputs) / "synth_stats.json").read_text())
+    assert stats["rollouts"] > 0
+    capsys.readouterr()
+    assert main([*args[:2], "worldmodel.track=yes", f"outputs={outputs}"]) == 2
+    assert "worldmodel.track=yes must be true, false or null" in capsys.readouterr().err
 
 
 def test_dataset_without_images_is_a_clear_error(tmp_path):

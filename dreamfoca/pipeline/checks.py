@@ -148,6 +148,7 @@ VALUE_CHECKS: dict[str, Check] = {
     else "must be a positive integer (heads), or null for none",
     "worldmodel.composite": lambda v: None if v is None or positive(v) is None else "must be positive, or null",
     "worldmodel.base_grounding": lambda v: None if v in (None, True, False) else "must be true, false or null",
+    "worldmodel.track": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.finetune_play_share": lambda v: None if v is None or (_number(v) and 0 < v < 1)
     else "must be in (0, 1), or null for the demos only",
     "synthesize.source": one_of("worldmodel", "oracle"),

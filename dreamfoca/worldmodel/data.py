@@ -16,6 +16,7 @@ from dreamfoca.annotate.caption import conditioning_prompt
 from dreamfoca.annotate.grounded import GroundedAnnotator
 from dreamfoca.atomic import atomic_path
 from dreamfoca.data.frames import episode_slices, load_video_frames
+from dreamfoca.data.grounder import gripper_centroids
 from dreamfoca.data.lerobot_io import IMAGE_KEY, numeric_column, open_dataset
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import ALL_TASKS
@@ -44,6 +45,21 @@ def encoded_dataset(root: Path, vision: FrozenVision, vision_hash: str, cache_di
     return episodes
 
 
+def gripper_tracks(root: Path, cache_dir: Path) -> list[torch.Tensor]:
+    """Per episode, the agentview gripper's centroid in every frame (T, 2, NaN where the grounder sees none), from
+    the dataset's real frames; cached by dataset identity (V plays no part)."""
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    path = cache_dir / f"gripper_{dataset_identity(root)}.pt"
+    if path.exists():
+        return torch.load(path)
+    ds = open_dataset(root, required=[IMAGE_KEY.format(CAMERAS[0])], check_videos=False)
+    centroids = torch.from_numpy(gripper_centroids(load_video_frames(ds, IMAGE_KEY.format(CAMERAS[0]))))
+    tracks = [centroids[s].clone() for s in episode_slices(ds)]
+    with atomic_path(path) as tmp:
+        torch.save(tracks, tmp)
+    return tracks
+
+
 def suite_prompts(rows: list[dict], states: list[np.ndarray], actions: list[np.ndarray]) -> list[str]:
     """Conditioning prompts for suite episodes without an annotate stage (play): grounded sections."""
     annotator = GroundedAnnotator()
@@ -62,17 +78,19 @@ def state_action_columns(root: Path) -> tuple[list[np.ndarray], list[np.ndarray]
 
 
 def latent_episodes(latents: list[torch.Tensor], prompts: list[str], indices: list[int] | None = None,
-                    grounding: dict[int, torch.Tensor] | None = None):
-    """LatentEpisodes for `indices` (default all); `grounding` maps an episode index to its first-frame maps."""
+                    grounding: dict[int, torch.Tensor] | None = None, gripper: list[torch.Tensor] | None = None):
+    """LatentEpisodes for `indices` (default all); `grounding` maps an episode index to its first-frame maps,
+    `gripper` lists every episode's gripper centroids (`gripper_tracks`)."""
     idx = range(len(latents)) if indices is None else indices
-    return [LatentEpisode(latents[i], prompts[i], None if grounding is None else grounding[i]) for i in idx]
+    return [LatentEpisode(latents[i], prompts[i], None if grounding is None else grounding[i],
+                          None if gripper is None else gripper[i]) for i in idx]
 
 
 def suite_episodes(root: Path, rows: list[dict], vision: FrozenVision, vision_hash: str, cache_dir: Path,
-                   grounded: bool, indices: list[int] | None = None) -> list[LatentEpisode]:
-    """A suite's (play's) episodes `indices` (default all) for the video model: V features, grounded prompts and,
-    with `grounded`, each episode's first-frame maps of its task's declared sub-goals (as fine-tuning builds
-    them from an instruction)."""
+                   grounded: bool, indices: list[int] | None = None, tracked: bool = False) -> list[LatentEpisode]:
+    """A suite's (play's) episodes `indices` (default all) for the video model: V features, grounded prompts,
+    with `grounded` each episode's first-frame maps of its task's declared sub-goals (as fine-tuning builds
+    them from an instruction), with `tracked` its gripper centroids (`gripper_tracks`)."""
     latents = encoded_dataset(root, vision, vision_hash, cache_dir)
     idx = list(range(len(latents))) if indices is None else list(indices)
     states, actions = state_action_columns(root)
@@ -83,7 +101,9 @@ def suite_episodes(root: Path, rows: list[dict], vision: FrozenVision, vision_ha
         grid = latents[0].shape[-1]
         firsts = first_frames(root, idx)
         maps = {i: goal_maps(firsts[i], ALL_TASKS[rows[i]["task_name"]].subgoals, grid) for i in idx}
-    return [LatentEpisode(latents[i], prompts[i], None if maps is None else maps[i]) for i in idx]
+    tracks = gripper_tracks(root, cache_dir) if tracked else None
+    return [LatentEpisode(latents[i], prompts[i], None if maps is None else maps[i],
+                          None if tracks is None else tracks[i]) for i in idx]
 
 
 def first_frames(root: Path, episodes: list[int]) -> dict[int, dict[str, np.ndarray]]:

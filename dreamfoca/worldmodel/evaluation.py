@@ -20,7 +20,8 @@ from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import VideoModel
-from dreamfoca.worldmodel.train import rollout
+from dreamfoca.worldmodel.track import first_gripper
+from dreamfoca.worldmodel.train import LatentEpisode, chunk_targets, rollout
 
 LOCATED = 0.125  # a generated gripper is where the real one is within one latent cell (1/8 of the image)
 
@@ -62,9 +63,10 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         z0 = torch.stack([vision.encode(real[:1, v]) for v in range(2)], dim=1)  # (1, 2, C, h, w)
         preds = {"copy_first_frame": real[:1].expand(k + 1, -1, -1, -1, -1)}
         maps = episode_maps(ep, ep.instruction, z0.shape[-1])[None]
+        gripper = first_gripper(ep.images[CAMERAS[0]][:1])
         for name, model in models.items():
             lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i,
-                          grounding=maps)[0]
+                          grounding=maps, gripper=gripper)[0]
             decoded = torch.stack([decode_rollout(vision, lat[v], real[0, v], composite) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
@@ -97,6 +99,23 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     return summary, previews
 
 
+@torch.no_grad()
+def track_located(model: VideoModel, episodes: list[LatentEpisode]) -> float | None:
+    """The track regressor alone: of the first chunk's keyframes of each episode (from its first frame) whose real
+    frame shows the gripper, the share where the predicted centroid is within `LOCATED` of the real one; None
+    when no keyframe shows it."""
+    hits, shown = 0, 0
+    for ep in episodes:
+        idx = chunk_targets(len(ep.latents), 0, model.cfg.keyframes, model.cfg.stride)
+        grounding = None if ep.grounding is None else ep.grounding[None]
+        pred = model.predict_track(ep.latents[:1], model.text_embedding([ep.prompt], 1), grounding, ep.gripper[:1])[0]
+        real = ep.gripper[idx]
+        seen = ~torch.isnan(real[:, 0])
+        hits += int((torch.linalg.norm(pred - real, dim=-1)[seen] <= LOCATED).sum())
+        shown += int(seen.sum())
+    return round(hits / shown, 3) if shown else None
+
+
 SWAP_MAX_KEYFRAMES = 64  # the swap test rolls out whole episodes (long tasks: ~50 keyframes)
 
 
@@ -123,12 +142,13 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
         scene = SCENES[TARGET_TASKS[ep.task_name].scene]
         real0 = torch.stack([to_tensor(ep.images[c][:1]) for c in CAMERAS], dim=1)
         z0 = torch.stack([vision.encode(real0[:, v]) for v in range(2)], dim=1)
+        gripper = first_gripper(ep.images[CAMERAS[0]][:1])
         videos = {}
         for name, instruction in (("own", ep.instruction), ("alt", alt)):
             text = prompt if name == "own" else conditioning_prompt(alt, sections)
             maps = episode_maps(ep, instruction, z0.shape[-1])[None]
             lat = rollout(model, z0, [text], keyframes=horizon, steps=steps, guidance=guidance, seed=seed + i,
-                          grounding=maps)[0]
+                          grounding=maps, gripper=gripper)[0]
             videos[name] = to_uint8(decode_rollout(vision, lat[0], real0[0, 0], composite))
         own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
         alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))

@@ -9,7 +9,9 @@ With `grounding_channels` > 0 each view also sees both views' instruction ground
 the instruction names are, see `grounding.py`); they are dropped together with the text for guidance.
 With `attention_heads` each block also runs self-attention over the cells of both views together, so a cell
 where the gripper is can read where the grounded object is however far apart they are (convolutions alone
-must relay that across the grid, layer by layer).
+must relay that across the grid, layer by layer). With `track` the model carries a gripper-track regressor
+(`track.py`) and both views read its K agentview track maps: the model then draws the gripper where the track
+puts it instead of deciding that itself.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ from torch import nn
 
 from dreamfoca.configuration import FromConfig
 from dreamfoca.worldmodel.text import make_text_encoder
+from dreamfoca.worldmodel.track import GripperTrack, track_maps
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -31,7 +34,8 @@ class VideoModelConfig(FromConfig):
     dataset frames between keyframes. hidden, blocks: the denoiser's width and depth. attention_heads: heads of a
     self-attention layer over both views' cells in every block, None for none (all worldmodel.*). The rest are
     constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on every conv (attention layers
-    stay frozen), grounding_channels > 0 reads per-view instruction grounding maps as extra input channels."""
+    stay frozen), grounding_channels > 0 reads per-view instruction grounding maps as extra input channels, track
+    adds the gripper-track regressor (track_hidden wide, track_blocks deep) and reads its K maps."""
 
     YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
                                       "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
@@ -49,6 +53,9 @@ class VideoModelConfig(FromConfig):
     cond_dim: int = 128
     lora_rank: int = 0
     grounding_channels: int = 0
+    track: bool = False
+    track_hidden: int = 64
+    track_blocks: int = 4
 
     def __post_init__(self) -> None:
         if self.attention_heads and self.hidden % self.attention_heads:
@@ -133,7 +140,10 @@ class VideoModel(nn.Module):
         self.view_emb = nn.Embedding(2, cfg.cond_dim)
         self.cond = nn.Sequential(nn.Linear(2 * 64 + cfg.text_dim, cfg.cond_dim), nn.SiLU(),
                                   nn.Linear(cfg.cond_dim, cfg.cond_dim))
-        self.stem = nn.Conv2d(2 * c + k * c + 2 * cfg.grounding_channels, hdim, 3, padding=1)
+        self.stem = nn.Conv2d(2 * c + 2 * cfg.grounding_channels + (k if cfg.track else 0) + k * c, hdim, 3,
+                              padding=1)
+        self.track = GripperTrack(c, cfg.grounding_channels, k, cfg.track_hidden, cfg.track_blocks, cfg.text_dim,
+                                  cfg.grid) if cfg.track else None
         self.blocks = nn.ModuleList([
             FiLMBlock(hdim, cfg.cond_dim,
                       CellAttention(hdim, cfg.attention_heads, 2, cfg.grid) if cfg.attention_heads else None)
@@ -146,13 +156,16 @@ class VideoModel(nn.Module):
         self.to(memory_format=torch.channels_last)
 
     def add_lora(self, rank: int) -> None:
-        """Freeze every weight and wrap each conv with a LoRA adapter."""
+        """Freeze every weight and wrap each conv with a LoRA adapter; a track regressor stays wholly trainable
+        (it is new when a base is adapted)."""
+        track, self.track = self.track, None
         for p in self.parameters():
             p.requires_grad_(False)
         for module in list(self.modules()):
             for name, child in list(module.named_children()):
                 if isinstance(child, nn.Conv2d) and not isinstance(module, LoRAConv2d):
                     setattr(module, name, LoRAConv2d(child, rank).to(memory_format=torch.channels_last))
+        self.track = track
 
     def text_embedding(self, prompts: list[str] | None, batch: int) -> torch.Tensor:
         if prompts is None:
@@ -169,13 +182,29 @@ class VideoModel(nn.Module):
             grounding = torch.zeros(b, 2, g, h, w, device=device)
         return [grounding, grounding.flip(1)]
 
+    def predict_track(self, z0: torch.Tensor, text: torch.Tensor, grounding: torch.Tensor | None,
+                      gripper: torch.Tensor) -> torch.Tensor:
+        """The chunk's gripper track (B, K, 2) from z0 (B, 2, C, h, w), the text embedding (B, D), the grounding
+        maps (B, 2, G, h, w) or None and the gripper's current centroid (B, 2, NaN where unseen)."""
+        if self.track is None:
+            raise ValueError("this video model has no gripper-track regressor (worldmodel.track)")
+        g = grounding if self.cfg.grounding_channels else None
+        if g is None and self.cfg.grounding_channels:
+            g = torch.zeros(z0.shape[0], 2, self.cfg.grounding_channels, *z0.shape[-2:], device=z0.device)
+        return self.track(z0, g, gripper, text)
+
     def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, z0: torch.Tensor, text: torch.Tensor,
-                cond_sigma: torch.Tensor, grounding: torch.Tensor | None = None) -> torch.Tensor:
+                cond_sigma: torch.Tensor, grounding: torch.Tensor | None = None,
+                track: torch.Tensor | None = None) -> torch.Tensor:
         """x_tau (B, 2, K, C, h, w), tau (B,), z0 (B, 2, C, h, w), text (B, D), cond_sigma (B,),
-        grounding (B, 2, G, h, w) or None (ignored by a model without grounding channels) -> residual."""
+        grounding (B, 2, G, h, w) or None (ignored by a model without grounding channels), track (B, K, 2)
+        agentview gripper centroids or None (read only with cfg.track; NaN or None: no map) -> residual."""
         b, views, k, c, h, w = x_tau.shape
         other = z0.flip(1)
         maps = self.grounding_input(grounding, b, h, w, x_tau.device)
+        if self.cfg.track:
+            points = track if track is not None else torch.full((b, k, 2), float("nan"), device=x_tau.device)
+            maps.append(track_maps(points, self.cfg.grid)[:, None].expand(-1, views, -1, -1, -1))
         parts = [z0, other, *maps, x_tau.reshape(b, views, k * c, h, w)]
         inp = torch.cat(parts, dim=2).reshape(b * views, -1, h, w).contiguous(memory_format=torch.channels_last)
         base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
@@ -188,8 +217,10 @@ class VideoModel(nn.Module):
 
     @torch.no_grad()
     def sample(self, z0: torch.Tensor, prompts: list[str], steps: int = 8, guidance: float = 1.0,
-               generator: torch.Generator | None = None, grounding: torch.Tensor | None = None) -> torch.Tensor:
+               generator: torch.Generator | None = None, grounding: torch.Tensor | None = None,
+               track: torch.Tensor | None = None) -> torch.Tensor:
         """Euler integration of the flow from noise to a residual chunk; returns absolute latents (B,2,K,C,h,w).
+        `track` (B, K, 2) conditions both guidance branches alike (it is where the gripper is, not the text).
         Runs on z0's device; the noise comes from the CPU `generator`, the same on every device."""
         b, device = z0.shape[0], z0.device
         cfg = self.cfg
@@ -200,30 +231,46 @@ class VideoModel(nn.Module):
         taus = torch.linspace(0.0, 1.0, steps + 1, device=device)
         for i in range(steps):
             tau = taus[i].expand(b)
-            pred = self(x, tau, z0, text, sigma, grounding)
+            pred = self(x, tau, z0, text, sigma, grounding, track)
             if guidance != 1.0:
-                uncond = self(x, tau, z0, null, sigma, None)
+                uncond = self(x, tau, z0, null, sigma, None, track)
                 pred = uncond + guidance * (pred - uncond)
             velocity = (pred - x) / (1.0 - taus[i]).clamp_min(0.05)
             x = x + (taus[i + 1] - taus[i]) * velocity
         return z0[:, :, None] + x
 
 
-def with_grounding(base: VideoModel, channels: int) -> VideoModel:
-    """A copy of `base` that also reads `channels` grounding maps per view; the new stem weights start at zero,
-    so before any training it predicts exactly what `base` does (fine-tuning adds grounding to a base model
-    pretrained without it)."""
+def _widened(base: VideoModel, cfg: VideoModelConfig, at: int, channels: int) -> VideoModel:
+    """A model of `cfg` with `base`'s weights whose stem reads `channels` more inputs from index `at`, their
+    weights zero, so before any training it predicts exactly what `base` does; new modules keep their init."""
     if base.cfg.lora_rank or isinstance(base.stem, LoRAConv2d):
-        raise ValueError("add grounding before LoRA adapters (with_grounding, then add_lora)")
-    if base.cfg.grounding_channels:
-        raise ValueError(f"the model already reads {base.cfg.grounding_channels} grounding channels")
-    model = VideoModel(replace(base.cfg, grounding_channels=channels))
-    state = base.state_dict()
-    c = base.cfg.latent_channels
+        raise ValueError("adapt the base before adding LoRA adapters (with_grounding / with_track, then add_lora)")
+    model = VideoModel(cfg)
+    state = {**model.state_dict(), **base.state_dict()}
     old = state["stem.weight"]
-    new = torch.zeros(old.shape[0], old.shape[1] + 2 * channels, *old.shape[2:])
-    new[:, : 2 * c] = old[:, : 2 * c]                   # z0, other view's z0
-    new[:, 2 * c + 2 * channels:] = old[:, 2 * c:]     # the noisy chunk, after the grounding maps
+    new = torch.zeros(old.shape[0], old.shape[1] + channels, *old.shape[2:])
+    new[:, :at] = old[:, :at]
+    new[:, at + channels:] = old[:, at:]
     state["stem.weight"] = new
     model.load_state_dict(state)
     return model
+
+
+def with_grounding(base: VideoModel, channels: int) -> VideoModel:
+    """A copy of `base` that also reads `channels` grounding maps per view (fine-tuning adds grounding to a base
+    pretrained without it); before any training it predicts exactly what `base` does."""
+    if base.cfg.grounding_channels:
+        raise ValueError(f"the model already reads {base.cfg.grounding_channels} grounding channels")
+    if base.cfg.track:
+        raise ValueError("add grounding before the gripper track (with_grounding, then with_track)")
+    c = base.cfg.latent_channels
+    return _widened(base, replace(base.cfg, grounding_channels=channels), 2 * c, 2 * channels)
+
+
+def with_track(base: VideoModel) -> VideoModel:
+    """A copy of `base` with a new gripper-track regressor whose K maps both views read (`track.py`); before any
+    training its video prediction is exactly `base`'s."""
+    if base.cfg.track:
+        raise ValueError("the model already follows a gripper track")
+    c, g = base.cfg.latent_channels, base.cfg.grounding_channels
+    return _widened(base, replace(base.cfg, track=True), 2 * c + 2 * g, base.cfg.keyframes)

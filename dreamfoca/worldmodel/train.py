@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -12,16 +13,33 @@ import torch
 from dreamfoca.tracking import Track
 from dreamfoca.training import RESUME_EVERY, Optimisation, fit
 from dreamfoca.worldmodel.model import VideoModel
+from dreamfoca.worldmodel.track import TRACK_JITTER, track_loss
 
 
 @dataclass
 class LatentEpisode:
-    """Standardised V features of one episode: (T, 2, C, h, w) for (agentview, wrist), its prompt, and the
-    instruction grounding maps of its first frame (2, G, h, w), or None for a model without grounding."""
+    """Standardised V features of one episode: (T, 2, C, h, w) for (agentview, wrist), its prompt, the
+    instruction grounding maps of its first frame (2, G, h, w), or None for a model without grounding, and the
+    agentview gripper's centroid in every frame (T, 2, NaN where unseen), or None for a model without a track."""
 
     latents: torch.Tensor
     prompt: str
     grounding: torch.Tensor | None = None
+    gripper: torch.Tensor | None = None
+
+
+class VideoBatch(NamedTuple):
+    """A training batch: first frames z0 (B, 2, C, h, w) with conditioning noise `sigma` (B,), residual targets
+    (B, 2, K, C, h, w), prompts (None: dropped), grounding maps (B, 2, G, h, w) or None; for a model with a track,
+    the gripper's centroid in z0's frame (B, 2) and in the K target keyframes (B, K, 2), else None."""
+
+    z0: torch.Tensor
+    residual: torch.Tensor
+    prompts: list[str | None]
+    sigma: torch.Tensor
+    grounding: torch.Tensor | None
+    gripper: torch.Tensor | None = None
+    track: torch.Tensor | None = None
 
 
 def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.ndarray:
@@ -31,22 +49,26 @@ def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.nd
 
 def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng: np.random.Generator,
                text_dropout: float = 0.1, cond_noise: float = 0.3, extra: list[LatentEpisode] | None = None,
-               extra_share: float = 0.0):
-    """(z0, residual targets, prompts, conditioning noise, grounding maps or None); a dropped prompt (None)
-    drops its grounding maps too (zeros), so the unconditional branch of guidance knows no instruction.
+               extra_share: float = 0.0) -> VideoBatch:
+    """A `VideoBatch`; a dropped prompt (None) drops its grounding maps too (zeros), so the unconditional branch
+    of guidance knows no instruction.
 
     With `extra`, round(`extra_share` x batch) of the samples come from those episodes, the rest from
     `episodes` (without, the draws are exactly those of a batch from `episodes` alone)."""
     cfg = model.cfg
     g = cfg.grounding_channels
     n_extra = round(extra_share * batch) if extra else 0
-    if g and any(ep.grounding is None for ep in [*episodes, *(extra or [])]):
+    pool = [*episodes, *(extra or [])]
+    if g and any(ep.grounding is None for ep in pool):
         raise ValueError("the video model reads grounding maps but some episodes have none; "
                          "build them with grounding.instruction_maps")
+    if cfg.track and any(ep.gripper is None for ep in pool):
+        raise ValueError("the video model follows a gripper track but some episodes have no gripper centroids; "
+                         "build them with data.gripper_tracks")
     chosen = [episodes[e] for e in rng.integers(0, len(episodes), batch - n_extra)]
     if n_extra:
         chosen += [extra[e] for e in rng.integers(0, len(extra), n_extra)]
-    z0s, targets, prompts, sigmas, maps = [], [], [], [], []
+    z0s, targets, prompts, sigmas, maps, now, future = [], [], [], [], [], [], []
     for ep in chosen:
         t = int(rng.integers(0, len(ep.latents)))
         idx = chunk_targets(len(ep.latents), t, cfg.keyframes, cfg.stride)
@@ -57,10 +79,14 @@ def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng
         sigmas.append(rng.uniform(0, cond_noise) if rng.random() < 0.5 else 0.0)
         if g:
             maps.append(ep.grounding if keep_text else torch.zeros_like(ep.grounding))
+        if cfg.track:
+            now.append(ep.gripper[t])
+            future.append(ep.gripper[idx])
     z0 = torch.stack(z0s)
     sigma = torch.tensor(sigmas, dtype=torch.float32)
     z0 = z0 + sigma[:, None, None, None, None] * torch.randn_like(z0)
-    return z0, torch.stack(targets), prompts, sigma, (torch.stack(maps) if g else None)
+    return VideoBatch(z0, torch.stack(targets), prompts, sigma, torch.stack(maps) if g else None,
+                      torch.stack(now) if cfg.track else None, torch.stack(future) if cfg.track else None)
 
 
 def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor:
@@ -84,20 +110,39 @@ def motion_weights(residual: torch.Tensor, weight: float) -> torch.Tensor:
     return 1.0 + weight * change / (change.mean(dim=(-2, -1), keepdim=True) + 1e-6)
 
 
-def flow_loss(model: VideoModel, z0, residual, prompts, sigma, grounding=None,
-              gen: torch.Generator | None = None, motion_weight: float = 0.0) -> torch.Tensor:
+def flow_loss(model: VideoModel, b: VideoBatch, gen: torch.Generator | None = None, motion_weight: float = 0.0,
+              text: torch.Tensor | None = None) -> torch.Tensor:
     """The clean-sample flow-matching loss of a batch; with `motion_weight` > 0, weighted toward the moving
-    cells (`motion_weights`, normalised so the weights average to 1)."""
-    b = z0.shape[0]
-    tau = torch.rand(b, generator=gen).to(z0.device)  # drawn on the CPU (the checkpointed generator)
-    eps = torch.randn(residual.shape, generator=gen).to(z0.device)
+    cells (`motion_weights`, normalised so the weights average to 1). A model with a track reads the batch's
+    real track, jittered by TRACK_JITTER (teacher forcing). `text`: the prompts' embedding, if already made."""
+    n = b.z0.shape[0]
+    tau = torch.rand(n, generator=gen).to(b.z0.device)  # drawn on the CPU (the checkpointed generator)
+    eps = torch.randn(b.residual.shape, generator=gen).to(b.z0.device)
     t = tau[:, None, None, None, None, None]
-    x_tau = t * residual + (1 - t) * eps
-    pred = model(x_tau, tau, z0, encode_prompts(model, prompts), sigma, grounding)
+    x_tau = t * b.residual + (1 - t) * eps
+    track = None
+    if model.cfg.track:
+        track = b.track + TRACK_JITTER * torch.randn(b.track.shape, generator=gen).to(b.track.device)
+    text = encode_prompts(model, b.prompts) if text is None else text
+    pred = model(x_tau, tau, b.z0, text, b.sigma, b.grounding, track)
     if not motion_weight:
-        return torch.nn.functional.mse_loss(pred, residual)
-    w = motion_weights(residual, motion_weight)
-    return ((pred - residual) ** 2 * w).mean() / w.mean()
+        return torch.nn.functional.mse_loss(pred, b.residual)
+    w = motion_weights(b.residual, motion_weight)
+    return ((pred - b.residual) ** 2 * w).mean() / w.mean()
+
+
+def video_objective(model: VideoModel, b: VideoBatch, motion_weight: float = 0.0,
+                    gen: torch.Generator | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """(loss, logs) of a batch: the flow loss, plus for a model with a track the track regressor's loss on the
+    samples whose prompt was kept (its gradient reaches the text encoder, not the video model's weights)."""
+    text = encode_prompts(model, b.prompts)
+    flow = flow_loss(model, b, gen=gen, motion_weight=motion_weight, text=text)
+    if not model.cfg.track:
+        return flow, {"loss": flow}
+    keep = torch.tensor([p is not None for p in b.prompts], device=b.z0.device)
+    pred = model.predict_track(b.z0, text, b.grounding, b.gripper)
+    err = track_loss(pred, b.track, keep)
+    return flow + err, {"loss": flow, "track": err}
 
 
 def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int, lr: float,
@@ -113,9 +158,8 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
-    def objective(b) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        loss = flow_loss(model, *b, motion_weight=motion_weight)
-        return loss, {"loss": loss}
+    def objective(b: VideoBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        return video_objective(model, b, motion_weight)
 
     opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False,
                        checkpoint_every=checkpoint_every)
@@ -134,28 +178,40 @@ def validation_loss(model: VideoModel, episodes: list[LatentEpisode], batches: i
     rng = np.random.default_rng(seed)
     gen = torch.Generator().manual_seed(seed)
     model.eval()
-    vals = [flow_loss(model, *make_batch(episodes, model, batch, rng, text_dropout=0.0, cond_noise=0.0), gen=gen)
+    vals = [flow_loss(model, make_batch(episodes, model, batch, rng, text_dropout=0.0, cond_noise=0.0), gen=gen)
             for _ in range(batches)]
     return float(torch.stack(vals).mean())
 
 
 @torch.no_grad()
 def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: int, steps: int = 8,
-            guidance: float = 1.0, seed: int = 0, grounding: torch.Tensor | None = None) -> torch.Tensor:
+            guidance: float = 1.0, seed: int = 0, grounding: torch.Tensor | None = None,
+            gripper: torch.Tensor | None = None) -> torch.Tensor:
     """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first.
 
-    `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. Computed on the
-    model's device, returned on z0's; the noise comes from a CPU generator, the same on every device."""
+    `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. `gripper` (B, 2): the
+    first agentview frame's gripper centroid (`track.first_gripper`, NaN where unseen), for a model with a track:
+    each chunk's track is predicted from where the previous one ended. Computed on the model's device, returned
+    on z0's; the noise comes from a CPU generator, the same on every device."""
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
+    if model.cfg.track and gripper is None:
+        raise ValueError("this video model follows a gripper track; pass rollout(..., gripper=first_gripper(...))")
     gen = torch.Generator().manual_seed(seed)
     device, back = next(model.parameters()).device, z0.device
     z0 = z0.to(device)
     grounding = None if grounding is None else grounding.to(device)
+    text = model.text_embedding(prompts, len(prompts)) if model.cfg.track else None
+    point = gripper.to(device) if model.cfg.track else None
     frames = [z0[:, :, None]]
     current, have = z0, 0
     while have < keyframes:
-        chunk = model.sample(current, prompts, steps=steps, guidance=guidance, generator=gen, grounding=grounding)
+        track = None
+        if model.cfg.track:
+            track = model.predict_track(current, text, grounding, point)
+            point = track[:, -1]
+        chunk = model.sample(current, prompts, steps=steps, guidance=guidance, generator=gen, grounding=grounding,
+                             track=track)
         frames.append(chunk)
         have += chunk.shape[2]
         current = chunk[:, :, -1]

@@ -1,0 +1,84 @@
+"""The gripper's track: where the agentview gripper is at each of a chunk's K keyframes, predicted and drawn.
+
+Denoising K keyframes of latents at once, the video model must both decide where the gripper goes and draw it
+there, and from a few demos it does the first badly: the generated gripper fades where it started or smears
+over the cubes. Where the gripper goes is a few numbers per keyframe, so a small regressor learns it from the
+same demos: from the current frame's latents (both views), the instruction's grounding maps, the gripper's
+current centroid and the prompt, it predicts the K agentview centroids (a soft-argmax over the latent cells
+plus a bounded offset within a cell). The video model reads the track rasterised as K maps and only has to
+draw the gripper there: in training the maps come from the grounder's centroids of the real future keyframes
+(teacher forcing), at sampling from the regressor. A chained chunk starts from the last point of the previous
+chunk's track, so no generated frame is ever grounded.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+from dreamfoca.data.grounder import gripper_centroids
+
+TRACK_SIGMA = 0.08  # width of a rasterised centroid's Gaussian, in image units (about 2/3 of a latent cell)
+TRACK_JITTER = 0.02  # std of the noise on the real centroids the video model is trained on (the regressor errs)
+OFFSET_RANGE = 0.0625  # the regressor's offset from its soft-argmax, at most half a cell each way
+
+
+def track_maps(points: torch.Tensor, grid: int) -> torch.Tensor:
+    """(B, K, 2) normalised (u, v) centroids, NaN where the gripper is not seen -> (B, K, grid, grid) Gaussian
+    maps centred on the cells' centres' coordinates, zeros for a NaN point."""
+    centres = (torch.arange(grid, dtype=torch.float32, device=points.device) + 0.5) / grid
+    seen = ~torch.isnan(points[..., 0])
+    p = torch.nan_to_num(points)
+    du = (centres[None, None, None, :] - p[..., 0, None, None]) ** 2
+    dv = (centres[None, None, :, None] - p[..., 1, None, None]) ** 2
+    return torch.exp(-(du + dv) / (2 * TRACK_SIGMA**2)) * seen[..., None, None]
+
+
+def first_gripper(agentview: np.ndarray) -> torch.Tensor:
+    """(B, H, W, 3) uint8 agentview frames -> (B, 2) gripper centroids (NaN where the grounder sees none): of
+    first frames, the start of a rollout's track; of a recorded episode, its real track."""
+    return torch.from_numpy(gripper_centroids(agentview))
+
+
+class GripperTrack(nn.Module):
+    """The track regressor: (z0, grounding maps, current centroid, text embedding) -> (B, K, 2) centroids."""
+
+    def __init__(self, latent_channels: int, grounding_channels: int, keyframes: int, hidden: int, blocks: int,
+                 text_dim: int, grid: int):
+        super().__init__()
+        self.keyframes, self.grid = keyframes, grid
+        self.stem = nn.Conv2d(2 * latent_channels + 2 * grounding_channels + 1, hidden, 3, padding=1)
+        self.norms = nn.ModuleList([nn.GroupNorm(8, hidden) for _ in range(blocks)])
+        self.films = nn.ModuleList([nn.Linear(text_dim, 2 * hidden) for _ in range(blocks)])
+        self.convs = nn.ModuleList([nn.Conv2d(hidden, hidden, 3, padding=1) for _ in range(blocks)])
+        self.logits = nn.Conv2d(hidden, keyframes, 1)
+        self.offset = nn.Linear(hidden, 2 * keyframes)
+
+    def forward(self, z0: torch.Tensor, grounding: torch.Tensor | None, gripper: torch.Tensor,
+                text: torch.Tensor) -> torch.Tensor:
+        """z0 (B, 2, C, h, w), grounding (B, 2, G, h, w) or None, gripper (B, 2) with NaN for unseen, text (B, D)."""
+        b, _, _, h, w = z0.shape
+        parts = [z0.reshape(b, -1, h, w)]
+        if grounding is not None:
+            parts.append(grounding.reshape(b, -1, h, w))
+        parts.append(track_maps(gripper[:, None], self.grid))
+        x = self.stem(torch.cat(parts, dim=1))
+        for norm, film, conv in zip(self.norms, self.films, self.convs, strict=True):
+            scale, shift = film(text)[:, :, None, None].chunk(2, dim=1)
+            x = x + conv(torch.nn.functional.silu(norm(x) * (1 + scale) + shift))
+        weights = self.logits(x).reshape(b, self.keyframes, h * w).softmax(dim=-1).reshape(b, self.keyframes, h, w)
+        centres = (torch.arange(self.grid, dtype=x.dtype, device=x.device) + 0.5) / self.grid  # the grid is square
+        u = (weights.sum(dim=2) * centres).sum(dim=-1)
+        v = (weights.sum(dim=3) * centres).sum(dim=-1)
+        offset = torch.tanh(self.offset(x.mean(dim=(2, 3)))).reshape(b, self.keyframes, 2) * OFFSET_RANGE
+        return torch.stack([u, v], dim=-1) + offset
+
+
+def track_loss(pred: torch.Tensor, target: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """Mean squared distance of predicted to real centroids (B, K, 2), over the keyframes where the real gripper
+    is seen, of the samples `keep` (B,) marks (those whose prompt was not dropped); 0 when there are none."""
+    seen = ~torch.isnan(target[..., 0]) & keep[:, None]
+    if not seen.any():
+        return pred.sum() * 0.0
+    return ((pred - torch.nan_to_num(target)) ** 2).sum(dim=-1)[seen].mean()

@@ -1,0 +1,115 @@
+"""The gripper track: its maps, the regressor added to a base video model, and a video model that draws the
+gripper where the track puts it."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from _configs import video_cfg
+
+from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
+from dreamfoca.worldmodel.evaluation import track_located
+from dreamfoca.worldmodel.grounding import CHANNELS
+from dreamfoca.worldmodel.model import VideoModel, with_grounding, with_track
+from dreamfoca.worldmodel.track import track_loss, track_maps
+from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, train_video_model
+
+TINY = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+ROW, START = 4, 4  # the "gripper" cell of the toy episodes starts at (row 4, column 4) of the 8x8 grid
+
+
+def centre(col: int, row: int = ROW) -> list[float]:
+    return [(col + 0.5) / 8, (row + 0.5) / 8]
+
+
+def toy_episode(cols: list[int], prompt: str) -> LatentEpisode:
+    """A "gripper" (channel 0 = 1 in one cell) that visits `cols` of row ROW, with its centroids."""
+    frames = torch.zeros(len(cols), 2, 4, 8, 8)
+    for t, col in enumerate(cols):
+        frames[t, :, 0, ROW, col] = 1.0
+    return LatentEpisode(frames, prompt, None, torch.tensor([centre(c) for c in cols]))
+
+
+def drawn_column(latents: torch.Tensor) -> list[int]:
+    """The column of the brightest channel-0 cell of row ROW in the agentview of each keyframe (K, 2, C, h, w)."""
+    return latents[:, 0, 0, ROW].argmax(dim=-1).tolist()
+
+
+def test_track_maps_peak_at_the_centroid_and_are_empty_where_the_gripper_is_unseen():
+    points = torch.tensor([[[0.3, 0.7], [float("nan"), float("nan")]]])
+    maps = track_maps(points, 8)
+    assert maps.shape == (1, 2, 8, 8)
+    row, col = divmod(int(maps[0, 0].argmax()), 8)
+    assert (row, col) == (5, 2)  # v = 0.7 -> row 5, u = 0.3 -> column 2
+    assert maps[0, 0].max() > 0.8 and maps[0, 0, 0, 7] < 1e-3
+    assert torch.all(maps[0, 1] == 0)
+    pred, real = torch.zeros(2, 2, 2), torch.tensor([[[0.1, 0.1], [float("nan"), 0.0]], [[0.3, 0.4], [0.0, 0.0]]])
+    keep = torch.tensor([True, False])
+    assert float(track_loss(pred, real, keep)) == pytest.approx(0.02)  # one seen keyframe of the kept sample
+    assert float(track_loss(pred, real, torch.tensor([False, False]))) == 0.0
+
+
+def test_with_track_starts_exactly_at_the_base_model(tmp_path):
+    torch.manual_seed(0)
+    base = with_grounding(VideoModel(TINY), CHANNELS)
+    for block in base.blocks:  # non-zero residual branches, so the comparison means something
+        torch.nn.init.normal_(block.conv2.weight, std=0.1)
+    tracked = with_track(base)
+    assert tracked.cfg.track and tracked.track is not None and base.track is None
+    x, z0 = torch.randn(3, 2, 2, 4, 8, 8), torch.randn(3, 2, 4, 8, 8)
+    tau, sigma, text = torch.rand(3), torch.zeros(3), torch.randn(3, 16)
+    maps, points = torch.rand(3, 2, CHANNELS, 8, 8), torch.rand(3, 2, 2)
+    torch.testing.assert_close(tracked(x, tau, z0, text, sigma, maps, points), base(x, tau, z0, text, sigma, maps))
+    save_video_model(tmp_path / "video.pt", tracked)
+    loaded, _ = load_video_model(tmp_path / "video.pt")
+    torch.testing.assert_close(loaded(x, tau, z0, text, sigma, maps, points), tracked(x, tau, z0, text, sigma, maps,
+                                                                                        points))
+    torch.testing.assert_close(loaded.predict_track(z0, text, maps, points[:, 0]),
+                               tracked.predict_track(z0, text, maps, points[:, 0]))
+    lora = with_track(base)  # the LoRA variant: the base's convs frozen behind adapters, the new regressor trained
+    lora.add_lora(2)
+    trainable = {n.split(".")[0] for n, p in lora.named_parameters() if p.requires_grad}
+    assert "track" in trainable and all(p.requires_grad for p in lora.track.parameters())
+    assert not any(type(m).__name__ == "LoRAConv2d" for m in lora.track.modules())
+    with pytest.raises(ValueError, match="already follows"):
+        with_track(tracked)
+    with pytest.raises(ValueError, match="before the gripper track"):
+        with_grounding(with_track(VideoModel(TINY)), CHANNELS)
+    with pytest.raises(ValueError, match="pass rollout"):
+        rollout(tracked, z0[:1], ["go"], keyframes=2, steps=2, grounding=maps[:1])
+    with pytest.raises(ValueError, match="no gripper centroids"):
+        make_batch([LatentEpisode(torch.zeros(3, 2, 4, 8, 8), "go", maps[0])], tracked, 4, np.random.default_rng(0))
+
+
+def test_the_video_model_draws_the_gripper_where_the_track_puts_it():
+    """One prompt, one first frame, two paths: only the track says which way the gripper goes."""
+    torch.manual_seed(0)
+    model = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=1)))
+    paths = {"left": [4, 3, 2, 1, 0], "right": [4, 5, 6, 7, 7]}
+    episodes = [toy_episode(cols, "move it") for cols in paths.values()]
+    batch = make_batch(episodes, model, 8, np.random.default_rng(0))
+    assert batch.gripper.shape == (8, 2) and batch.track.shape == (8, 2, 2)
+    train_video_model(model, episodes, steps=400, batch=16, lr=3e-3, seed=0, desc="tracked")
+    z0 = episodes[0].latents[:1]
+    for cols in paths.values():
+        track = torch.tensor([[centre(c) for c in cols[1:3]]])
+        out = model.sample(z0, ["move it"], steps=10, generator=torch.Generator().manual_seed(1), track=track)[0]
+        assert drawn_column(out.transpose(0, 1)) == cols[1:3]
+
+
+def test_a_tracked_model_predicts_the_track_and_chains_it_over_chunks():
+    """Two prompts, one first frame: the regressor learns which way each goes, and a two-chunk rollout draws the
+    gripper on the real path, the second chunk's track starting where the first one's ended."""
+    torch.manual_seed(0)
+    model = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=2)))
+    paths = {"go left": [4, 3, 2, 1, 0], "go right": [4, 5, 6, 7, 7]}
+    episodes = [toy_episode(cols, prompt) for prompt, cols in paths.items()]
+    losses = train_video_model(model, episodes, steps=500, batch=16, lr=3e-3, seed=0, desc="tracked")
+    assert losses[-1] < 0.25 * losses[0]
+    assert track_located(model, episodes) == 1.0
+    for (prompt, cols), ep in zip(paths.items(), episodes, strict=True):
+        out = rollout(model, ep.latents[:1], [prompt], keyframes=4, steps=10, seed=1, gripper=ep.gripper[:1])[0]
+        assert drawn_column(out.transpose(0, 1)[1:]) == cols[1:], prompt
