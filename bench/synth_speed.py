@@ -4,7 +4,9 @@
         [--pretrain-dir outputs/pretrain/<hash> --video-dir outputs/pretrain_video/<hash>] [--out result.json]
 
 Speed does not depend on the weights, so by default it times a freshly built model of the default config;
-pass the `pretrain` and `pretrain_video` stage dirs to time the trained V and base model instead.
+pass the `pretrain` and `pretrain_video` stage dirs to time the trained V and base model instead, or a
+`finetune_video` stage dir as --video-dir to time a fine-tuned model (its grounding maps and gripper track
+inputs made up; the training step is the fine-tuning objective, track regressor included).
 """
 
 from __future__ import annotations
@@ -17,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamfoca.artifacts import Pretrain, PretrainVideo
+from dreamfoca.artifacts import FinetunedVideo, Pretrain, PretrainVideo
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.pipeline.config import load_config
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
-from dreamfoca.worldmodel.train import LatentEpisode, flow_loss, make_batch, rollout
+from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, video_objective
 
 
 def main() -> None:
@@ -34,7 +36,8 @@ def main() -> None:
     ap.add_argument("--train-batch", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--pretrain-dir", default="", help="a pretrain stage dir (V)")
-    ap.add_argument("--video-dir", default="", help="a pretrain_video stage dir (the base video model)")
+    ap.add_argument("--video-dir", default="", help="a pretrain_video stage dir (the base video model), or a "
+                    "finetune_video one (a fine-tuned model)")
     ap.add_argument("--out", default="", help="also write the result here (JSON)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -42,7 +45,12 @@ def main() -> None:
         raise SystemExit("--pretrain-dir and --video-dir go together (V and the base model trained on it)")
     if args.pretrain_dir:
         pre = Pretrain(Path(args.pretrain_dir))
-        vision, model = pre.vision, PretrainVideo(Path(args.video_dir)).load(pre.vision_hash)
+        video = Path(args.video_dir)
+        vision = pre.vision
+        if (video / "video.pt").exists():  # finetune_video's model (pretrain_video writes video_base.pt)
+            model = FinetunedVideo(video).load(pre.vision_hash, load_config({})[0].worldmodel.stride)[0]
+        else:
+            model = PretrainVideo(video).load(pre.vision_hash)
     else:
         cfg, _ = load_config({})  # default.yaml's sizes, random weights
         vision = FrozenVision(VisionConfig.from_cfg(cfg)).eval()
@@ -50,12 +58,18 @@ def main() -> None:
     cfg = model.cfg
     z0 = torch.randn(args.batch, 2, cfg.latent_channels, cfg.grid, cfg.grid)
     prompts = ["put the red cube on the plate. Setting: a table"] * args.batch
+    g_ch = cfg.grounding_channels
+    maps = torch.rand(args.batch, 2, g_ch, cfg.grid, cfg.grid) if g_ch else None
+    gripper = torch.rand(args.batch, 2) if cfg.track else None
     result: dict = {"batch": args.batch, "keyframes": args.keyframes, "euler_steps": args.steps,
-                    "threads": args.threads, "hidden": cfg.hidden, "K": cfg.keyframes}
-    rollout(model, z0[:2], prompts[:2], keyframes=cfg.keyframes, steps=2)  # warm-up
+                    "threads": args.threads, "hidden": cfg.hidden, "K": cfg.keyframes,
+                    "grounding_channels": g_ch, "track": cfg.track}
+    rollout(model, z0[:2], prompts[:2], keyframes=cfg.keyframes, steps=2,  # warm-up
+            grounding=None if maps is None else maps[:2], gripper=None if gripper is None else gripper[:2])
     for g in args.guidance:
         start = time.perf_counter()
-        lat = rollout(model, z0, prompts, keyframes=args.keyframes, steps=args.steps, guidance=g)
+        lat = rollout(model, z0, prompts, keyframes=args.keyframes, steps=args.steps, guidance=g, grounding=maps,
+                      gripper=gripper)
         gen_s = time.perf_counter() - start
         start = time.perf_counter()
         for v in range(2):
@@ -64,7 +78,8 @@ def main() -> None:
         frames = args.batch * args.keyframes * 2
         result[f"guidance_{g}"] = {"frames_per_s": round(frames / (gen_s + dec_s), 1),
                                    "latent_frames_per_s": round(frames / gen_s, 1), "decode_s": round(dec_s, 2)}
-    episodes = [LatentEpisode(torch.randn(50, 2, cfg.latent_channels, cfg.grid, cfg.grid), "put the red cube")
+    episodes = [LatentEpisode(torch.randn(50, 2, cfg.latent_channels, cfg.grid, cfg.grid), "put the red cube",
+                              None if maps is None else maps[0], torch.rand(50, 2) if cfg.track else None)
                 for _ in range(8)]
     rng = np.random.default_rng(0)
     model.train()
@@ -72,7 +87,7 @@ def main() -> None:
     times = []
     for i in range(12):
         start = time.perf_counter()
-        loss = flow_loss(model, make_batch(episodes, model, args.train_batch, rng))
+        loss, _ = video_objective(model, make_batch(episodes, model, args.train_batch, rng))
         opt.zero_grad()
         loss.backward()
         opt.step()

@@ -67,8 +67,9 @@ def test_with_track_starts_exactly_at_the_base_model(tmp_path):
     loaded, _ = load_video_model(tmp_path / "video.pt")
     torch.testing.assert_close(loaded(x, tau, z0, text, sigma, maps, points), tracked(x, tau, z0, text, sigma, maps,
                                                                                         points))
-    torch.testing.assert_close(loaded.predict_track(z0, text, maps, points[:, 0]),
-                               tracked.predict_track(z0, text, maps, points[:, 0]))
+    elapsed = torch.tensor([0.0, 4.0, 30.0])
+    torch.testing.assert_close(loaded.predict_track(z0, text, maps, points[:, 0], elapsed),
+                               tracked.predict_track(z0, text, maps, points[:, 0], elapsed))
     lora = with_track(base)  # the LoRA variant: the base's convs frozen behind adapters, the new regressor trained
     lora.add_lora(2)
     trainable = {n.split(".")[0] for n, p in lora.named_parameters() if p.requires_grad}
@@ -91,7 +92,9 @@ def test_the_video_model_draws_the_gripper_where_the_track_puts_it():
     paths = {"left": [4, 3, 2, 1, 0], "right": [4, 5, 6, 7, 7]}
     episodes = [toy_episode(cols, "move it") for cols in paths.values()]
     batch = make_batch(episodes, model, 8, np.random.default_rng(0))
-    assert batch.gripper.shape == (8, 2) and batch.track.shape == (8, 2, 2)
+    assert batch.gripper.shape == (8, 2) and batch.track.shape == (8, 2, 2) and batch.first.shape == (8, 2, 4, 8, 8)
+    torch.testing.assert_close(batch.first, torch.stack([episodes[0].latents[0]] * 8))  # the same first frame
+    assert batch.elapsed.min() >= 0 and batch.elapsed.max() <= 4
     train_video_model(model, episodes, steps=400, batch=16, lr=3e-3, seed=0, desc="tracked")
     z0 = episodes[0].latents[:1]
     for cols in paths.values():

@@ -108,7 +108,8 @@ def track_located(model: VideoModel, episodes: list[LatentEpisode]) -> float | N
     for ep in episodes:
         idx = chunk_targets(len(ep.latents), 0, model.cfg.keyframes, model.cfg.stride)
         grounding = None if ep.grounding is None else ep.grounding[None]
-        pred = model.predict_track(ep.latents[:1], model.text_embedding([ep.prompt], 1), grounding, ep.gripper[:1])[0]
+        pred = model.predict_track(ep.latents[:1], model.text_embedding([ep.prompt], 1), grounding, ep.gripper[:1],
+                                   torch.zeros(1))[0]
         real = ep.gripper[idx]
         seen = ~torch.isnan(real[:, 0])
         hits += int((torch.linalg.norm(pred - real, dim=-1)[seen] <= LOCATED).sum())

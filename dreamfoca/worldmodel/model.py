@@ -182,16 +182,17 @@ class VideoModel(nn.Module):
             grounding = torch.zeros(b, 2, g, h, w, device=device)
         return [grounding, grounding.flip(1)]
 
-    def predict_track(self, z0: torch.Tensor, text: torch.Tensor, grounding: torch.Tensor | None,
-                      gripper: torch.Tensor) -> torch.Tensor:
-        """The chunk's gripper track (B, K, 2) from z0 (B, 2, C, h, w), the text embedding (B, D), the grounding
-        maps (B, 2, G, h, w) or None and the gripper's current centroid (B, 2, NaN where unseen)."""
+    def predict_track(self, first: torch.Tensor, text: torch.Tensor, grounding: torch.Tensor | None,
+                      gripper: torch.Tensor, elapsed: torch.Tensor) -> torch.Tensor:
+        """The next chunk's gripper track (B, K, 2) from the episode's first frame (B, 2, C, h, w), the text
+        embedding (B, D), the grounding maps (B, 2, G, h, w) or None, the gripper's current centroid (B, 2, NaN
+        where unseen) and the frames since the first frame (B,)."""
         if self.track is None:
             raise ValueError("this video model has no gripper-track regressor (worldmodel.track)")
         g = grounding if self.cfg.grounding_channels else None
         if g is None and self.cfg.grounding_channels:
-            g = torch.zeros(z0.shape[0], 2, self.cfg.grounding_channels, *z0.shape[-2:], device=z0.device)
-        return self.track(z0, g, gripper, text)
+            g = torch.zeros(first.shape[0], 2, self.cfg.grounding_channels, *first.shape[-2:], device=first.device)
+        return self.track(first, g, gripper, elapsed, text)
 
     def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, z0: torch.Tensor, text: torch.Tensor,
                 cond_sigma: torch.Tensor, grounding: torch.Tensor | None = None,

@@ -3,12 +3,14 @@
 Denoising K keyframes of latents at once, the video model must both decide where the gripper goes and draw it
 there, and from a few demos it does the first badly: the generated gripper fades where it started or smears
 over the cubes. Where the gripper goes is a few numbers per keyframe, so a small regressor learns it from the
-same demos: from the current frame's latents (both views), the instruction's grounding maps, the gripper's
-current centroid and the prompt, it predicts the K agentview centroids (a soft-argmax over the latent cells
-plus a bounded offset within a cell). The video model reads the track rasterised as K maps and only has to
-draw the gripper there: in training the maps come from the grounder's centroids of the real future keyframes
-(teacher forcing), at sampling from the regressor. A chained chunk starts from the last point of the previous
-chunk's track, so no generated frame is ever grounded.
+same demos: from the episode's real first frame (its latents, both views), the instruction's grounding maps,
+the gripper's current centroid, the time since the first frame and the prompt, it predicts the K agentview
+centroids of the next chunk (a soft-argmax over the latent cells plus a bounded offset within a cell). The
+video model reads the track rasterised as K maps and only has to draw the gripper there: in training the maps
+come from the grounder's centroids of the real future keyframes (teacher forcing), at sampling from the
+regressor. A chained chunk's track starts from the last point of the previous one, and the regressor reads
+the real first frame, never a generated one, so its input is the same in training and rollout; the time says
+how far along the task is (descending to a cube and lifting it pass the same points).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from dreamfoca.data.grounder import gripper_centroids
 TRACK_SIGMA = 0.08  # width of a rasterised centroid's Gaussian, in image units (about 2/3 of a latent cell)
 TRACK_JITTER = 0.02  # std of the noise on the real centroids the video model is trained on (the regressor errs)
 OFFSET_RANGE = 0.0625  # the regressor's offset from its soft-argmax, at most half a cell each way
+TIME_FEATURES = 16  # sine and cosine features of the time since the first frame, periods 2 to 2**9 frames
 
 
 def track_maps(points: torch.Tensor, grid: int) -> torch.Tensor:
@@ -41,8 +44,16 @@ def first_gripper(agentview: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(gripper_centroids(agentview))
 
 
+def time_features(frames: torch.Tensor) -> torch.Tensor:
+    """(B,) frames since the first frame -> (B, TIME_FEATURES) sines and cosines over geometric periods."""
+    periods = 2.0 ** torch.linspace(1, 9, TIME_FEATURES // 2, device=frames.device)
+    angle = 2 * torch.pi * frames.float()[:, None] / periods
+    return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1)
+
+
 class GripperTrack(nn.Module):
-    """The track regressor: (z0, grounding maps, current centroid, text embedding) -> (B, K, 2) centroids."""
+    """The track regressor: (first frame's latents, grounding maps, current centroid, time since the first frame,
+    text embedding) -> (B, K, 2) centroids."""
 
     def __init__(self, latent_channels: int, grounding_channels: int, keyframes: int, hidden: int, blocks: int,
                  text_dim: int, grid: int):
@@ -50,22 +61,24 @@ class GripperTrack(nn.Module):
         self.keyframes, self.grid = keyframes, grid
         self.stem = nn.Conv2d(2 * latent_channels + 2 * grounding_channels + 1, hidden, 3, padding=1)
         self.norms = nn.ModuleList([nn.GroupNorm(8, hidden) for _ in range(blocks)])
-        self.films = nn.ModuleList([nn.Linear(text_dim, 2 * hidden) for _ in range(blocks)])
+        self.films = nn.ModuleList([nn.Linear(text_dim + TIME_FEATURES, 2 * hidden) for _ in range(blocks)])
         self.convs = nn.ModuleList([nn.Conv2d(hidden, hidden, 3, padding=1) for _ in range(blocks)])
         self.logits = nn.Conv2d(hidden, keyframes, 1)
         self.offset = nn.Linear(hidden, 2 * keyframes)
 
-    def forward(self, z0: torch.Tensor, grounding: torch.Tensor | None, gripper: torch.Tensor,
-                text: torch.Tensor) -> torch.Tensor:
-        """z0 (B, 2, C, h, w), grounding (B, 2, G, h, w) or None, gripper (B, 2) with NaN for unseen, text (B, D)."""
-        b, _, _, h, w = z0.shape
-        parts = [z0.reshape(b, -1, h, w)]
+    def forward(self, first: torch.Tensor, grounding: torch.Tensor | None, gripper: torch.Tensor,
+                elapsed: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+        """first (B, 2, C, h, w) the episode's first frame, grounding (B, 2, G, h, w) or None, gripper (B, 2) with
+        NaN for unseen, elapsed (B,) frames since the first frame, text (B, D)."""
+        b, _, _, h, w = first.shape
+        parts = [first.reshape(b, -1, h, w)]
         if grounding is not None:
             parts.append(grounding.reshape(b, -1, h, w))
         parts.append(track_maps(gripper[:, None], self.grid))
         x = self.stem(torch.cat(parts, dim=1))
+        cond = torch.cat([text, time_features(elapsed)], dim=-1)
         for norm, film, conv in zip(self.norms, self.films, self.convs, strict=True):
-            scale, shift = film(text)[:, :, None, None].chunk(2, dim=1)
+            scale, shift = film(cond)[:, :, None, None].chunk(2, dim=1)
             x = x + conv(torch.nn.functional.silu(norm(x) * (1 + scale) + shift))
         weights = self.logits(x).reshape(b, self.keyframes, h * w).softmax(dim=-1).reshape(b, self.keyframes, h, w)
         centres = (torch.arange(self.grid, dtype=x.dtype, device=x.device) + 0.5) / self.grid  # the grid is square

@@ -31,7 +31,8 @@ class LatentEpisode:
 class VideoBatch(NamedTuple):
     """A training batch: first frames z0 (B, 2, C, h, w) with conditioning noise `sigma` (B,), residual targets
     (B, 2, K, C, h, w), prompts (None: dropped), grounding maps (B, 2, G, h, w) or None; for a model with a track,
-    the gripper's centroid in z0's frame (B, 2) and in the K target keyframes (B, K, 2), else None."""
+    the gripper's centroid in z0's frame (B, 2) and in the K target keyframes (B, K, 2), the episode's first frame
+    (B, 2, C, h, w, without noise) and z0's frames since it (B,), else None."""
 
     z0: torch.Tensor
     residual: torch.Tensor
@@ -40,6 +41,8 @@ class VideoBatch(NamedTuple):
     grounding: torch.Tensor | None
     gripper: torch.Tensor | None = None
     track: torch.Tensor | None = None
+    first: torch.Tensor | None = None
+    elapsed: torch.Tensor | None = None
 
 
 def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.ndarray:
@@ -68,7 +71,7 @@ def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng
     chosen = [episodes[e] for e in rng.integers(0, len(episodes), batch - n_extra)]
     if n_extra:
         chosen += [extra[e] for e in rng.integers(0, len(extra), n_extra)]
-    z0s, targets, prompts, sigmas, maps, now, future = [], [], [], [], [], [], []
+    z0s, targets, prompts, sigmas, maps, now, future, firsts, elapsed = [], [], [], [], [], [], [], [], []
     for ep in chosen:
         t = int(rng.integers(0, len(ep.latents)))
         idx = chunk_targets(len(ep.latents), t, cfg.keyframes, cfg.stride)
@@ -82,11 +85,16 @@ def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng
         if cfg.track:
             now.append(ep.gripper[t])
             future.append(ep.gripper[idx])
+            firsts.append(ep.latents[0])
+            elapsed.append(t)
     z0 = torch.stack(z0s)
     sigma = torch.tensor(sigmas, dtype=torch.float32)
     z0 = z0 + sigma[:, None, None, None, None] * torch.randn_like(z0)
-    return VideoBatch(z0, torch.stack(targets), prompts, sigma, torch.stack(maps) if g else None,
-                      torch.stack(now) if cfg.track else None, torch.stack(future) if cfg.track else None)
+    batch_out = VideoBatch(z0, torch.stack(targets), prompts, sigma, torch.stack(maps) if g else None)
+    if not cfg.track:
+        return batch_out
+    return batch_out._replace(gripper=torch.stack(now), track=torch.stack(future), first=torch.stack(firsts),
+                              elapsed=torch.tensor(elapsed, dtype=torch.float32))
 
 
 def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor:
@@ -140,7 +148,7 @@ def video_objective(model: VideoModel, b: VideoBatch, motion_weight: float = 0.0
     if not model.cfg.track:
         return flow, {"loss": flow}
     keep = torch.tensor([p is not None for p in b.prompts], device=b.z0.device)
-    pred = model.predict_track(b.z0, text, b.grounding, b.gripper)
+    pred = model.predict_track(b.first, text, b.grounding, b.gripper, b.elapsed)
     err = track_loss(pred, b.track, keep)
     return flow + err, {"loss": flow, "track": err}
 
@@ -191,8 +199,8 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
 
     `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. `gripper` (B, 2): the
     first agentview frame's gripper centroid (`track.first_gripper`, NaN where unseen), for a model with a track:
-    each chunk's track is predicted from where the previous one ended. Computed on the model's device, returned
-    on z0's; the noise comes from a CPU generator, the same on every device."""
+    each chunk's track is predicted from the first frame and where the previous one ended. Computed on the model's
+    device, returned on z0's; the noise comes from a CPU generator, the same on every device."""
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
     if model.cfg.track and gripper is None:
@@ -208,7 +216,8 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     while have < keyframes:
         track = None
         if model.cfg.track:
-            track = model.predict_track(current, text, grounding, point)
+            elapsed = torch.full((z0.shape[0],), float(have * model.cfg.stride), device=device)
+            track = model.predict_track(z0, text, grounding, point, elapsed)
             point = track[:, -1]
         chunk = model.sample(current, prompts, steps=steps, guidance=guidance, generator=gen, grounding=grounding,
                              track=track)
