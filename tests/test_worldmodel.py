@@ -439,8 +439,8 @@ def test_a_tracked_video_model_fine_tunes_and_synthesizes_on_the_same_base(smoke
     stats = json.loads((stage_dir(args, "synthesize", outputs) / "synth_stats.json").read_text())
     assert stats["rollouts"] > 0
     capsys.readouterr()
-    assert main([*args[:2], "worldmodel.track=yes", f"outputs={outputs}"]) == 2
-    assert "worldmodel.track=yes must be true, false or null" in capsys.readouterr().err
+    assert main([*args[:2], "worldmodel.track=sometimes", f"outputs={outputs}"]) == 2  # (YAML reads yes as true)
+    assert "worldmodel.track='sometimes' must be true, false or null" in capsys.readouterr().err
 
 
 def test_dataset_without_images_is_a_clear_error(tmp_path):
