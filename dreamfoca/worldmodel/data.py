@@ -7,6 +7,7 @@ same dataset with the same V, never re-encodes. Prompts come from the one condit
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -30,34 +31,36 @@ def dataset_identity(root: Path) -> str:
     return hashlib.sha256(str(Path(root).resolve()).encode() + info).hexdigest()[:16]
 
 
-def encoded_dataset(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path) -> list[torch.Tensor]:
-    """Per episode, standardised V features (T, 2, C, h, w) for (agentview, wrist), from the cache if present."""
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    path = cache_dir / f"features_{dataset_identity(root)}_{vision_hash}.pt"
+def _cached(path: Path, make: Callable[[], list[torch.Tensor]]) -> list[torch.Tensor]:
+    """`make()`'s per-episode tensors, computed once and kept atomically at `path`."""
+    path.parent.mkdir(parents=True, exist_ok=True)
     if path.exists():
         return torch.load(path)
-    ds = open_dataset(root, required=[IMAGE_KEY.format(c) for c in CAMERAS], check_videos=False)
-    per_cam = [vision.encode_uint8(load_video_frames(ds, IMAGE_KEY.format(c))) for c in CAMERAS]
-    latents = torch.stack(per_cam, dim=1)
-    episodes = [latents[s].clone() for s in episode_slices(ds)]
+    tensors = make()
     with atomic_path(path) as tmp:
-        torch.save(episodes, tmp)
-    return episodes
+        torch.save(tensors, tmp)
+    return tensors
+
+
+def encoded_dataset(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path) -> list[torch.Tensor]:
+    """Per episode, standardised V features (T, 2, C, h, w) for (agentview, wrist), from the cache if present."""
+    def make() -> list[torch.Tensor]:
+        ds = open_dataset(root, required=[IMAGE_KEY.format(c) for c in CAMERAS], check_videos=False)
+        latents = torch.stack([vision.encode_uint8(load_video_frames(ds, IMAGE_KEY.format(c))) for c in CAMERAS], 1)
+        return [latents[s].clone() for s in episode_slices(ds)]
+
+    return _cached(cache_dir / f"features_{dataset_identity(root)}_{vision_hash}.pt", make)
 
 
 def gripper_tracks(root: Path, cache_dir: Path) -> list[torch.Tensor]:
     """Per episode, the agentview gripper's centroid in every frame (T, 2, NaN where the grounder sees none), from
     the dataset's real frames; cached by dataset identity (V plays no part)."""
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    path = cache_dir / f"gripper_{dataset_identity(root)}.pt"
-    if path.exists():
-        return torch.load(path)
-    ds = open_dataset(root, required=[IMAGE_KEY.format(CAMERAS[0])], check_videos=False)
-    centroids = torch.from_numpy(gripper_centroids(load_video_frames(ds, IMAGE_KEY.format(CAMERAS[0]))))
-    tracks = [centroids[s].clone() for s in episode_slices(ds)]
-    with atomic_path(path) as tmp:
-        torch.save(tracks, tmp)
-    return tracks
+    def make() -> list[torch.Tensor]:
+        ds = open_dataset(root, required=[IMAGE_KEY.format(CAMERAS[0])], check_videos=False)
+        centroids = torch.from_numpy(gripper_centroids(load_video_frames(ds, IMAGE_KEY.format(CAMERAS[0]))))
+        return [centroids[s].clone() for s in episode_slices(ds)]
+
+    return _cached(cache_dir / f"gripper_{dataset_identity(root)}.pt", make)
 
 
 def suite_prompts(rows: list[dict], states: list[np.ndarray], actions: list[np.ndarray]) -> list[str]:

@@ -189,10 +189,9 @@ class VideoModel(nn.Module):
         where unseen) and the frames since the first frame (B,)."""
         if self.track is None:
             raise ValueError("this video model has no gripper-track regressor (worldmodel.track)")
-        g = grounding if self.cfg.grounding_channels else None
-        if g is None and self.cfg.grounding_channels:
-            g = torch.zeros(first.shape[0], 2, self.cfg.grounding_channels, *first.shape[-2:], device=first.device)
-        return self.track(first, g, gripper, elapsed, text)
+        b, _, _, h, w = first.shape
+        maps = self.grounding_input(grounding, b, h, w, first.device)  # zeros for None, [] without grounding
+        return self.track(first, maps[0] if maps else None, gripper, elapsed, text)
 
     def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, z0: torch.Tensor, text: torch.Tensor,
                 cond_sigma: torch.Tensor, grounding: torch.Tensor | None = None,
