@@ -141,6 +141,8 @@ def main() -> None:
     ap.add_argument("--guidance", type=float, help="likewise for worldmodel.guidance")
     ap.add_argument("--composite", type=float, help="decode composited onto the real first frame with this change "
                     "threshold (worldmodel.composite, which synthesize reads; the stage's own figures never are)")
+    ap.add_argument("--recorded-track", action="store_true", help="a model with a gripper track follows each "
+                    "episode's recorded one instead of its regressor's (how faithfully it draws where it is told)")
     ap.add_argument("--on", choices=("heldout", "train"), default="heldout",
                     help="the stage's held-out episodes, or the regime's demos the model was fine-tuned on")
     ap.add_argument("--heldout-per-task", type=int, help="fresh expert episodes per task (default: the stage's "
@@ -171,12 +173,13 @@ def main() -> None:
     steps = args.sample_steps or w.sample_steps
     guidance = w.guidance if args.guidance is None else args.guidance
     composite = args.composite if args.composite is not None else w.composite
-    own_sampling = (steps, guidance, composite, args.on, per_task) == \
-        (w.sample_steps, w.guidance, None, "heldout", w.heldout_per_task)
+    own_sampling = (steps, guidance, composite, args.on, per_task, args.recorded_track) == \
+        (w.sample_steps, w.guidance, None, "heldout", w.heldout_per_task, False)
     start = time.time()
     base = PretrainVideo(dirs["pretrain_video"]).load(pre.vision_hash)
     summary, _ = evaluate_heldout({"finetuned": model, "base": base}, pre.vision, held,
-                                  w.eval_keyframes, w.stride, steps, guidance, c.seed, composite)
+                                  w.eval_keyframes, w.stride, steps, guidance, c.seed, composite,
+                                  recorded_track=args.recorded_track)
     ceiling = reconstruction_ceiling(pre.vision, held, w.eval_keyframes, w.stride)
     oracle = oracle_ceiling(held, w.eval_keyframes, w.stride, c.sim.image_size, c.sim.max_steps)
     recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
@@ -190,7 +193,7 @@ def main() -> None:
         "episodes": args.on, "heldout_episodes": len(held),
         "horizon_s": round(w.eval_keyframes * w.stride / CONTROL_HZ, 2),
         "sampling": {"steps": steps, "guidance": guidance, "composite": composite,
-                     "the_stage's_own": own_sampling},
+                     "recorded_track": args.recorded_track, "the_stage's_own": own_sampling},
         "gripper_found_share": {n: s["gripper_found_share"] for n, s in summary.items()},
         "gripper_located_share": {n: s["gripper_located_share"] for n, s in summary.items()},
         "located_vs_base": _bench.paired_episodes(trials["finetuned"], trials["base"]),

@@ -71,6 +71,8 @@ worldmodel:            # the video model, in V's latent space
                        # episode's declared sub-goals (needs grounding: true); null: fine-tuning adds them
   track: null          # true: fine-tuning adds a gripper-track regressor, and the video model draws the agentview
                        # gripper where its track puts it (worldmodel/track.py); null: the model places it itself
+  track_play: null     # true: the track regressor also learns from the base's play episodes in the regime's scenes
+                       # (as many per minibatch as demos; the video model still learns from the demos alone)
   finetune_steps: 3000
   finetune_lr: 0.0005
   motion_weight: null  # fine-tuning's extra loss weight on the latent cells that move (null: none; see motion_weights)

@@ -14,21 +14,25 @@ import numpy as np
 import torch
 from PIL import Image
 
-from dreamfoca.annotate.caption import training_prompt
 from dreamfoca.artifacts import Annotations, ArtifactError, Demos, Pretrain, PretrainVideo, Suite
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.plots import loss_curves, metric_lines
 from dreamfoca.pipeline.dag import Rule, StageContext, register
-from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
-from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
+from dreamfoca.sim.env import CONTROL_HZ
+from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.worldmodel.checkpoint import save_video_model
 from dreamfoca.worldmodel.critic import Critic
-from dreamfoca.worldmodel.data import encoded_dataset, first_frames, gripper_tracks, latent_episodes, suite_episodes
-from dreamfoca.worldmodel.evaluation import SWAP_MAX_KEYFRAMES, evaluate_heldout, swap_test, track_located
-from dreamfoca.worldmodel.grounding import CHANNELS, episode_maps, instruction_maps
+from dreamfoca.worldmodel.data import demo_episodes, scene_episodes, suite_episodes
+from dreamfoca.worldmodel.evaluation import (
+    SWAP_MAX_KEYFRAMES,
+    evaluate_heldout,
+    heldout_latents,
+    swap_test,
+    track_located,
+)
+from dreamfoca.worldmodel.grounding import CHANNELS
 from dreamfoca.worldmodel.model import with_grounding, with_track
-from dreamfoca.worldmodel.track import first_gripper
 from dreamfoca.worldmodel.train import train_video_model, validation_loss
 
 
@@ -42,28 +46,21 @@ def run(ctx: StageContext) -> None:
     demos = Demos(ctx.inputs["demos"])
     regime = demos.regime(c.regime)
     rows = Annotations(ctx.inputs["annotate"]).rows
-    latents = encoded_dataset(demos.dataset, vision, vision_hash, ctx.feature_cache)
-    prompts = [training_prompt(rows[i]) for i in range(len(latents))]
-    grid = latents[0].shape[-1]
-    maps = None
-    if w.grounding:
-        firsts = first_frames(demos.dataset, regime)
-        maps = {i: instruction_maps(firsts[i], rows[i]["task"], SCENES[TARGET_TASKS[rows[i]["task_name"]].scene],
-                                    grid) for i in regime}
-    tracks = gripper_tracks(demos.dataset, ctx.feature_cache) if w.track else None
-    train_eps = latent_episodes(latents, prompts, regime, maps, tracks)
+    train_eps = demo_episodes(demos.dataset, rows, regime, vision, vision_hash, ctx.feature_cache, w.grounding,
+                              bool(w.track))
     play_eps = None
-    if w.finetune_play_share:  # the base's play episodes in the regime's scenes, the same V features and maps
+    if w.finetune_play_share or w.track_play:  # the base's play episodes in the regime's scenes, V features, maps
         play = Suite(PretrainVideo(ctx.inputs["pretrain_video"]).upstream("play"))
         scenes = {TARGET_TASKS[rows[i]["task_name"]].scene for i in regime}
-        chosen = [r["episode_index"] for r in play.rows if ALL_TASKS[r["task_name"]].scene in scenes]
+        chosen = scene_episodes(play.rows, scenes)
         if not chosen:
             raise ArtifactError(f"{play.root} has no play episode in the regime's scenes ({', '.join(sorted(scenes))})"
-                                f"; set play.tasks=multitask or worldmodel.finetune_play_share=null")
+                                f"; set play.tasks=multitask")
         play_eps = suite_episodes(play.dataset, play.rows, vision, vision_hash, ctx.feature_cache, w.grounding,
                                   chosen, tracked=bool(w.track))
-        ctx.logger.info(f"fine-tuning on {len(regime)} demos and {len(play_eps)} play episodes of their scenes "
-                        f"({w.finetune_play_share:.0%} of each minibatch)")
+        ctx.logger.info(f"fine-tuning on {len(regime)} demos and {len(play_eps)} play episodes of their scenes ("
+                        + (f"{w.finetune_play_share:.0%} of each minibatch" if w.finetune_play_share else
+                           "the track regressor's alone") + ")")
 
     # a base pretrained with grounding (worldmodel.base_grounding) reads the maps already
     model = with_grounding(base, CHANNELS) if w.grounding and not base.cfg.grounding_channels else copy.deepcopy(base)
@@ -78,19 +75,19 @@ def run(ctx: StageContext) -> None:
                                seed=c.seed, log=ctx.logger.info, desc=f"finetune video ({w.variant})",
                                track=ctx.tracker.writer("video_finetune"), device=ctx.device,
                                state_path=ctx.out_dir / "train_state.pt",  # a killed stage resumes here
-                               motion_weight=w.motion_weight or 0.0, extra=play_eps,
-                               extra_share=w.finetune_play_share or 0.0)
+                               motion_weight=w.motion_weight or 0.0,
+                               extra=play_eps if w.finetune_play_share else None,
+                               extra_share=w.finetune_play_share or 0.0,
+                               track_extra=play_eps if w.track_play else None)
     model_hash = save_video_model(ctx.out_dir / "video.pt", model,
                                   extra={"vision_hash": vision_hash, "regime": c.regime, "variant": w.variant})
 
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
-    held_latent = [latent_episodes([torch.stack([vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)],
-                                   [p], None, {0: episode_maps(ep, ep.instruction, grid)},
-                                   [first_gripper(ep.images[CAMERAS[0]])])[0] for ep, p, _ in held]
+    held_latent = heldout_latents(held, vision)
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
                                          w.stride, w.sample_steps, w.guidance, c.seed)
-    critic = Critic(Critic.calibrate([latents[i] for i in regime], w.stride))
+    critic = Critic(Critic.calibrate([ep.latents for ep in train_eps], w.stride))
     swap = {name: swap_test(m, vision, held, critic, SWAP_MAX_KEYFRAMES, w.stride, w.sample_steps, w.guidance,
                             c.seed) for name, m in (("finetuned", model), ("base", base))}
     horizon_s = [round((k + 1) * w.stride / CONTROL_HZ, 2) for k in range(w.eval_keyframes)]
@@ -104,6 +101,7 @@ def run(ctx: StageContext) -> None:
     write_json_atomic(ctx.out_dir / "metrics.json", {
         "regime": c.regime, "variant": w.variant, "train_episodes": len(regime), "trainable_params": trainable,
         "play_episodes": len(play_eps or []), "play_share": w.finetune_play_share or 0.0,
+        "track_play": bool(w.track_play),
         "model_hash": model_hash, "vision_hash": vision_hash, "grounding": bool(w.grounding),
         "track": bool(w.track), **({"heldout_track_located": track_located(model, held_latent)} if w.track else {}),
         "train_loss_before": before, "train_loss_after": validation_loss(model, train_eps),
@@ -119,9 +117,9 @@ register(Rule(
     name="finetune_video", run=run, needs=("pretrain", "pretrain_video", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
-          "worldmodel.grounding", "worldmodel.track", "worldmodel.motion_weight", "worldmodel.finetune_play_share",
-          "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch", "worldmodel.stride",
-          "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.heldout_per_task",
+          "worldmodel.grounding", "worldmodel.track", "worldmodel.track_play", "worldmodel.motion_weight",
+          "worldmodel.finetune_play_share", "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch",
+          "worldmodel.stride", "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.heldout_per_task",
           "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),
     outputs=("video.pt", "metrics.json", "loss.png", "psnr_moving.png", "heldout_preview.png"),
 ))

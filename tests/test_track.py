@@ -15,7 +15,7 @@ from dreamfoca.worldmodel.evaluation import track_located
 from dreamfoca.worldmodel.grounding import CHANNELS
 from dreamfoca.worldmodel.model import VideoModel, with_grounding, with_track
 from dreamfoca.worldmodel.track import track_loss, track_maps
-from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, train_video_model
+from dreamfoca.worldmodel.train import LatentEpisode, flow_loss, make_batch, rollout, train_video_model, video_objective
 
 TINY = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
 ROW, START = 4, 4  # the "gripper" cell of the toy episodes starts at (row 4, column 4) of the 8x8 grid
@@ -101,6 +101,12 @@ def test_the_video_model_draws_the_gripper_where_the_track_puts_it():
         track = torch.tensor([[centre(c) for c in cols[1:3]]])
         out = model.sample(z0, ["move it"], steps=10, generator=torch.Generator().manual_seed(1), track=track)[0]
         assert drawn_column(out.transpose(0, 1)) == cols[1:3]
+        # a given (recorded) track replaces the regressor's in a rollout, chunk after chunk
+        given = torch.tensor([[centre(c) for c in cols[1:]]])
+        out = rollout(model, z0, ["move it"], keyframes=4, steps=10, seed=1, given_track=given)[0]
+        assert drawn_column(out.transpose(0, 1)[1:]) == cols[1:]
+    with pytest.raises(ValueError, match=">= 4 keyframes"):
+        rollout(model, z0, ["move it"], keyframes=4, steps=2, given_track=given[:, :3])
 
 
 def test_a_tracked_model_predicts_the_track_and_chains_it_over_chunks():
@@ -113,6 +119,32 @@ def test_a_tracked_model_predicts_the_track_and_chains_it_over_chunks():
     losses = train_video_model(model, episodes, steps=500, batch=16, lr=3e-3, seed=0, desc="tracked")
     assert losses[-1] < 0.25 * losses[0]
     assert track_located(model, episodes) == 1.0
+    assert track_located(model, episodes, keyframes=4) == 1.0  # two chained chunks
     for (prompt, cols), ep in zip(paths.items(), episodes, strict=True):
         out = rollout(model, ep.latents[:1], [prompt], keyframes=4, steps=10, seed=1, gripper=ep.gripper[:1])[0]
         assert drawn_column(out.transpose(0, 1)[1:]) == cols[1:], prompt
+
+
+def test_the_track_regressor_trains_alone_and_from_track_only_episodes():
+    """`track_extra`: as many samples again per minibatch, read by the track regressor and not by the flow loss;
+    `track_only`: the regressor (and the text encoder) learn, the video model's weights stay. Taught one path by
+    the demos and the other by track-only episodes, the regressor follows both."""
+    torch.manual_seed(0)
+    model = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=2)))
+    left, right = toy_episode([4, 3, 2, 1, 0], "go left"), toy_episode([4, 5, 6, 7, 7], "go right")
+    b = make_batch([left], model, 4, np.random.default_rng(0), track_extra=[right])
+    assert b.flow.tolist() == [True] * 4 + [False] * 4 and b.track.shape == (8, 2, 2)
+    assert set(b.prompts[4:]) <= {"go right", None} and set(b.prompts[:4]) <= {"go left", None}
+    demos_only = b.select(b.flow)
+    assert demos_only.z0.shape[0] == 4 and demos_only.prompts == b.prompts[:4] and demos_only.flow.all()
+    _, logs = video_objective(model, b, gen=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(logs["loss"], flow_loss(model, demos_only, gen=torch.Generator().manual_seed(0)))
+    with pytest.raises(ValueError, match="has none"):
+        make_batch([left], VideoModel(TINY), 4, np.random.default_rng(0), track_extra=[right])
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    assert track_located(model, [left, right], keyframes=4) < 1.0
+    train_video_model(model, [left], steps=300, batch=16, lr=3e-3, seed=0, desc="track", track_extra=[right],
+                      track_only=True)
+    assert track_located(model, [left, right], keyframes=4) == 1.0
+    changed = {n.split(".")[0] for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert changed == {"track", "text"}, changed

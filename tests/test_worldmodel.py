@@ -198,6 +198,17 @@ def test_fine_tuning_with_a_play_share_reads_the_bases_play_episodes_of_the_demo
     assert "play.tasks=multitask" in capsys.readouterr().err  # smoke's play suite is the play scene's alone
     assert main([*args[:3], "worldmodel.finetune_play_share=1.5", f"outputs={outputs}"]) == 2
     assert "worldmodel.finetune_play_share=1.5 must be in (0, 1)" in capsys.readouterr().err
+    # worldmodel.track_play: the same play episodes teach the track regressor alone
+    tracked = [*args[:3], "worldmodel.track=true", "worldmodel.track_play=true"]
+    assert main([*tracked, f"outputs={outputs}"]) == 0
+    metrics = json.loads((stage_dir(tracked, "finetune_video", outputs) / "metrics.json").read_text())
+    assert metrics["track_play"] is True and metrics["play_episodes"] == 2 and metrics["play_share"] == 0.0
+    capsys.readouterr()
+    assert main([*args[:3], "worldmodel.track_play=true", f"outputs={outputs}"]) == 2
+    assert "worldmodel.track=None must be true when worldmodel.track_play is" in capsys.readouterr().err
+    assert main(["stage=finetune_video", "profile=smoke", "worldmodel.track=true", "worldmodel.track_play=true",
+                 f"outputs={outputs}"]) == 2
+    assert "worldmodel.track_play=True must be null unless play.tasks" in capsys.readouterr().err
 
 
 def test_compositing_keeps_the_real_first_frame_where_the_decoded_video_is_still():
@@ -414,6 +425,7 @@ def test_a_tracked_video_model_fine_tunes_and_synthesizes_on_the_same_base(smoke
     from dreamfoca.artifacts import Demos, Pretrain, PretrainVideo
     from dreamfoca.data.frames import episode_slices, load_video_frames
     from dreamfoca.data.grounder import gripper_centroids
+    from dreamfoca.worldmodel.data import dataset_identity
 
     outputs = smoke_synth
     args = ["stage=synthesize", "profile=smoke", "worldmodel.track=true"]
@@ -429,7 +441,7 @@ def test_a_tracked_video_model_fine_tunes_and_synthesizes_on_the_same_base(smoke
     assert metrics["track"] is True and 0.0 <= metrics["heldout_track_located"] <= 1.0
     assert metrics["heldout"]["finetuned"]["gripper_located_share"] is not None
     dataset = Demos(stage_dir(args, "demos", outputs)).dataset
-    (cache,) = (outputs / "_cache" / "features").glob("gripper_*.pt")  # the demos' centroids, computed once
+    cache = outputs / "_cache" / "features" / f"gripper_{dataset_identity(dataset)}.pt"  # computed once
     ds = open_dataset(dataset, check_videos=False)
     first = episode_slices(ds)[0]
     cached = torch.load(cache)[0]

@@ -149,6 +149,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.composite": lambda v: None if v is None or positive(v) is None else "must be positive, or null",
     "worldmodel.base_grounding": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track": lambda v: None if v in (None, True, False) else "must be true, false or null",
+    "worldmodel.track_play": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.finetune_play_share": lambda v: None if v is None or (_number(v) and 0 < v < 1)
     else "must be in (0, 1), or null for the demos only",
     "synthesize.source": one_of("worldmodel", "oracle"),
@@ -199,9 +200,12 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
         bad.append(("worldmodel.grounding", "true when worldmodel.base_grounding is (fine-tuning reads the maps)"))
     if cfg.idm.horizon % cfg.worldmodel.stride:
         bad.append(("idm.horizon", f"a multiple of worldmodel.stride={cfg.worldmodel.stride}"))
-    if cfg.worldmodel.finetune_play_share and not _play_scenes_overlap(cfg):
-        bad.append(("worldmodel.finetune_play_share", "null unless play.tasks has tasks in the demos' scenes "
-                                                      "(play.tasks=multitask has)"))
+    for key in ("finetune_play_share", "track_play"):
+        if cfg.worldmodel[key] and not _play_scenes_overlap(cfg):
+            bad.append((f"worldmodel.{key}", "null unless play.tasks has tasks in the demos' scenes "
+                                             "(play.tasks=multitask has)"))
+    if cfg.worldmodel.track_play and not cfg.worldmodel.track:
+        bad.append(("worldmodel.track", "true when worldmodel.track_play is (play teaches the track regressor)"))
     return bad
 
 

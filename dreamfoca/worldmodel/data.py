@@ -13,16 +13,16 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from dreamfoca.annotate.caption import conditioning_prompt
+from dreamfoca.annotate.caption import conditioning_prompt, training_prompt
 from dreamfoca.annotate.grounded import GroundedAnnotator
 from dreamfoca.atomic import atomic_path
 from dreamfoca.data.frames import episode_slices, load_video_frames
 from dreamfoca.data.grounder import gripper_centroids
 from dreamfoca.data.lerobot_io import IMAGE_KEY, numeric_column, open_dataset
 from dreamfoca.sim.env import CAMERAS
-from dreamfoca.sim.tasks import ALL_TASKS
+from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import FrozenVision
-from dreamfoca.worldmodel.grounding import goal_maps
+from dreamfoca.worldmodel.grounding import goal_maps, instruction_maps
 from dreamfoca.worldmodel.train import LatentEpisode
 
 
@@ -115,3 +115,23 @@ def first_frames(root: Path, episodes: list[int]) -> dict[int, dict[str, np.ndar
     slices = episode_slices(ds)
     frames = {c: load_video_frames(ds, IMAGE_KEY.format(c)) for c in CAMERAS}
     return {e: {c: frames[c][slices[e].start] for c in CAMERAS} for e in episodes}
+
+
+def demo_episodes(root: Path, rows: list[dict], regime: list[int], vision: FrozenVision, vision_hash: str,
+                  cache_dir: Path, grounded: bool, tracked: bool) -> list[LatentEpisode]:
+    """The regime's demos (annotated `rows`) for the video model, in `regime`'s order: V features, the training
+    prompt, with `grounded` the instruction's grounding maps of the first frame, with `tracked` the gripper's
+    centroids (`gripper_tracks`)."""
+    latents = encoded_dataset(root, vision, vision_hash, cache_dir)
+    prompts = [training_prompt(rows[i]) for i in range(len(latents))]
+    maps = None
+    if grounded:
+        firsts = first_frames(root, regime)
+        maps = {i: instruction_maps(firsts[i], rows[i]["task"], SCENES[TARGET_TASKS[rows[i]["task_name"]].scene],
+                                    latents[0].shape[-1]) for i in regime}
+    return latent_episodes(latents, prompts, regime, maps, gripper_tracks(root, cache_dir) if tracked else None)
+
+
+def scene_episodes(rows: list[dict], scenes: set[str]) -> list[int]:
+    """The indices of a suite's episodes (its `rows`) whose task is in one of `scenes`."""
+    return [r["episode_index"] for r in rows if ALL_TASKS[r["task_name"]].scene in scenes]

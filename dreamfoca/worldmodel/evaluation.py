@@ -21,7 +21,7 @@ from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import VideoModel
 from dreamfoca.worldmodel.track import first_gripper
-from dreamfoca.worldmodel.train import LatentEpisode, chunk_targets, rollout
+from dreamfoca.worldmodel.train import LatentEpisode, rollout
 
 LOCATED = 0.125  # a generated gripper is where the real one is within one latent cell (1/8 of the image)
 
@@ -38,9 +38,12 @@ def gripper_agreement(p: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
 
 @torch.no_grad()
 def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episodes, keyframes: int, stride: int,
-                     steps: int, guidance: float, seed: int, composite: float | None = None) -> tuple[dict, dict]:
+                     steps: int, guidance: float, seed: int, composite: float | None = None,
+                     recorded_track: bool = False) -> tuple[dict, dict]:
     """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0
-    (composited onto the real first frame with a `composite` threshold, see `decoding`).
+    (composited onto the real first frame with a `composite` threshold, see `decoding`). With `recorded_track`
+    a model with a track follows the episode's recorded one (its real keyframes' gripper centroids) instead of
+    its regressor's: how faithfully it draws the gripper where it is told.
 
     `gripper_found` / `gripper_located` (per horizon) and their `_share` (all keyframes) are agentview-only: of
     the keyframes whose real frame shows the gripper (to the grounder), the share where the predicted frame shows
@@ -64,13 +67,14 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         preds = {"copy_first_frame": real[:1].expand(k + 1, -1, -1, -1, -1)}
         maps = episode_maps(ep, ep.instruction, z0.shape[-1])[None]
         gripper = first_gripper(ep.images[CAMERAS[0]][:1])
+        real_grip = gripper_centroids(to_uint8(real[1:, 0]))  # once per episode, for every model
         for name, model in models.items():
+            given = torch.from_numpy(real_grip)[None] if recorded_track and model.cfg.track else None
             lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i,
-                          grounding=maps, gripper=gripper)[0]
+                          grounding=maps, gripper=gripper, given_track=given)[0]
             decoded = torch.stack([decode_rollout(vision, lat[v], real[0, v], composite) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
-        real_grip = gripper_centroids(to_uint8(real[1:, 0]))  # once per episode, for every model
         grip_real += int((~np.isnan(real_grip[:, 0])).sum())
         pad = [np.nan] * (keyframes - k)
         for name, pred in preds.items():
@@ -100,21 +104,41 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
 
 
 @torch.no_grad()
-def track_located(model: VideoModel, episodes: list[LatentEpisode]) -> float | None:
-    """The track regressor alone: of the first chunk's keyframes of each episode (from its first frame) whose real
-    frame shows the gripper, the share where the predicted centroid is within `LOCATED` of the real one; None
-    when no keyframe shows it."""
+def track_located(model: VideoModel, episodes: list[LatentEpisode], keyframes: int | None = None) -> float | None:
+    """The track regressor alone, its chunks chained as `rollout` chains them (each from the first frame and the
+    previous chunk's last point): of the first `keyframes` keyframes of each episode (default one chunk; fewer
+    in an episode that ends first) whose real frame shows the gripper, the share where the predicted centroid
+    is within `LOCATED` of the real one; None when no keyframe shows it."""
+    k_chunk, stride = model.cfg.keyframes, model.cfg.stride
     hits, shown = 0, 0
     for ep in episodes:
-        idx = chunk_targets(len(ep.latents), 0, model.cfg.keyframes, model.cfg.stride)
+        k = min(keyframes or k_chunk, (len(ep.latents) - 1) // stride)
+        if k < 1:
+            continue
+        text = model.text_embedding([ep.prompt], 1)
         grounding = None if ep.grounding is None else ep.grounding[None]
-        pred = model.predict_track(ep.latents[:1], model.text_embedding([ep.prompt], 1), grounding, ep.gripper[:1],
-                                   torch.zeros(1))[0]
-        real = ep.gripper[idx]
+        point, chunks = ep.gripper[:1], []
+        while len(chunks) * k_chunk < k:
+            elapsed = torch.full((1,), float(len(chunks) * k_chunk * stride))
+            chunks.append(model.predict_track(ep.latents[:1], text, grounding, point, elapsed)[0])
+            point = chunks[-1][-1:]
+        pred = torch.cat(chunks)[:k]
+        real = ep.gripper[stride * np.arange(1, k + 1)]
         seen = ~torch.isnan(real[:, 0])
         hits += int((torch.linalg.norm(pred - real, dim=-1)[seen] <= LOCATED).sum())
         shown += int(seen.sum())
     return round(hits / shown, 3) if shown else None
+
+
+def heldout_latents(episodes, vision: FrozenVision) -> list[LatentEpisode]:
+    """Recorded (`data.heldout`) episodes as LatentEpisodes: V features of both views, the prompt, the grounding
+    maps of the instruction on the first frame and the gripper's centroids in every frame."""
+    out = []
+    for ep, prompt, _ in episodes:
+        latents = torch.stack([vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)
+        out.append(LatentEpisode(latents, prompt, episode_maps(ep, ep.instruction, latents.shape[-1]),
+                                 first_gripper(ep.images[CAMERAS[0]])))
+    return out
 
 
 SWAP_MAX_KEYFRAMES = 64  # the swap test rolls out whole episodes (long tasks: ~50 keyframes)

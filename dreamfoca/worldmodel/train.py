@@ -32,7 +32,8 @@ class VideoBatch(NamedTuple):
     """A training batch: first frames z0 (B, 2, C, h, w) with conditioning noise `sigma` (B,), residual targets
     (B, 2, K, C, h, w), prompts (None: dropped), grounding maps (B, 2, G, h, w) or None; for a model with a track,
     the gripper's centroid in z0's frame (B, 2) and in the K target keyframes (B, K, 2), the episode's first frame
-    (B, 2, C, h, w, without noise) and z0's frames since it (B,), else None."""
+    (B, 2, C, h, w, without noise) and z0's frames since it (B,), else None. `flow` (B,) marks the samples the
+    video model's flow loss reads (None: all); the others only teach the track regressor."""
 
     z0: torch.Tensor
     residual: torch.Tensor
@@ -43,6 +44,13 @@ class VideoBatch(NamedTuple):
     track: torch.Tensor | None = None
     first: torch.Tensor | None = None
     elapsed: torch.Tensor | None = None
+    flow: torch.Tensor | None = None
+
+    def select(self, keep: torch.Tensor) -> VideoBatch:
+        """The samples `keep` (B,) marks, every field alike."""
+        idx = keep.nonzero().flatten().tolist()
+        return VideoBatch(*(x[keep] if isinstance(x, torch.Tensor) else [x[i] for i in idx] if isinstance(x, list)
+                            else x for x in self))
 
 
 def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.ndarray:
@@ -52,16 +60,20 @@ def chunk_targets(length: int, start: int, keyframes: int, stride: int) -> np.nd
 
 def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng: np.random.Generator,
                text_dropout: float = 0.1, cond_noise: float = 0.3, extra: list[LatentEpisode] | None = None,
-               extra_share: float = 0.0) -> VideoBatch:
+               extra_share: float = 0.0, track_extra: list[LatentEpisode] | None = None) -> VideoBatch:
     """A `VideoBatch`; a dropped prompt (None) drops its grounding maps too (zeros), so the unconditional branch
     of guidance knows no instruction.
 
     With `extra`, round(`extra_share` x batch) of the samples come from those episodes, the rest from
-    `episodes` (without, the draws are exactly those of a batch from `episodes` alone)."""
+    `episodes` (without, the draws are exactly those of a batch from `episodes` alone). With `track_extra` (a
+    model with a track), `batch` more samples from those episodes follow, for the track regressor alone
+    (`VideoBatch.flow` false); the draws before them are unchanged."""
     cfg = model.cfg
     g = cfg.grounding_channels
+    if track_extra and not cfg.track:
+        raise ValueError("track_extra episodes teach a track regressor, and this video model has none")
     n_extra = round(extra_share * batch) if extra else 0
-    pool = [*episodes, *(extra or [])]
+    pool = [*episodes, *(extra or []), *(track_extra or [])]
     if g and any(ep.grounding is None for ep in pool):
         raise ValueError("the video model reads grounding maps but some episodes have none; "
                          "build them with grounding.instruction_maps")
@@ -71,6 +83,9 @@ def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng
     chosen = [episodes[e] for e in rng.integers(0, len(episodes), batch - n_extra)]
     if n_extra:
         chosen += [extra[e] for e in rng.integers(0, len(extra), n_extra)]
+    n_flow = len(chosen)
+    if track_extra:
+        chosen += [track_extra[e] for e in rng.integers(0, len(track_extra), batch)]
     z0s, targets, prompts, sigmas, maps, now, future, firsts, elapsed = [], [], [], [], [], [], [], [], []
     for ep in chosen:
         t = int(rng.integers(0, len(ep.latents)))
@@ -93,8 +108,9 @@ def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng
     batch_out = VideoBatch(z0, torch.stack(targets), prompts, sigma, torch.stack(maps) if g else None)
     if not cfg.track:
         return batch_out
+    flow = torch.arange(len(chosen)) < n_flow if track_extra else None
     return batch_out._replace(gripper=torch.stack(now), track=torch.stack(future), first=torch.stack(firsts),
-                              elapsed=torch.tensor(elapsed, dtype=torch.float32))
+                              elapsed=torch.tensor(elapsed, dtype=torch.float32), flow=flow)
 
 
 def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor:
@@ -144,13 +160,23 @@ def video_objective(model: VideoModel, b: VideoBatch, motion_weight: float = 0.0
     """(loss, logs) of a batch: the flow loss, plus for a model with a track the track regressor's loss on the
     samples whose prompt was kept (its gradient reaches the text encoder, not the video model's weights)."""
     text = encode_prompts(model, b.prompts)
-    flow = flow_loss(model, b, gen=gen, motion_weight=motion_weight, text=text)
+    if b.flow is None:
+        flow = flow_loss(model, b, gen=gen, motion_weight=motion_weight, text=text)
+    else:  # the track-only samples stay out of the flow loss
+        flow = flow_loss(model, b.select(b.flow), gen=gen, motion_weight=motion_weight, text=text[b.flow])
     if not model.cfg.track:
         return flow, {"loss": flow}
+    err = track_objective(model, b, text)
+    return flow + err, {"loss": flow, "track": err}
+
+
+def track_objective(model: VideoModel, b: VideoBatch, text: torch.Tensor | None = None) -> torch.Tensor:
+    """The track regressor's loss on a batch's samples whose prompt was kept (`track.track_loss`). `text`: the
+    prompts' embedding, if already made."""
+    text = encode_prompts(model, b.prompts) if text is None else text
     keep = torch.tensor([p is not None for p in b.prompts], device=b.z0.device)
     pred = model.predict_track(b.first, text, b.grounding, b.gripper, b.elapsed)
-    err = track_loss(pred, b.track, keep)
-    return flow + err, {"loss": flow, "track": err}
+    return track_loss(pred, b.track, keep)
 
 
 def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: int, batch: int, lr: float,
@@ -158,22 +184,28 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
                       desc: str = "video model", track: Track | None = None, device: str = "cpu",
                       state_path: Path | None = None, checkpoint_every: int = RESUME_EVERY,
                       motion_weight: float = 0.0, extra: list[LatentEpisode] | None = None,
-                      extra_share: float = 0.0) -> list[float]:
+                      extra_share: float = 0.0, track_extra: list[LatentEpisode] | None = None,
+                      track_only: bool = False) -> list[float]:
     """Train the video model's trainable parameters in place (flow matching on keyframe residuals, weighted
-    toward moving cells by `motion_weight`; `extra_share` of every minibatch from the `extra` episodes). With
+    toward moving cells by `motion_weight`; `extra_share` of every minibatch from the `extra` episodes; as many
+    samples again from `track_extra` for the track regressor alone, see `make_batch`); with `track_only` the
+    track regressor (and the text encoder it reads) alone, on its loss alone. With
     `state_path` it resumes from (and keeps) a resume state there, written every `checkpoint_every` steps and
     every `RESUME_SECONDS`."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
     def objective(b: VideoBatch) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        if track_only:
+            err = track_objective(model, b)
+            return err, {"loss": err}
         return video_objective(model, b, motion_weight)
 
     opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False,
                        checkpoint_every=checkpoint_every)
 
     def batches(r: np.random.Generator):
-        return make_batch(episodes, model, batch, r, extra=extra, extra_share=extra_share)
+        return make_batch(episodes, model, batch, r, extra=extra, extra_share=extra_share, track_extra=track_extra)
 
     history = fit(model, objective, batches, opt, rng, state_path=state_path, desc=desc, log=log, track=track,
                   hint="lower the video model's learning rate", device=device)
@@ -194,28 +226,37 @@ def validation_loss(model: VideoModel, episodes: list[LatentEpisode], batches: i
 @torch.no_grad()
 def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: int, steps: int = 8,
             guidance: float = 1.0, seed: int = 0, grounding: torch.Tensor | None = None,
-            gripper: torch.Tensor | None = None) -> torch.Tensor:
+            gripper: torch.Tensor | None = None, given_track: torch.Tensor | None = None) -> torch.Tensor:
     """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first.
 
     `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. `gripper` (B, 2): the
     first agentview frame's gripper centroid (`track.first_gripper`, NaN where unseen), for a model with a track:
-    each chunk's track is predicted from the first frame and where the previous one ended. Computed on the model's
-    device, returned on z0's; the noise comes from a CPU generator, the same on every device."""
+    each chunk's track is predicted from the first frame and where the previous one ended, unless `given_track`
+    (B, >= keyframes, 2) gives every future keyframe's centroid (a recorded track: how faithfully the model draws
+    the gripper where it is told, apart from where the regressor would put it; held at its last point past its
+    end). Computed on the model's device, returned on z0's; the noise comes from a CPU generator, the same on
+    every device."""
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
-    if model.cfg.track and gripper is None:
+    if model.cfg.track and gripper is None and given_track is None:
         raise ValueError("this video model follows a gripper track; pass rollout(..., gripper=first_gripper(...))")
+    if given_track is not None and (not model.cfg.track or given_track.shape[1] < keyframes):
+        raise ValueError(f"given_track needs a video model with a track and >= {keyframes} keyframes of centroids, "
+                         f"got {'no track' if not model.cfg.track else given_track.shape[1]}")
     gen = torch.Generator().manual_seed(seed)
     device, back = next(model.parameters()).device, z0.device
     z0 = z0.to(device)
     grounding = None if grounding is None else grounding.to(device)
     text = model.text_embedding(prompts, len(prompts)) if model.cfg.track else None
-    point = gripper.to(device) if model.cfg.track else None
+    point = gripper.to(device) if model.cfg.track and given_track is None else None
     frames = [z0[:, :, None]]
     current, have = z0, 0
     while have < keyframes:
         track = None
-        if model.cfg.track:
+        if given_track is not None:
+            held = np.minimum(np.arange(have, have + model.cfg.keyframes), given_track.shape[1] - 1)
+            track = given_track[:, held].to(device)
+        elif model.cfg.track:
             elapsed = torch.full((z0.shape[0],), float(have * model.cfg.stride), device=device)
             track = model.predict_track(z0, text, grounding, point, elapsed)
             point = track[:, -1]
