@@ -83,6 +83,8 @@ worldmodel:            # the video model, in V's latent space
   sample_steps: 8      # Euler steps per chunk
   guidance: 8.0        # classifier-free guidance weight (1 = off); chosen by the critic's kept count on the quick
                        # regime-10 synthesize plan (README, world model section)
+  track_guidance: null # with track: the same guidance on the gripper track, against a branch without it (one more
+                       # model call per Euler step); null: the track is an ordinary input (as 1)
   composite: null      # a change threshold: generated frames keep the real first frame's pixels where the decoded
                        # video has not changed (worldmodel/decoding.py); null: V's decoder alone
   heldout_per_task: 3  # fresh expert episodes per task for video metrics

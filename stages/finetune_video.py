@@ -86,10 +86,12 @@ def run(ctx: StageContext) -> None:
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
     held_latent = heldout_latents(held, vision)
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
-                                         w.stride, w.sample_steps, w.guidance, c.seed)
+                                         w.stride, w.sample_steps, w.guidance, c.seed,
+                                         track_guidance=w.track_guidance)
     critic = Critic(Critic.calibrate([ep.latents for ep in train_eps], w.stride))
     swap = {name: swap_test(m, vision, held, critic, SWAP_MAX_KEYFRAMES, w.stride, w.sample_steps, w.guidance,
-                            c.seed) for name, m in (("finetuned", model), ("base", base))}
+                            c.seed, track_guidance=w.track_guidance)
+            for name, m in (("finetuned", model), ("base", base))}
     horizon_s = [round((k + 1) * w.stride / CONTROL_HZ, 2) for k in range(w.eval_keyframes)]
     metric_lines({n: s["psnr_moving"] for n, s in summary.items()}, horizon_s, ctx.out_dir / "psnr_moving.png",
                  "PSNR on moving pixels (dB)", "held-out episodes, agentview + wrist")
@@ -119,7 +121,7 @@ register(Rule(
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
           "worldmodel.grounding", "worldmodel.track", "worldmodel.track_play", "worldmodel.motion_weight",
           "worldmodel.finetune_play_share", "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch",
-          "worldmodel.stride", "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.heldout_per_task",
-          "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),
+          "worldmodel.stride", "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance",
+          "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),
     outputs=("video.pt", "metrics.json", "loss.png", "psnr_moving.png", "heldout_preview.png"),
 ))

@@ -162,7 +162,8 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
     for k, batch in batches:
         z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
         lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, steps=w.sample_steps,
-                      guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch), gripper=gripper(batch))
+                      guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch), gripper=gripper(batch),
+                      track_guidance=w.track_guidance)
         for j, lj in zip(batch, lat, strict=True):
             if j["id"] in missing:
                 frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))
@@ -280,7 +281,8 @@ register(Rule(
         "real first frames and prompts, critic-filtered, as a LeRobot dataset",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "synthesize.source", "synth.rollouts_per_episode",
           "synth.use_variations", "synth.novel_tasks", "synth.max_keyframes", "worldmodel.stride",
-          "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.composite", "critic.threshold"),
+          "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance", "worldmodel.composite",
+          "critic.threshold"),
     runtime_keys=("synth.batch", "synth.previews"),
     outputs=("dataset", "episodes.jsonl", "all_rollouts.jsonl", "synth_stats.json", "contact_sheet.png", "previews"),
 ))

@@ -148,3 +148,45 @@ def test_the_track_regressor_trains_alone_and_from_track_only_episodes():
     assert track_located(model, [left, right], keyframes=4) == 1.0
     changed = {n.split(".")[0] for n, p in model.named_parameters() if not torch.equal(p, before[n])}
     assert changed == {"track", "text"}, changed
+
+
+def test_track_guidance_weighs_the_track_against_a_branch_without_it():
+    """One Euler step from tau = 0 lands on the guided prediction itself, so a one-step sample shows the rule:
+    uncond + guidance (cond - uncond) + (track_guidance - 1)(cond - no track); None and 1 are the plain sample,
+    and a model that learnt to follow its track draws the gripper on it more strongly with track guidance."""
+    torch.manual_seed(0)
+    model = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=1)))
+    paths = {"left": [4, 3, 2, 1, 0], "right": [4, 5, 6, 7, 7]}
+    episodes = [toy_episode(cols, "move it") for cols in paths.values()]
+    z0 = episodes[0].latents[:1]
+    track = torch.tensor([[centre(c) for c in paths["left"][1:3]]])
+
+    def one_step(tg: float | None, guidance: float = 2.0) -> torch.Tensor:
+        gen = torch.Generator().manual_seed(3)
+        return model.sample(z0, ["move it"], steps=1, guidance=guidance, generator=gen, track=track,
+                            track_guidance=tg)
+
+    # a fresh track's stem weights are zero: no branch differs, whatever the weight
+    torch.testing.assert_close(one_step(3.0), one_step(None))
+    train_video_model(model, episodes, steps=150, batch=16, lr=3e-3, seed=0, desc="tracked")
+    torch.testing.assert_close(one_step(1.0), one_step(None), rtol=0, atol=0)
+    x = torch.randn(1, 2, 2, 4, 8, 8, generator=torch.Generator().manual_seed(3))
+    tau, sigma = torch.zeros(1), torch.zeros(1)
+    text, null = model.text_embedding(["move it"], 1), model.text_embedding(None, 1)
+    with torch.no_grad():
+        cond, uncond = model(x, tau, z0, text, sigma, None, track), model(x, tau, z0, null, sigma, None, track)
+        no_track = model(x, tau, z0, text, sigma, None, None)
+    expected = z0[:, :, None] + uncond + 2.0 * (cond - uncond) + 2.0 * (cond - no_track)
+    torch.testing.assert_close(one_step(3.0), expected, rtol=1e-5, atol=1e-5)
+    assert not torch.allclose(one_step(3.0), one_step(None), atol=1e-3)
+
+    def on_track(tg: float | None) -> float:
+        """Mean agentview channel 0 on the track's cells minus the rest of the row, over the chunk."""
+        out = model.sample(z0, ["move it"], steps=10, generator=torch.Generator().manual_seed(1), track=track,
+                           track_guidance=tg)[0, 0, :, 0, ROW]  # (K, columns)
+        cols = paths["left"][1:3]
+        mask = torch.zeros_like(out, dtype=torch.bool)
+        mask[torch.arange(2), torch.tensor(cols)] = True
+        return float(out[mask].mean() - out[~mask].mean())
+
+    assert on_track(2.0) > on_track(None) + 0.15

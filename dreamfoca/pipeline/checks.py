@@ -146,6 +146,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.eval_keyframes": POS,
     "worldmodel.attention_heads": lambda v: None if v is None or (isinstance(v, int) and v >= 1)
     else "must be a positive integer (heads), or null for none",
+    "worldmodel.track_guidance": lambda v: None if v is None or positive(v) is None else "must be positive, or null",
     "worldmodel.composite": lambda v: None if v is None or positive(v) is None else "must be positive, or null",
     "worldmodel.base_grounding": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track": lambda v: None if v in (None, True, False) else "must be true, false or null",
@@ -206,6 +207,8 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
                                              "(play.tasks=multitask has)"))
     if cfg.worldmodel.track_play and not cfg.worldmodel.track:
         bad.append(("worldmodel.track", "true when worldmodel.track_play is (play teaches the track regressor)"))
+    if cfg.worldmodel.track_guidance is not None and not cfg.worldmodel.track:
+        bad.append(("worldmodel.track", "true when worldmodel.track_guidance is set (it weighs the gripper track)"))
     return bad
 
 

@@ -218,9 +218,12 @@ class VideoModel(nn.Module):
     @torch.no_grad()
     def sample(self, z0: torch.Tensor, prompts: list[str], steps: int = 8, guidance: float = 1.0,
                generator: torch.Generator | None = None, grounding: torch.Tensor | None = None,
-               track: torch.Tensor | None = None) -> torch.Tensor:
+               track: torch.Tensor | None = None, track_guidance: float | None = None) -> torch.Tensor:
         """Euler integration of the flow from noise to a residual chunk; returns absolute latents (B,2,K,C,h,w).
-        `track` (B, K, 2) conditions both guidance branches alike (it is where the gripper is, not the text).
+        `guidance` weighs the instruction (text and grounding against none); `track` (B, K, 2) conditions both of
+        its branches alike (it is where the gripper is, not the text). `track_guidance` weighs the track the same
+        way, against a third branch without it: the prediction is uncond + guidance (cond - uncond) +
+        (track_guidance - 1)(cond - no track); None or 1 costs nothing and leaves the track an ordinary input.
         Runs on z0's device; the noise comes from the CPU `generator`, the same on every device."""
         b, device = z0.shape[0], z0.device
         cfg = self.cfg
@@ -231,10 +234,13 @@ class VideoModel(nn.Module):
         taus = torch.linspace(0.0, 1.0, steps + 1, device=device)
         for i in range(steps):
             tau = taus[i].expand(b)
-            pred = self(x, tau, z0, text, sigma, grounding, track)
+            cond = self(x, tau, z0, text, sigma, grounding, track)
+            pred = cond
             if guidance != 1.0:
                 uncond = self(x, tau, z0, null, sigma, None, track)
-                pred = uncond + guidance * (pred - uncond)
+                pred = uncond + guidance * (cond - uncond)
+            if track_guidance is not None and track_guidance != 1.0 and track is not None:
+                pred = pred + (track_guidance - 1.0) * (cond - self(x, tau, z0, text, sigma, grounding, None))
             velocity = (pred - x) / (1.0 - taus[i]).clamp_min(0.05)
             x = x + (taus[i + 1] - taus[i]) * velocity
         return z0[:, :, None] + x
