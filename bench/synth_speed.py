@@ -1,12 +1,13 @@
 """Video-model speed on this machine: generated frames/s (both views, decoded to pixels) and training step time.
 
-    python bench/synth_speed.py [--batch 32] [--keyframes 24] [--guidance 1.5]
+    python bench/synth_speed.py [--batch 32] [--keyframes 24] [--guidance 1.5] [--track-guidance 2]
         [--pretrain-dir outputs/pretrain/<hash> --video-dir outputs/pretrain_video/<hash>] [--out result.json]
 
 Speed does not depend on the weights, so by default it times a freshly built model of the default config;
 pass the `pretrain` and `pretrain_video` stage dirs to time the trained V and base model instead, or a
 `finetune_video` stage dir as --video-dir to time a fine-tuned model (its grounding maps and gripper track
-inputs made up; the training step is the fine-tuning objective, track regressor included).
+inputs made up; the training step is the fine-tuning objective, track regressor included). `--track-guidance`
+times a tracked model with that weight on its track as well (`worldmodel.track_guidance`: one more branch).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ def main() -> None:
     ap.add_argument("--keyframes", type=int, default=24)
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--guidance", type=float, nargs="+", default=[1.0, 1.5])
+    ap.add_argument("--track-guidance", type=float, help="also weigh a tracked model's track (a third branch)")
     ap.add_argument("--train-batch", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--pretrain-dir", default="", help="a pretrain stage dir (V)")
@@ -63,13 +65,13 @@ def main() -> None:
     gripper = torch.rand(args.batch, 2) if cfg.track else None
     result: dict = {"batch": args.batch, "keyframes": args.keyframes, "euler_steps": args.steps,
                     "threads": args.threads, "hidden": cfg.hidden, "K": cfg.keyframes,
-                    "grounding_channels": g_ch, "track": cfg.track}
+                    "grounding_channels": g_ch, "track": cfg.track, "track_guidance": args.track_guidance}
     rollout(model, z0[:2], prompts[:2], keyframes=cfg.keyframes, steps=2,  # warm-up
             grounding=None if maps is None else maps[:2], gripper=None if gripper is None else gripper[:2])
     for g in args.guidance:
         start = time.perf_counter()
         lat = rollout(model, z0, prompts, keyframes=args.keyframes, steps=args.steps, guidance=g, grounding=maps,
-                      gripper=gripper)
+                      gripper=gripper, track_guidance=args.track_guidance)
         gen_s = time.perf_counter() - start
         start = time.perf_counter()
         for v in range(2):

@@ -17,7 +17,9 @@ With `--on train` every figure is measured instead on the regime's own demos, th
 fine-tuned on (their recorded first frames, prompts and futures): a model that fails there under-fits rather
 than fails to generalise. `--heldout-per-task N` measures on N fresh expert episodes per task instead of the
 stage's `worldmodel.heldout_per_task`, for figures less at the mercy of a few episodes: the stage's own
-episodes come first, with the rollout seeds the stage gave them, then the next seeds of each task.
+episodes come first, with the rollout seeds the stage gave them, then the next seeds of each task. With
+`--seed-start S` the episodes are instead the N per task from expert seed S on, none of them the stage's: a
+block that choosing sampling settings on the first one never saw.
 
 Every result lists its episodes (`episode_ids`: task, seed) and each model's per-episode gripper-located share,
 so `bench/video_paired.py` can compare two models on the same episodes; `located_vs_base` / `located_vs_copy`
@@ -148,6 +150,8 @@ def main() -> None:
                     help="the stage's held-out episodes, or the regime's demos the model was fine-tuned on")
     ap.add_argument("--heldout-per-task", type=int, help="fresh expert episodes per task (default: the stage's "
                     "worldmodel.heldout_per_task; the stage's episodes are the first of them)")
+    ap.add_argument("--seed-start", type=int, help="the episodes' first expert seed per task instead of the "
+                    "stage's worldmodel.heldout_seed_start (a fresh block; needs --heldout-per-task)")
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
     c, pairs = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
@@ -165,8 +169,14 @@ def main() -> None:
     per_task = args.heldout_per_task or w.heldout_per_task
     if per_task < 1 or (args.on == "train" and args.heldout_per_task):
         raise SystemExit("error: --heldout-per-task takes a count >= 1, and only with --on heldout")
+    if args.seed_start is not None and (not args.heldout_per_task or args.seed_start < w.heldout_seed_start +
+                                        w.heldout_per_task and args.seed_start + per_task > w.heldout_seed_start):
+        raise SystemExit("error: --seed-start needs --heldout-per-task and a block of seeds apart from the stage's "
+                         f"({w.heldout_seed_start} to {w.heldout_seed_start + w.heldout_per_task - 1})")
     if args.on == "train":
         held = training_episodes(Demos(dirs["demos"]), rows, regime)
+    elif args.seed_start is not None:
+        held = heldout_episodes(tasks, per_task, args.seed_start, c.sim.image_size, c.sim.max_steps)
     else:  # the stage's episodes first, in its order, so each keeps its rollout seed (evaluate_heldout: seed + i)
         own = min(per_task, w.heldout_per_task)
         held = heldout_episodes(tasks, own, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps) + \
@@ -175,8 +185,9 @@ def main() -> None:
     guidance = w.guidance if args.guidance is None else args.guidance
     track_guidance = w.track_guidance if args.track_guidance is None else args.track_guidance
     composite = args.composite if args.composite is not None else w.composite
-    own_sampling = (steps, guidance, track_guidance, composite, args.on, per_task, args.recorded_track) == \
-        (w.sample_steps, w.guidance, w.track_guidance, None, "heldout", w.heldout_per_task, False)
+    own_sampling = (steps, guidance, track_guidance, composite, args.on, per_task, args.recorded_track,
+                    args.seed_start) == (w.sample_steps, w.guidance, w.track_guidance, None, "heldout",
+                                         w.heldout_per_task, False, None)
     start = time.time()
     base = PretrainVideo(dirs["pretrain_video"]).load(pre.vision_hash)
     summary, _ = evaluate_heldout({"finetuned": model, "base": base}, pre.vision, held,
