@@ -40,6 +40,8 @@ def test_unknown_key_names_the_closest_keys(capsys):
     ("peer.device=gpu", "peer.device='gpu' must be cpu, cuda, cuda:N or mps"),
     ("ablate.methods=[baseline,fcoa_imp]", "has unknown ['fcoa_imp'] (did you mean foca_imp?)"),
     ("annotate.prompt_variations=[{source: nope, instruction: x}]", "('nope' is not one"),
+    ("worldmodel.track_guidance=0", "worldmodel.track_guidance=0 must be positive, or null"),
+    ("worldmodel.track_guidance=2", "worldmodel.track=None must be true when worldmodel.track_guidance is set"),
 ])
 def test_bad_values_fail_at_load_before_anything_is_written(tmp_path, capsys, arg, message):
     """Each bad value is a one-line error (exit 2) from the config alone: not even the dry run's plan runs."""
