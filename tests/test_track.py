@@ -161,9 +161,9 @@ def test_track_guidance_weighs_the_track_against_a_branch_without_it():
     z0 = episodes[0].latents[:1]
     track = torch.tensor([[centre(c) for c in paths["left"][1:3]]])
 
-    def one_step(tg: float | None, guidance: float = 2.0) -> torch.Tensor:
+    def one_step(tg: float | None) -> torch.Tensor:
         gen = torch.Generator().manual_seed(3)
-        return model.sample(z0, ["move it"], steps=1, guidance=guidance, generator=gen, track=track,
+        return model.sample(z0, ["move it"], steps=1, guidance=2.0, generator=gen, track=track,
                             track_guidance=tg)
 
     # a fresh track's stem weights are zero: no branch differs, whatever the weight

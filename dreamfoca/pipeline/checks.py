@@ -32,6 +32,10 @@ def positive(v: Any) -> str | None:
     return None if _number(v) and v > 0 else "must be positive"
 
 
+def positive_or_null(v: Any) -> str | None:
+    return None if v is None or positive(v) is None else "must be positive, or null"
+
+
 def fraction(v: Any) -> str | None:
     return None if _number(v) and 0 <= v <= 1 else "must be between 0 and 1"
 
@@ -146,8 +150,8 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.eval_keyframes": POS,
     "worldmodel.attention_heads": lambda v: None if v is None or (isinstance(v, int) and v >= 1)
     else "must be a positive integer (heads), or null for none",
-    "worldmodel.track_guidance": lambda v: None if v is None or positive(v) is None else "must be positive, or null",
-    "worldmodel.composite": lambda v: None if v is None or positive(v) is None else "must be positive, or null",
+    "worldmodel.track_guidance": positive_or_null,
+    "worldmodel.composite": positive_or_null,
     "worldmodel.base_grounding": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_play": lambda v: None if v in (None, True, False) else "must be true, false or null",
