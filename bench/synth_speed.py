@@ -7,7 +7,8 @@ Speed does not depend on the weights, so by default it times a freshly built mod
 pass the `pretrain` and `pretrain_video` stage dirs to time the trained V and base model instead, or a
 `finetune_video` stage dir as --video-dir to time a fine-tuned model (its grounding maps and gripper track
 inputs made up; the training step is the fine-tuning objective, track regressor included). `--track-guidance`
-times a tracked model with that weight on its track as well (`worldmodel.track_guidance`: one more branch).
+times a tracked model with that weight on its track as well (`worldmodel.track_guidance`: one more branch); the
+fresh model then has the architecture a tracked fine-tuning builds (grounding maps and a gripper track).
 """
 
 from __future__ import annotations
@@ -24,7 +25,8 @@ from dreamfoca.artifacts import FinetunedVideo, Pretrain, PretrainVideo
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.pipeline.config import load_config
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig
-from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
+from dreamfoca.worldmodel.grounding import CHANNELS
+from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig, with_grounding, with_track
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, video_objective
 
 
@@ -57,6 +59,8 @@ def main() -> None:
         cfg, _ = load_config({})  # default.yaml's sizes, random weights
         vision = FrozenVision(VisionConfig.from_cfg(cfg)).eval()
         model = VideoModel(VideoModelConfig.from_cfg(cfg)).eval()
+        if args.track_guidance is not None:  # as `finetune_video` adapts a base with worldmodel.track
+            model = with_track(with_grounding(model, CHANNELS)).eval()
     cfg = model.cfg
     z0 = torch.randn(args.batch, 2, cfg.latent_channels, cfg.grid, cfg.grid)
     prompts = ["put the red cube on the plate. Setting: a table"] * args.batch

@@ -2,7 +2,9 @@
 
 Held-out metrics use fresh expert episodes from a seed range disjoint from every demo, play and evaluation
 seed, conditioned on their real first frame and prompt: PSNR / SSIM per horizon and PSNR on moving pixels for
-the fine-tuned model, the base model before fine-tuning, and the copy-first-frame baseline.
+the fine-tuned model, the base model before fine-tuning, and the copy-first-frame baseline. The sampling keys
+(`measure_keys`) change those figures but not the weights: a run that differs from a finished one in them alone
+takes that run's `video.pt` and training record (`training.json`) and measures them anew.
 """
 
 from __future__ import annotations
@@ -14,13 +16,14 @@ import numpy as np
 import torch
 from PIL import Image
 
-from dreamfoca.artifacts import Annotations, ArtifactError, Demos, Pretrain, PretrainVideo, Suite
+from dreamfoca.artifacts import Annotations, ArtifactError, Demos, FinetunedVideo, Pretrain, PretrainVideo, Suite
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.plots import loss_curves, metric_lines
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.env import CONTROL_HZ
 from dreamfoca.sim.tasks import TARGET_TASKS
+from dreamfoca.vision.encoder import FrozenVision
 from dreamfoca.worldmodel.checkpoint import save_video_model
 from dreamfoca.worldmodel.critic import Critic
 from dreamfoca.worldmodel.data import demo_episodes, scene_episodes, suite_episodes
@@ -32,22 +35,16 @@ from dreamfoca.worldmodel.evaluation import (
     track_located,
 )
 from dreamfoca.worldmodel.grounding import CHANNELS
-from dreamfoca.worldmodel.model import with_grounding, with_track
-from dreamfoca.worldmodel.train import train_video_model, validation_loss
+from dreamfoca.worldmodel.model import VideoModel, with_grounding, with_track
+from dreamfoca.worldmodel.train import LatentEpisode, train_video_model, validation_loss
 
 
-def run(ctx: StageContext) -> None:
+def train(ctx: StageContext, base: VideoModel, train_eps: list[LatentEpisode], rows: list[dict],
+          regime: list[int], vision: FrozenVision, vision_hash: str) -> tuple[VideoModel, dict]:
+    """The adapted base fine-tuned on the regime's demos (and the play episodes of their scenes where the
+    config asks), with the record of its training: the loss per step, the loss before, the trainable count."""
     c = ctx.cfg
     w = c.worldmodel
-    torch.manual_seed(c.seed)
-    pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
-    vision, vision_hash = pre.vision, pre.vision_hash
-    base = PretrainVideo(ctx.inputs["pretrain_video"]).load(vision_hash)
-    demos = Demos(ctx.inputs["demos"])
-    regime = demos.regime(c.regime)
-    rows = Annotations(ctx.inputs["annotate"]).rows
-    train_eps = demo_episodes(demos.dataset, rows, regime, vision, vision_hash, ctx.feature_cache, w.grounding,
-                              bool(w.track))
     play_eps = None
     if w.finetune_play_share or w.track_play:  # the base's play episodes in the regime's scenes, V features, maps
         play = Suite(PretrainVideo(ctx.inputs["pretrain_video"]).upstream("play"))
@@ -79,8 +76,32 @@ def run(ctx: StageContext) -> None:
                                extra=play_eps if w.finetune_play_share else None,
                                extra_share=w.finetune_play_share or 0.0,
                                track_extra=play_eps if w.track_play else None)
+    return model, {"losses": losses, "train_loss_before": before, "trainable_params": trainable,
+                   "play_episodes": len(play_eps or [])}
+
+
+def run(ctx: StageContext) -> None:
+    c = ctx.cfg
+    w = c.worldmodel
+    torch.manual_seed(c.seed)
+    pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
+    vision, vision_hash = pre.vision, pre.vision_hash
+    base = PretrainVideo(ctx.inputs["pretrain_video"]).load(vision_hash)
+    demos = Demos(ctx.inputs["demos"])
+    regime = demos.regime(c.regime)
+    rows = Annotations(ctx.inputs["annotate"]).rows
+    train_eps = demo_episodes(demos.dataset, rows, regime, vision, vision_hash, ctx.feature_cache, w.grounding,
+                              bool(w.track))
+    if ctx.trained is not None and (ctx.trained / "training.json").exists():
+        # a run that differs from this one in sampling keys alone (Rule.measure_keys) trained this very model
+        ctx.logger.info(f"taking the weights of {ctx.trained}: it trained this model and only samples otherwise")
+        model = FinetunedVideo(ctx.trained).load(vision_hash, w.stride)[0].to(ctx.device)
+        training = FinetunedVideo(ctx.trained).json("training.json")
+    else:
+        model, training = train(ctx, base, train_eps, rows, regime, vision, vision_hash)
     model_hash = save_video_model(ctx.out_dir / "video.pt", model,
                                   extra={"vision_hash": vision_hash, "regime": c.regime, "variant": w.variant})
+    write_json_atomic(ctx.out_dir / "training.json", training)
 
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
@@ -95,18 +116,19 @@ def run(ctx: StageContext) -> None:
     horizon_s = [round((k + 1) * w.stride / CONTROL_HZ, 2) for k in range(w.eval_keyframes)]
     metric_lines({n: s["psnr_moving"] for n, s in summary.items()}, horizon_s, ctx.out_dir / "psnr_moving.png",
                  "PSNR on moving pixels (dB)", "held-out episodes, agentview + wrist")
-    loss_curves({"finetune": losses}, ctx.out_dir / "loss.png", f"finetune_video ({w.variant}, regime {c.regime})")
+    loss_curves({"finetune": training["losses"]}, ctx.out_dir / "loss.png",
+                f"finetune_video ({w.variant}, regime {c.regime})")
     order = ["real", "finetuned", "base", "copy_first_frame"]
     sheet = np.concatenate([np.concatenate(list(previews[n]), axis=1) for n in order if n in previews], axis=0)
     Image.fromarray(sheet).resize((sheet.shape[1] * 2, sheet.shape[0] * 2), Image.NEAREST).save(
         ctx.out_dir / "heldout_preview.png")
     write_json_atomic(ctx.out_dir / "metrics.json", {
-        "regime": c.regime, "variant": w.variant, "train_episodes": len(regime), "trainable_params": trainable,
-        "play_episodes": len(play_eps or []), "play_share": w.finetune_play_share or 0.0,
-        "track_play": bool(w.track_play),
+        "regime": c.regime, "variant": w.variant, "train_episodes": len(regime),
+        "trainable_params": training["trainable_params"], "play_episodes": training["play_episodes"],
+        "play_share": w.finetune_play_share or 0.0, "track_play": bool(w.track_play),
         "model_hash": model_hash, "vision_hash": vision_hash, "grounding": bool(w.grounding),
         "track": bool(w.track), **({"heldout_track_located": track_located(model, held_latent)} if w.track else {}),
-        "train_loss_before": before, "train_loss_after": validation_loss(model, train_eps),
+        "train_loss_before": training["train_loss_before"], "train_loss_after": validation_loss(model, train_eps),
         "heldout_val_loss": {"finetuned": validation_loss(model, held_latent),
                              "base": validation_loss(base, held_latent)},
         "heldout_episodes": len(held), "horizon_s": horizon_s, "heldout": summary,
@@ -124,4 +146,7 @@ register(Rule(
           "worldmodel.stride", "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance",
           "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),
     outputs=("video.pt", "metrics.json", "loss.png", "psnr_moving.png", "heldout_preview.png"),
+    # the held-out figures and the swap test sample the model; a new sampling setting re-measures the same weights
+    measure_keys=("worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance",
+                  "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),
 ))

@@ -286,6 +286,22 @@ def test_a_null_key_hashes_like_an_absent_one():
     assert dag.stage_hash(rule, cfg1, {}) != dag.stage_hash(without, cfg1, {})
 
 
+def test_sampling_keys_alone_leave_finetune_videos_training_hash():
+    """finetune_video's measure keys re-key its dir but not what it trains; a training key re-keys both."""
+    rule = dag.get_rule("finetune_video")
+    cfg, _ = load_config({})
+    up = {"pretrain": "a", "pretrain_video": "b", "demos": "c", "annotate": "d"}
+    sampled, _ = load_config({"worldmodel.guidance": "3", "worldmodel.eval_keyframes": "4"})
+    longer, _ = load_config({"worldmodel.finetune_steps": "7"})
+    assert dag.stage_hash(rule, sampled, up) != dag.stage_hash(rule, cfg, up)
+    assert dag.training_hash(rule, sampled, up) == dag.training_hash(rule, cfg, up)
+    assert dag.training_hash(rule, longer, up) != dag.training_hash(rule, cfg, up)
+    assert dag.training_hash(rule, cfg, {**up, "demos": "e"}) != dag.training_hash(rule, cfg, up)
+    assert dag.training_hash(dag.get_rule("pretrain"), cfg, {}) is None  # a rule without measure keys
+    with pytest.raises(ValueError, match=r"measure_keys \['guidance'\] are not among its keys"):
+        dag.register(dag.Rule("r", lambda ctx: None, keys=("seed",), measure_keys=("guidance",)))
+
+
 def test_train_seed_must_be_an_integer(capsys):
     assert main(["stage=baseline", "train_seed=abc", "dry_run=true"]) == 2
     assert "train_seed='abc' must be a non-negative integer, or null" in capsys.readouterr().err

@@ -450,6 +450,17 @@ def test_a_tracked_video_model_fine_tunes_and_synthesizes_on_the_same_base(smoke
     np.testing.assert_array_equal(cached[:3].numpy(), gripper_centroids(frames))
     stats = json.loads((stage_dir(args, "synthesize", outputs) / "synth_stats.json").read_text())
     assert stats["rollouts"] > 0
+    # a sampling key alone (track guidance 1 samples exactly as none): the weights are taken, measured anew
+    again = ["stage=finetune_video", *args[1:], "worldmodel.track_guidance=1.0"]
+    assert main([*again, f"outputs={outputs}"]) == 0
+    ft1 = stage_dir(again, "finetune_video", outputs)
+    assert ft1 != ft and f"taking the weights of {ft}" in (ft1 / "log.txt").read_text()
+    assert "finetune video (full) step 0" in (ft / "log.txt").read_text()
+    assert "finetune video (full) step" not in (ft1 / "log.txt").read_text()  # no training
+    assert json.loads((ft1 / "metrics.json").read_text()) == metrics
+    assert json.loads((ft1 / "training.json").read_text()) == json.loads((ft / "training.json").read_text())
+    records = [json.loads((d / "done.json").read_text()) for d in (ft, ft1)]
+    assert records[0]["training_hash"] == records[1]["training_hash"] and records[0]["hash"] != records[1]["hash"]
     capsys.readouterr()
     assert main([*args[:2], "worldmodel.track=sometimes", f"outputs={outputs}"]) == 2  # (YAML reads yes as true)
     assert "worldmodel.track='sometimes' must be true, false or null" in capsys.readouterr().err

@@ -3,6 +3,9 @@
 A stage's output directory is `outputs/<stage>/<hash>/`, the hash covering the rule's version, the
 values of its declared keys and its upstream hashes. `done.json` is written last, atomically, and only
 after every declared output exists; a directory without it is an interrupted run that the stage resumes.
+A rule's `measure_keys` change only what it measures of what it trains: a run that differs from a finished one
+in those alone is handed that run's directory (`StageContext.trained`) and may take its trained files instead of
+training again.
 """
 
 from __future__ import annotations
@@ -53,6 +56,9 @@ class Rule:
     dry_run_lines: Callable[[DictConfig, Path], list[str]] | None = None
     # checks of the stage's own values (ablate: its method names), run on the whole config when it loads
     check: Callable[[DictConfig], None] | None = None
+    # keys (of `keys`) that change what the stage measures of what it trained, not the training itself
+    # (finetune_video's sampling knobs): runs equal in every other key and upstream share a training hash
+    measure_keys: tuple[str, ...] = ()
 
     def needs_for(self, cfg: DictConfig) -> tuple[str, ...]:
         return self.dynamic_needs(cfg) if self.dynamic_needs is not None else self.needs
@@ -73,6 +79,8 @@ class StageContext:
     workers: int = 1
     logger: logging.Logger = field(default_factory=lambda: log)
     tracker: Tracker = field(default_factory=Tracker.off)  # experiment logger (runtime `tracking:` keys)
+    # a finished run of this stage that trained what this one trains (`Rule.measure_keys` apart), or None
+    trained: Path | None = None
 
     @property
     def outputs(self) -> Path:
@@ -96,6 +104,9 @@ def check_rules(cfg: DictConfig) -> None:
 
 
 def register(rule: Rule) -> Rule:
+    if not set(rule.measure_keys) <= set(rule.keys):
+        raise ValueError(f"rule {rule.name}: measure_keys {sorted(set(rule.measure_keys) - set(rule.keys))} "
+                         f"are not among its keys")
     if rule.name in RULES:
         raise ValueError(f"stage {rule.name!r} registered twice")
     RULES[rule.name] = rule
@@ -126,14 +137,30 @@ def _drop_nulls(values: Any) -> Any:
     return values
 
 
-def stage_hash(rule: Rule, cfg: DictConfig, upstream: dict[str, str]) -> str:
-    """Of the stage's name, version, declared key values and upstream hashes. A null key hashes like an absent
-    one, so adding an optional key (default null) to a stage keeps every existing result valid."""
-    values = _drop_nulls(OmegaConf.to_container(select(cfg, list(rule.keys_for(cfg))), resolve=True))
+def stage_hash(rule: Rule, cfg: DictConfig, upstream: dict[str, str], exclude: tuple[str, ...] = ()) -> str:
+    """Of the stage's name, version, declared key values (but `exclude`) and upstream hashes. A null key hashes
+    like an absent one, so adding an optional key (default null) to a stage keeps every existing result valid."""
+    keys = [k for k in rule.keys_for(cfg) if k not in exclude]
+    values = _drop_nulls(OmegaConf.to_container(select(cfg, keys), resolve=True))
     files = {f: file_digest(f) for f in rule.files}
     blob = json.dumps({"stage": rule.name, "version": rule.version, "config": values, "upstream": upstream,
                        **({"files": files} if files else {})}, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:12]
+
+
+def training_hash(rule: Rule, cfg: DictConfig, upstream: dict[str, str]) -> str | None:
+    """The hash of what a stage with `measure_keys` trains: its stage hash without them; None without any."""
+    return stage_hash(rule, cfg, upstream, exclude=rule.measure_keys) if rule.measure_keys else None
+
+
+def trained_before(rule: Rule, out_dir: Path, trained: str | None) -> Path | None:
+    """A finished sibling of `out_dir` whose `done.json` records the training hash `trained`, or None."""
+    if trained is None or not out_dir.parent.is_dir():
+        return None
+    for other in sorted(out_dir.parent.iterdir()):
+        if other != out_dir and is_complete(rule, other) and done_record(other).get("training_hash") == trained:
+            return other
+    return None
 
 
 @dataclass
@@ -318,8 +345,10 @@ def _run_stage(p: PlannedStage, cfg: DictConfig, dirs: dict[str, Path], workers:
                            OmegaConf.to_container(view, resolve=True))
     from dreamfoca.devices import resolve
 
+    trained = training_hash(p.rule, cfg, {n: dirs[n].name for n in needs})  # upstream dirs are named by hash
     ctx = StageContext(rule=p.rule, cfg=view, out_dir=p.out_dir, inputs={n: dirs[n] for n in needs},
-                       workers=workers, logger=logger, tracker=tracker, device=str(resolve(cfg.get("device"))))
+                       workers=workers, logger=logger, tracker=tracker, device=str(resolve(cfg.get("device"))),
+                       trained=trained_before(p.rule, p.out_dir, trained))
     if rank == 0:
         log.info("run %s -> %s", p.rule.name, p.out_dir)
         ctx.logger.info(_start_message(p.rule.name, p.hash))
@@ -335,6 +364,7 @@ def _run_stage(p: PlannedStage, cfg: DictConfig, dirs: dict[str, Path], workers:
         raise RuntimeError(f"stage {p.rule.name} finished without writing {missing}; not marking it done")
     write_json_atomic(p.out_dir / "done.json", {
         "stage": p.rule.name, "hash": p.hash, "version": p.rule.version,
+        **({"training_hash": trained} if trained else {}),
         "config": OmegaConf.to_container(ctx.cfg, resolve=True),
         "upstream": {n: str(dirs[n]) for n in needs},
         "outputs": list(p.rule.outputs), "seconds": round(time.time() - start, 2),
