@@ -274,14 +274,21 @@ def _needs(cfg) -> tuple[str, ...]:
     return base if cfg.synthesize.source == "oracle" else (*base, "finetune_video")
 
 
+# how the video model is sampled and its frames decoded: the simulator's videos read none of it
+SAMPLING_KEYS = ("worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance", "worldmodel.composite")
+
+
+def _sampling_keys(cfg) -> tuple[str, ...]:
+    return () if cfg.synthesize.source == "oracle" else SAMPLING_KEYS
+
+
 register(Rule(
     name="synthesize", run=run, needs=("pretrain", "demos", "annotate", "finetune_video"), dynamic_needs=_needs,
-    version="2",
+    dynamic_keys=_sampling_keys, version="2",
     doc="action-free synthetic rollouts (the video model's, or the simulator's for synthesize.source=oracle) from "
         "real first frames and prompts, critic-filtered, as a LeRobot dataset",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "synthesize.source", "synth.rollouts_per_episode",
           "synth.use_variations", "synth.novel_tasks", "synth.max_keyframes", "worldmodel.stride",
-          "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance", "worldmodel.composite",
           "critic.threshold"),
     runtime_keys=("synth.batch", "synth.previews"),
     outputs=("dataset", "episodes.jsonl", "all_rollouts.jsonl", "synth_stats.json", "contact_sheet.png", "previews"),

@@ -247,6 +247,18 @@ def test_train_seed_varies_the_training_stages_and_shares_every_upstream():
     assert glob["demos"] != null["demos"] and glob["pretrain"] != null["pretrain"]
 
 
+def test_the_simulators_videos_are_keyed_without_the_video_models_sampling():
+    """synthesize.source=oracle reads no sampling key: a guidance change re-keys the world model's videos alone."""
+    oracle = {"synthesize.source": "oracle"}
+    for args, moves in ((oracle, False), ({}, True)):
+        before = _hashes(args, "synthesize")["synthesize"]
+        for key, value in (("worldmodel.guidance", "3"), ("worldmodel.sample_steps", "4"),
+                           ("worldmodel.composite", "0.4")):
+            assert (_hashes({**args, key: value}, "synthesize")["synthesize"] != before) is moves, key
+    assert _hashes({**oracle, "synth.max_keyframes": "9"}, "synthesize")["synthesize"] != \
+        _hashes(oracle, "synthesize")["synthesize"]
+
+
 def test_a_video_model_change_leaves_v_and_every_policy_of_it_where_they_are():
     """V and the base video model are separate stages: a base video model variant re-keys the video chain (and
     what reads its videos) but not V, the base VLA or a policy trained on real demos only."""
