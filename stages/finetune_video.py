@@ -95,8 +95,8 @@ def run(ctx: StageContext) -> None:
     if ctx.trained is not None and (ctx.trained / "training.json").exists():
         # a run that differs from this one in sampling keys alone (Rule.measure_keys) trained this very model
         ctx.logger.info(f"taking the weights of {ctx.trained}: it trained this model and only samples otherwise")
-        model = FinetunedVideo(ctx.trained).load(vision_hash, w.stride)[0].to(ctx.device)
-        training = FinetunedVideo(ctx.trained).json("training.json")
+        trained = FinetunedVideo(ctx.trained)
+        model, training = trained.load(vision_hash, w.stride)[0].to(ctx.device), trained.json("training.json")
     else:
         model, training = train(ctx, base, train_eps, rows, regime, vision, vision_hash)
     model_hash = save_video_model(ctx.out_dir / "video.pt", model,
