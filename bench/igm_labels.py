@@ -63,7 +63,8 @@ def main() -> None:
             "mean_label_speed": m["mean_pseudo_speed"],
             "recorded_demo_speed": speeds[demos_dir, cell["regime"]],
             "idm_heldout_real": idm["heldout_real"],
-            "idm_heldout_oracle_video_labels": idm["heldout_oracle_video_labels"],
+            "labels": m["labels"],
+            "idm_heldout_oracle_video_labels": idm["heldout_labels"][m["labels"]]["oracle_video_labels"],
             "policy_dir": cell["policy_dir"], "idm_dir": str(upstream["idm"].relative_to(args.outputs.resolve())),
         })
     write_json_atomic(args.out, {"cells": str(args.cells), "igm_cells": rows})

@@ -34,7 +34,7 @@ from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import TARGET_TASKS
 
 
-def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path, stride: int,
+def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path, stride: int, labels: str,
                    seed: int) -> list[ReplayJob]:
     """The kept videos of a synthesize stage, labelled as `igm` labels them."""
     if not syn.rows:
@@ -43,19 +43,20 @@ def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path
     jobs = []
     for k, lat, _, _ in dataset_videos(syn.dataset, pre.vision, pre.vision_hash, cache, None, 1):
         r = syn.rows[k]
-        actions, _ = label_video(idm, lat, stride, seed=video_seed(seed, k))
+        actions, _ = label_video(idm, lat, stride, labels, seed=video_seed(seed, k))
         jobs.append(ReplayJob(r["source_task"], seeds[r["source_episode"]], r["instruction"], actions))
     return jobs
 
 
-def heldout_jobs(episodes, idm, pre: Pretrain, stride: int, keyframes: int | None, seed: int) -> list[ReplayJob]:
+def heldout_jobs(episodes, idm, pre: Pretrain, stride: int, labels: str, keyframes: int | None,
+                 seed: int) -> list[ReplayJob]:
     """Fresh expert episodes as videos at the keyframe stride (the first `keyframes` + 1 keyframes, or all)."""
     jobs = []
     for k, (ep, _, _) in enumerate(episodes):
         lat = torch.stack([pre.vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)[::stride]
         if keyframes is not None:
             lat = lat[:keyframes + 1]
-        actions, _ = label_video(idm, lat, stride, seed=video_seed(seed, k))
+        actions, _ = label_video(idm, lat, stride, labels, seed=video_seed(seed, k))
         jobs.append(ReplayJob(ep.task_name, ep.seed, ep.instruction, actions))
     return jobs
 
@@ -76,21 +77,21 @@ def main() -> None:
     pre = Pretrain(dirs["pretrain"])
     demos = Demos(dirs["demos"])
     idm, _ = IDMArtifact(dirs["idm"]).load(pre.vision_hash)
-    stride, seed = c.worldmodel.stride, training_seed(c)
+    stride, labels, seed = c.worldmodel.stride, c.igm.labels, training_seed(c)
     cache = args.outputs / "_cache" / "features"
     start = time.time()
     result: dict = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides,
-                    "idm_dir": str(dirs["idm"].relative_to(args.outputs)), "stride": stride,
+                    "idm_dir": str(dirs["idm"].relative_to(args.outputs)), "stride": stride, "labels": labels,
                     "max_keyframes": c.synth.max_keyframes, "sources": {}}
     for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle")):
         syn = Synthetic(dirs[key])
-        summary = replay_consistency(synthetic_jobs(syn, demos, idm, pre, cache, stride, seed))
+        summary = replay_consistency(synthetic_jobs(syn, demos, idm, pre, cache, stride, labels, seed))
         result["sources"][name] = {"synthesize_dir": str(dirs[key].relative_to(args.outputs)),
                                    "kept": syn.stats["kept"], "rollouts": syn.stats["rollouts"], **summary}
     held = heldout_episodes(list(TARGET_TASKS), c.idm.heldout_per_task, c.worldmodel.heldout_seed_start,
                             c.sim.image_size, c.sim.max_steps)
     for name, cap in (("heldout_real_cut", c.synth.max_keyframes), ("heldout_real_whole", None)):
-        result["sources"][name] = replay_consistency(heldout_jobs(held, idm, pre, stride, cap, seed))
+        result["sources"][name] = replay_consistency(heldout_jobs(held, idm, pre, stride, labels, cap, seed))
     result["sources"]["heldout_expert_actions"] = replay_consistency(
         ReplayJob(ep.task_name, ep.seed, ep.instruction, ep.action) for ep, _, _ in held)
     result["seconds"] = round(time.time() - start, 1)

@@ -2,9 +2,10 @@
 
 `idm` trains on every action-labelled episode available (play + the regime's demos) and reports held-out
 action error on fresh expert episodes, on real frames and on V-decoder reconstructions (generated frames
-look like the latter). `igm` labels each kept synthetic video by a sliding window, writes a pseudo-labelled
-LeRobot dataset, and trains the IGM policy on real + pseudo-labelled data with the baseline's policy, loop
-and budget.
+look like the latter), and the replay consistency of its labels of those episodes' videos: the share whose
+labels, replayed open loop, achieve the episode's instruction. `igm` labels each kept synthetic video
+(`igm.labels`: the hand path the IDM reads, or its sliding-window chunks), writes a pseudo-labelled LeRobot
+dataset, and trains the IGM policy on real + pseudo-labelled data with the baseline's policy, loop and budget.
 """
 
 from __future__ import annotations
@@ -19,7 +20,8 @@ from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.eval.plots import loss_curves
-from dreamfoca.eval.replay import replay_summary
+from dreamfoca.eval.replay import ReplayJob, replay_consistency, replay_summary
+from dreamfoca.idm import LABELS
 from dreamfoca.idm.label import (
     LabelledVideo,
     LabellingError,
@@ -30,7 +32,7 @@ from dreamfoca.idm.label import (
     video_seed,
 )
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
-from dreamfoca.idm.train import action_error, idm_optimisation, train_idm
+from dreamfoca.idm.train import action_error, follow_gain, idm_optimisation, train_idm
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.policy.configuration import FM, PolicyConfig
@@ -49,19 +51,32 @@ from dreamfoca.vision.encoder import save_checkpoint, to_tensor, to_uint8
 
 
 def _heldout_errors(model: InverseDynamics, vision, c) -> dict:
-    """Held-out action error on fresh expert episodes: real frames, V-decoder reconstructions (generated frames
-    look like these), and the sliding-window labels IGM gives perfect (oracle) videos at the keyframe stride."""
+    """Held-out action error on fresh expert episodes, on real frames and on V-decoder reconstructions (generated
+    frames look like these); then, per way of labelling a video (igm.labels), the labels IGM gives those
+    episodes' videos at the keyframe stride against the expert's actions (`oracle_video_labels`: what a perfect
+    world model's videos are worth), and how many of them replay open loop to the instruction."""
     held = heldout_episodes(list(TARGET_TASKS), c.idm.heldout_per_task, c.worldmodel.heldout_seed_start,
                             c.sim.image_size, c.sim.max_steps)
     eps = [e for e, _, _ in held]
     real = [torch.stack([vision.encode_uint8(e.images[cam]) for cam in CAMERAS], 1) for e in eps]
     recon = [torch.stack([vision.encode_uint8(to_uint8(vision.decode(vision.encode(to_tensor(e.images[cam])))))
                           for cam in CAMERAS], 1) for e in eps]
+    stride, seed = c.worldmodel.stride, training_seed(c)
+
+    def replays(latents: list[torch.Tensor], labels: str) -> dict:
+        return replay_consistency(
+            ReplayJob(e.task_name, e.seed, e.instruction,
+                      label_video(model, z[::stride], stride, labels, seed=video_seed(seed, k))[0])
+            for k, (z, e) in enumerate(zip(latents, eps, strict=True)))
+
     return {"heldout_episodes": len(eps),
             "heldout_real": action_error(model, episodes_data(eps, real)),
             "heldout_reconstructed": action_error(model, episodes_data(eps, recon)),
-            "heldout_oracle_video_labels": label_error(model, [(z, e.action) for z, e in zip(real, eps, strict=True)],
-                                                       c.worldmodel.stride, seed=training_seed(c))}
+            "heldout_labels": {labels: {
+                "oracle_video_labels": label_error(model, [(z, e.action) for z, e in zip(real, eps, strict=True)],
+                                                   stride, labels, seed=seed),
+                "replay_real": replays(real, labels), "replay_reconstructed": replays(recon, labels)}
+                for labels in LABELS}}
 
 
 def run_idm(ctx: StageContext) -> None:
@@ -75,6 +90,7 @@ def run_idm(ctx: StageContext) -> None:
     torch.manual_seed(training_seed(c))
     model = InverseDynamics(IDMConfig.from_cfg(c))
     set_state_stats(model, data)
+    model.follow_gain.fill_(follow_gain(data))
     state_path = ctx.out_dir / "train_state.pt"  # a killed stage resumes here
     losses = train_idm(model, data, idm_optimisation(c.idm.steps, c.idm.lr), c.idm.batch, training_seed(c),
                        log=ctx.logger.info, track=ctx.tracker.writer("idm"), device=ctx.device, state_path=state_path)
@@ -82,7 +98,8 @@ def run_idm(ctx: StageContext) -> None:
                                  {"vision_hash": pre.vision_hash, "horizon": c.idm.horizon})
     loss_curves({"idm": losses}, ctx.out_dir / "loss.png", f"idm ({c.idm.objective}, H={c.idm.horizon})")
     write_json_atomic(ctx.out_dir / "metrics.json", {
-        "objective": c.idm.objective, "horizon": c.idm.horizon, "train_frames": data.frames,
+        "objective": c.idm.objective, "horizon": c.idm.horizon, "follow_gain": float(model.follow_gain),
+        "train_frames": data.frames,
         "train_episodes": data.episodes, "play_episodes": play.episodes, "demo_episodes": real.episodes,
         "model_hash": model_hash, "vision_hash": pre.vision_hash, "final_loss": float(np.mean(losses[-50:])),
         **_heldout_errors(model, pre.vision, c),
@@ -124,7 +141,7 @@ def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
     log: list[LabelledVideo] = []
 
     def label(k: int, keyframes: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        return label_video(idm, keyframes, stride, seed=video_seed(training_seed(c), k))
+        return label_video(idm, keyframes, stride, c.igm.labels, seed=video_seed(training_seed(c), k))
 
     episodes = pseudo_episodes(videos, rows, stride, label, bool(c.igm.replay_filter), log)
     n = write_dataset(episodes, ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
@@ -133,6 +150,7 @@ def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
         raise LabellingError(f"none of the {len(log)} labelled videos replays to its instruction, so "
                              "igm.replay_filter=true leaves nothing to train on; set igm.replay_filter=null")
     return n, {"stride": stride, "idm_horizon": idm.cfg.horizon, "pseudo_source": c.igm.pseudo_source,
+               "labels": c.igm.labels,
                "mean_pseudo_speed": float(np.mean([v.speed for v in log if v.kept])), "labelled_videos": len(log),
                "replay_filter": bool(c.igm.replay_filter),
                "replay_consistency": replay_summary((v.instruction, v.achieved) for v in log)}
@@ -160,7 +178,7 @@ def run_igm(ctx: StageContext) -> None:
 
 
 register(Rule(
-    name="idm", run=run_idm, needs=("pretrain", "play", "demos"), version="1",
+    name="idm", run=run_idm, needs=("pretrain", "play", "demos"), version="2",
     doc="inverse dynamics model (frames t, t+H -> a_t..a_{t+H-1}) on play + the regime's demos, held-out error",
     keys=("seed", "train_seed", "regime", *IDMConfig.keys(), "sim.image_size", "sim.max_steps", "idm.steps",
           "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.stride"),
@@ -179,6 +197,6 @@ register(Rule(
     doc="pseudo-label synthetic videos with the IDM and train the IGM policy on real + pseudo-labelled data",
     keys=("seed", "train_seed", "regime", "sim.image_size", *PolicyConfig.keys(), "policy.batch", "policy.lr",
           "policy.steps", "policy.init", "igm.synthetic_fraction", "igm.pseudo_source", "igm.replay_filter",
-          "worldmodel.stride"),
+          "igm.labels", "worldmodel.stride"),
     runtime_keys=("policy.checkpoint_every",), outputs=("policy.pt", "metrics.json", "loss.png", "pseudo_dataset"),
     distributed=True))

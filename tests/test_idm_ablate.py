@@ -35,9 +35,9 @@ def test_oracle_video_label_error_compares_window_labels_with_the_true_actions()
     lat = torch.zeros(9, 2, 4, 8, 8)  # 9 control steps -> keyframes 0, 2, 4, 6, 8 -> labels for steps 0..8
     j = np.arange(9) // 2
     truth = np.stack([j, 10 * j, -j, np.ones(9)], axis=1).astype(np.float32)
-    exact = label_error(idm, [(lat, truth)], stride=2)
+    exact = label_error(idm, [(lat, truth)], stride=2, labels="chunk")
     assert exact["mae_xyz"] == pytest.approx(0.0) and exact["magnitude_ratio_xyz"] == pytest.approx(1.0)
-    still = label_error(idm, [(lat, np.zeros_like(truth))], stride=2)
+    still = label_error(idm, [(lat, np.zeros_like(truth))], stride=2, labels="chunk")
     n = 8  # the final label only repeats its neighbour and is not scored
     assert still["mae_xyz"] == pytest.approx(np.mean(12 * j[:n] / 3)) and still["mae_gripper"] == pytest.approx(1.0)
 
@@ -45,7 +45,7 @@ def test_oracle_video_label_error_compares_window_labels_with_the_true_actions()
 def test_sliding_window_labels_average_the_overlapping_windows():
     idm = WindowIndexIDM(idm_cfg(horizon=4))
     keyframes = torch.zeros(5, 2, 32, 8, 8)
-    actions, states = label_video(idm, keyframes, stride=2)
+    actions, states = label_video(idm, keyframes, stride=2, labels="chunk")
     assert actions.shape == (9, 4) and states.shape == (9, 4)
     # control step c is covered by windows j with 2j <= c < 2j + 4 (and j < 5): the mean of those j
     for c in range(8):
@@ -58,7 +58,56 @@ def test_sliding_window_labels_average_the_overlapping_windows():
 
 def test_labelling_rejects_a_horizon_between_keyframes():
     with pytest.raises(LabellingError, match="multiple of the video stride"):
-        label_video(InverseDynamics(idm_cfg(horizon=5)), torch.zeros(4, 2, 32, 8, 8), stride=2)
+        label_video(InverseDynamics(idm_cfg(horizon=5)), torch.zeros(4, 2, 32, 8, 8), stride=2, labels="state")
+    with pytest.raises(LabellingError, match="unknown labels 'poses'"):
+        label_video(InverseDynamics(idm_cfg(horizon=4)), torch.zeros(4, 2, 32, 8, 8), stride=2, labels="poses")
+
+
+class HandPathIDM(WindowIndexIDM):
+    """Reads the hand at keyframe j at x = 1 cm · j, y = −3 cm · j², z = 10 cm: a known path."""
+
+    def predict_state(self, pair):
+        j = torch.arange(len(pair), dtype=torch.float32)
+        return torch.stack([0.01 * j, -0.03 * j ** 2, torch.full_like(j, 0.1), torch.zeros_like(j)], dim=1)
+
+
+def test_state_labels_command_the_hand_path_the_idm_reads_between_keyframes():
+    """Each control step between keyframes j and j+1 commands half the read displacement, in units of
+    MAX_DELTA divided by the follow gain, clipped to the action range; the gripper keeps the chunks' labels."""
+    from dreamfoca.sim.env import MAX_DELTA
+
+    idm = HandPathIDM(idm_cfg(horizon=4))
+    idm.follow_gain.fill_(0.8)
+    keyframes = torch.zeros(4, 2, 32, 8, 8)
+    actions, _ = label_video(idm, keyframes, stride=2, labels="state")
+    chunk, _ = label_video(idm, keyframes, stride=2, labels="chunk")
+    assert actions.shape == (7, 4)
+    for c in range(6):
+        j = c // 2
+        assert actions[c, 0] == pytest.approx(0.01 / (2 * MAX_DELTA * 0.8))  # 0.25 per step
+        dy = -0.03 * ((j + 1) ** 2 - j ** 2) / (2 * MAX_DELTA * 0.8)        # -0.75, then -2.25 -> -1, ...
+        assert actions[c, 1] == pytest.approx(max(dy, -1.0)) and actions[c, 2] == pytest.approx(0.0)
+    assert np.array_equal(actions[6], actions[5]) and np.array_equal(actions[:, 3], chunk[:, 3])
+    assert not np.allclose(actions[:, :3], chunk[:, :3])
+
+
+def test_follow_gain_is_the_hands_displacement_per_commanded_metre_within_episodes():
+    """Two episodes whose hand moves 0.9 · MAX_DELTA · a per step; the jump between them is not a step."""
+    from dreamfoca.idm.train import follow_gain
+    from dreamfoca.policy.data import PolicyData
+    from dreamfoca.sim.env import MAX_DELTA
+
+    g = np.random.default_rng(0)
+    action = g.uniform(-1, 1, (10, 4)).astype(np.float32)
+    state = np.zeros((10, 4), np.float32)
+    for lo, hi, origin in ((0, 6, 0.0), (6, 10, 5.0)):  # the second episode starts 5 m away
+        state[lo, :3] = origin
+        for t in range(lo + 1, hi):
+            state[t, :3] = state[t - 1, :3] + 0.9 * MAX_DELTA * action[t - 1, :3]
+    data = PolicyData(grids=torch.zeros(10, 2, 1, 1, 1), state=torch.from_numpy(state),
+                      action=torch.from_numpy(action), roi=None, starts=np.array([0, 6]), ends=np.array([6, 10]),
+                      instructions=["a", "b"], task_ids=np.array([0, 1]))
+    assert follow_gain(data) == pytest.approx(0.9, abs=1e-5)  # float32 states
 
 
 def test_idm_learns_actions_from_frame_pairs():
@@ -139,9 +188,15 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     assert 0 <= replay["achieved"] <= replay["videos"]
     idm = json.loads((_done(outputs / "idm")[0] / "metrics.json").read_text())
     assert not any((d / "train_state.pt").exists() for d in _done(outputs / "idm"))  # dropped once idm.pt is written
-    for split in ("heldout_real", "heldout_reconstructed", "heldout_oracle_video_labels"):
+    assert igm["labels"] == "state" and 0.5 < idm["follow_gain"] < 1.0  # the actuators lag the commanded target
+    for split in ("heldout_real", "heldout_reconstructed"):
         assert np.isfinite(idm[split]["mae_xyz"]) and idm[split]["magnitude_ratio_xyz"] >= 0
-    assert idm["heldout_oracle_video_labels"]["stride"] == 2
+    assert set(idm["heldout_labels"]) == {"chunk", "state"}
+    for labelled in idm["heldout_labels"].values():
+        oracle = labelled["oracle_video_labels"]
+        assert np.isfinite(oracle["mae_xyz"]) and oracle["stride"] == 2
+        for replayed in (labelled["replay_real"], labelled["replay_reconstructed"]):
+            assert replayed["videos"] == idm["heldout_episodes"] and 0 <= replayed["achieved"] <= replayed["videos"]
     # rerunning the grid reuses every cell: every stage of every cell is planned as done
     assert main(["stage=ablate", "profile=smoke", f"outputs={outputs}", "force=true"]) == 0
     cell_lines = [ln for ln in (ab / "log.txt").read_text().splitlines() if " cell " in ln]

@@ -3,7 +3,12 @@
 Synthetic videos are keyframes every `stride` control steps. Windows start at every keyframe j (control step
 c = j·stride), pair (c, c+H) — both keyframes, so H must be a multiple of the stride — and predict a_c..a_{c+H-1}.
 Each control step's label is the mean over the windows that cover it; windows are processed in start order
-with a noise stream seeded per video, so labels are deterministic. `pseudo_episodes` turns labelled videos into
+with a noise stream seeded per video, so labels are deterministic. With `labels="state"` the hand's
+actions are instead the displacement between consecutive keyframes of the hand position its state reader
+reads, spread over the control steps between them and divided by what one unit of action moves the hand
+(`MAX_DELTA` times the simulator's measured follow gain): the labelled path then stays within the reader's
+error of the video's path, where summed chunk labels drift by their accumulated error. The gripper command
+comes from the chunks either way. `pseudo_episodes` turns labelled videos into
 training episodes, replaying each one's labels in the simulator (`dreamfoca.eval.replay`) on the way.
 """
 
@@ -21,8 +26,9 @@ from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, numeric_column, open_d
 from dreamfoca.data.recording import Episode
 from dreamfoca.errors import UserFacingError
 from dreamfoca.eval.replay import ReplayJob, replay_success
+from dreamfoca.idm import LABELS
 from dreamfoca.idm.model import InverseDynamics
-from dreamfoca.sim.env import CAMERAS
+from dreamfoca.sim.env import CAMERAS, MAX_DELTA
 from dreamfoca.vision.encoder import FrozenVision
 from dreamfoca.worldmodel.data import encoded_dataset
 
@@ -37,12 +43,13 @@ def video_seed(train_seed: int, video: int) -> int:
 
 
 @torch.no_grad()
-def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, seed: int = 0
+def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, labels: str, seed: int = 0
                 ) -> tuple[np.ndarray, np.ndarray]:
     """keyframes (K, views, C, h, w) -> (actions (T, 4), states (T, 4)) at control rate, T = (K−1)·stride + 1.
 
     The last control step repeats the previous action (nothing follows it); states are the IDM's estimate for
-    each keyframe, held over the control steps until the next one.
+    each keyframe, held over the control steps until the next one. `labels` (`chunk` | `state`, igm.labels) says
+    where the hand's actions come from (module doc).
     """
     h = model.cfg.horizon
     if h % stride:
@@ -67,27 +74,32 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, se
         sums[c:c + n] += chunks[j, :n]
         counts[c:c + n] += 1
     actions = sums / counts.clamp_min(1)[:, None]
+    if labels not in LABELS:
+        raise LabellingError(f"unknown labels {labels!r}: use one of {', '.join(LABELS)}")
+    if labels == "state" and k > 1:
+        per_step = (states[1:, :3] - states[:-1, :3]) / (stride * MAX_DELTA * model.follow_gain)
+        actions[:total - 1, :3] = per_step.repeat_interleave(stride, dim=0).clamp(-1.0, 1.0)
     if total > 1:
         actions[-1] = actions[-2]
     held_states = states[np.minimum(np.arange(total) // stride, k - 1)]
     return actions.numpy().astype(np.float32), held_states.numpy().astype(np.float32)
 
 
-def label_error(model: InverseDynamics, episodes: list[tuple[torch.Tensor, np.ndarray]], stride: int,
+def label_error(model: InverseDynamics, episodes: list[tuple[torch.Tensor, np.ndarray]], stride: int, labels: str,
                 seed: int = 0) -> dict[str, float]:
     """The labelling pipeline on perfect videos: each episode's true frames kept every `stride` control steps
     (an oracle video), labelled by `label_video`, against the actions the expert took. episodes: (latents
     (T, views, C, h, w) at control rate, actions (T, 4)). Mean |â − a| and the predicted/true hand-speed ratio."""
     err, grip, pred_speed, true_speed = [], [], 0.0, 0.0
     for k, (lat, actions) in enumerate(episodes):
-        labels, _ = label_video(model, lat[::stride], stride, seed=seed + k)
-        n = min(len(labels) - 1, len(actions))  # the last label repeats its neighbour: nothing follows it
+        pseudo, _ = label_video(model, lat[::stride], stride, labels, seed=seed + k)
+        n = min(len(pseudo) - 1, len(actions))  # the last label repeats its neighbour: nothing follows it
         if n <= 0:
             continue
-        diff = np.abs(labels[:n] - actions[:n])
+        diff = np.abs(pseudo[:n] - actions[:n])
         err.append(diff[:, :3].mean(1))
         grip.append(diff[:, 3])
-        pred_speed += float(np.linalg.norm(labels[:n, :3], axis=1).sum())
+        pred_speed += float(np.linalg.norm(pseudo[:n, :3], axis=1).sum())
         true_speed += float(np.linalg.norm(actions[:n, :3], axis=1).sum())
     return {"mae_xyz": float(np.concatenate(err).mean()), "mae_gripper": float(np.concatenate(grip).mean()),
             "magnitude_ratio_xyz": pred_speed / max(true_speed, 1e-8), "stride": stride}

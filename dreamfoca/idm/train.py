@@ -10,6 +10,7 @@ import torch
 
 from dreamfoca.idm.model import InverseDynamics
 from dreamfoca.policy.data import PolicyData, sample_frames
+from dreamfoca.sim.env import MAX_DELTA
 from dreamfoca.tracking import Track
 from dreamfoca.training import RESUME_EVERY, Optimisation, fit
 
@@ -22,6 +23,18 @@ def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generat
     idx = t[:, None] + np.arange(horizon)[None]
     valid = torch.from_numpy(idx < data.ends[ep][:, None])
     return pair, data.action[np.minimum(idx, last[:, None])], valid, data.state[t]
+
+
+def follow_gain(data: PolicyData) -> float:
+    """How far the hand moves per metre of commanded displacement (`MAX_DELTA` · action) in the recorded episodes:
+    the least-squares slope over every consecutive pair of frames within an episode. The position actuators lag,
+    so it is below 1, and state-derived labels divide by it to command the motion the video shows."""
+    nxt = np.arange(1, data.frames)
+    within = ~np.isin(nxt, data.ends)
+    t = nxt[within] - 1
+    moved = (data.state[t + 1, :3] - data.state[t, :3]).double()
+    commanded = data.action[t, :3].double() * MAX_DELTA
+    return float((moved * commanded).sum() / (commanded * commanded).sum().clamp_min(1e-12))
 
 
 def idm_optimisation(steps: int, lr: float) -> Optimisation:

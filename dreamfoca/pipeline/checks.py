@@ -15,6 +15,7 @@ from typing import Any
 from omegaconf import DictConfig
 
 from dreamfoca.configuration import check_all
+from dreamfoca.idm import LABELS
 from dreamfoca.tracking import BACKENDS
 
 Check = Callable[[Any], str | None]
@@ -173,7 +174,8 @@ VALUE_CHECKS: dict[str, Check] = {
     "evaluate.policy": one_of("pretrain_policy", "baseline", "foca", "phase1", "phase2", "igm"),
     "evaluate.suite": one_of("target", "play", "novel"), "evaluate.horizon_factor": positive, "evaluate.videos": NONNEG,
     "evaluate.envs": POS,
-    "idm.horizon": POS, "idm.objective": one_of("regression", "flow"), "idm.steps": POS, "idm.batch": POS,
+    "idm.horizon": POS, "idm.objective": one_of("regression", "flow"),
+    "igm.labels": one_of(*LABELS), "idm.steps": POS, "idm.batch": POS,
     "idm.lr": positive, "idm.heldout_per_task": POS,
     "igm.synthetic_fraction": fraction, "igm.pseudo_source": one_of("synthetic", "real"),
     "igm.replay_filter": lambda v: None if v in (None, True, False) else "must be true, false or null",

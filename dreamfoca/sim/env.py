@@ -31,6 +31,7 @@ from dreamfoca.sim.tasks import (  # noqa: E402
 )
 
 CONTROL_HZ = 10
+MAX_DELTA = 0.025  # metres of commanded hand displacement per control step at |action| = 1
 HAND_LOW = np.array([-0.25, -0.25, 0.062])
 HAND_HIGH = np.array([0.25, 0.25, 0.30])
 LAYOUT_BOX = ((-0.16, 0.16), (-0.2, 0.2))
@@ -56,7 +57,7 @@ class TabletopEnv(gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
 
     def __init__(self, task: str | Task, image_size: int = 64, max_steps: int = 200,
-                 max_delta: float = 0.025, compute_regions: bool = False, render_mode: str = "rgb_array"):
+                 max_delta: float = MAX_DELTA, compute_regions: bool = False, render_mode: str = "rgb_array"):
         self.task = get_task(task) if isinstance(task, str) else task
         self.image_size = int(image_size)
         self.max_steps = int(max_steps)
