@@ -56,6 +56,8 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, la
         raise LabellingError(f"the IDM's frame offset H={h} is not a multiple of the video stride {stride}: "
                              f"its frame pairs would fall between keyframes; train the IDM with idm.horizon "
                              f"a multiple of worldmodel.stride")
+    if labels not in LABELS:
+        raise LabellingError(f"unknown labels {labels!r}: use one of {', '.join(LABELS)}")
     k = len(keyframes)
     total = (k - 1) * stride + 1
     sums = torch.zeros(total, model.cfg.action_dim)
@@ -74,8 +76,6 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, la
         sums[c:c + n] += chunks[j, :n]
         counts[c:c + n] += 1
     actions = sums / counts.clamp_min(1)[:, None]
-    if labels not in LABELS:
-        raise LabellingError(f"unknown labels {labels!r}: use one of {', '.join(LABELS)}")
     if labels == "state" and k > 1:
         per_step = (states[1:, :3] - states[:-1, :3]) / (stride * MAX_DELTA * model.follow_gain)
         actions[:total - 1, :3] = per_step.repeat_interleave(stride, dim=0).clamp(-1.0, 1.0)
