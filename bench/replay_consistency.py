@@ -27,7 +27,7 @@ from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Synthetic
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.replay import ReplayJob, replay_consistency
-from dreamfoca.idm.label import dataset_videos, label_video, video_seed
+from dreamfoca.idm.label import dataset_videos, episode_replay_jobs, label_video, video_seed
 from dreamfoca.pipeline.cli import stage_dir
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.sim.env import CAMERAS
@@ -45,19 +45,6 @@ def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path
         r = syn.rows[k]
         actions, _ = label_video(idm, lat, stride, labels, seed=video_seed(seed, k))
         jobs.append(ReplayJob(r["source_task"], seeds[r["source_episode"]], r["instruction"], actions))
-    return jobs
-
-
-def heldout_jobs(episodes, idm, pre: Pretrain, stride: int, labels: str, keyframes: int | None,
-                 seed: int) -> list[ReplayJob]:
-    """Fresh expert episodes as videos at the keyframe stride (the first `keyframes` + 1 keyframes, or all)."""
-    jobs = []
-    for k, (ep, _, _) in enumerate(episodes):
-        lat = torch.stack([pre.vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)[::stride]
-        if keyframes is not None:
-            lat = lat[:keyframes + 1]
-        actions, _ = label_video(idm, lat, stride, labels, seed=video_seed(seed, k))
-        jobs.append(ReplayJob(ep.task_name, ep.seed, ep.instruction, actions))
     return jobs
 
 
@@ -90,8 +77,11 @@ def main() -> None:
                                    "kept": syn.stats["kept"], "rollouts": syn.stats["rollouts"], **summary}
     held = heldout_episodes(list(TARGET_TASKS), c.idm.heldout_per_task, c.worldmodel.heldout_seed_start,
                             c.sim.image_size, c.sim.max_steps)
+    episodes = [ep for ep, _, _ in held]
+    latents = [torch.stack([pre.vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1) for ep in episodes]
     for name, cap in (("heldout_real_cut", c.synth.max_keyframes), ("heldout_real_whole", None)):
-        result["sources"][name] = replay_consistency(heldout_jobs(held, idm, pre, stride, labels, cap, seed))
+        result["sources"][name] = replay_consistency(
+            episode_replay_jobs(idm, episodes, latents, stride, labels, seed, keyframes=cap))
     result["sources"]["heldout_expert_actions"] = replay_consistency(
         ReplayJob(ep.task_name, ep.seed, ep.instruction, ep.action) for ep, _, _ in held)
     result["seconds"] = round(time.time() - start, 1)

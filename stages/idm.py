@@ -20,12 +20,13 @@ from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.eval.plots import loss_curves
-from dreamfoca.eval.replay import ReplayJob, replay_consistency, replay_summary
+from dreamfoca.eval.replay import replay_consistency, replay_summary
 from dreamfoca.idm import LABELS
 from dreamfoca.idm.label import (
     LabelledVideo,
     LabellingError,
     dataset_videos,
+    episode_replay_jobs,
     label_error,
     label_video,
     pseudo_episodes,
@@ -64,10 +65,7 @@ def _heldout_errors(model: InverseDynamics, vision, c) -> dict:
     stride, seed = c.worldmodel.stride, training_seed(c)
 
     def replays(latents: list[torch.Tensor], labels: str) -> dict:
-        return replay_consistency(
-            ReplayJob(e.task_name, e.seed, e.instruction,
-                      label_video(model, z[::stride], stride, labels, seed=video_seed(seed, k))[0])
-            for k, (z, e) in enumerate(zip(latents, eps, strict=True)))
+        return replay_consistency(episode_replay_jobs(model, eps, latents, stride, labels, seed))
 
     return {"heldout_episodes": len(eps),
             "heldout_real": action_error(model, episodes_data(eps, real)),

@@ -85,6 +85,19 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, la
     return actions.numpy().astype(np.float32), held_states.numpy().astype(np.float32)
 
 
+def episode_replay_jobs(model: InverseDynamics, episodes: list[Episode], latents: list[torch.Tensor], stride: int,
+                        labels: str, seed: int, keyframes: int | None = None) -> list[ReplayJob]:
+    """Expert episodes as action-free videos, relabelled: each episode's V latents (T, views, C, h, w) at
+    control rate kept every `stride` steps (the first `keyframes` + 1 keyframes, or all), labelled by
+    `label_video` with the episode's own noise seed, as a replay of the episode's initial state and instruction."""
+    jobs = []
+    for k, (ep, lat) in enumerate(zip(episodes, latents, strict=True)):
+        kf = lat[::stride] if keyframes is None else lat[::stride][:keyframes + 1]
+        actions, _ = label_video(model, kf, stride, labels, seed=video_seed(seed, k))
+        jobs.append(ReplayJob(ep.task_name, ep.seed, ep.instruction, actions))
+    return jobs
+
+
 def label_error(model: InverseDynamics, episodes: list[tuple[torch.Tensor, np.ndarray]], stride: int, labels: str,
                 seed: int = 0) -> dict[str, float]:
     """The labelling pipeline on perfect videos: each episode's true frames kept every `stride` control steps
