@@ -137,16 +137,17 @@ def run(ctx: StageContext) -> None:
     (ctx.out_dir / "train_state.pt").unlink(missing_ok=True)  # video.pt supersedes the resume state
 
 
+# the held-out figures and the swap test sample the model; a new sampling setting re-measures the same weights
+_SAMPLING_KEYS = ("worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance",
+                  "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes")
+
 register(Rule(
     name="finetune_video", run=run, needs=("pretrain", "pretrain_video", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
           "worldmodel.grounding", "worldmodel.track", "worldmodel.track_play", "worldmodel.motion_weight",
           "worldmodel.finetune_play_share", "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch",
-          "worldmodel.stride", "worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance",
-          "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),
+          "worldmodel.stride", *_SAMPLING_KEYS),
     outputs=("video.pt", "metrics.json", "loss.png", "psnr_moving.png", "heldout_preview.png"),
-    # the held-out figures and the swap test sample the model; a new sampling setting re-measures the same weights
-    measure_keys=("worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance",
-                  "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes"),
+    measure_keys=_SAMPLING_KEYS,
 ))
