@@ -206,6 +206,7 @@ def test_ray_grid_equals_the_local_one_and_survives_a_killed_worker(smoke_synth,
     assert "3 cells, " in log and "stages to build on Ray" in log and "cells done 3 / running 0 / left 0 of 3" in log
     assert "ETA" in log.split("stages to build on Ray")[1].splitlines()[0]  # from the shared stages built before
     assert re.search(r"stages built (\d+) / running 0 / left 0 of \1\n", log)  # the last stage's line
+    assert not re.search(r"finished; cells done .*ETA", log)  # cells finish in bursts here: only stages estimate
 
 
 def test_a_ray_cluster_started_here_runs_its_workers_at_the_drivers_priority(monkeypatch):

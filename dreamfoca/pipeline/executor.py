@@ -229,7 +229,8 @@ def _submit(nodes: dict[Path, StageNode], pending_cells: list[Cell], progress: P
             report: Callable[[str], None], register: str, cpus_per_cell: int, gpus_per_cell: float) -> None:
     """Every missing stage as a Ray task, submitted as soon as the stages it needs are built, so independent
     stages (two seeds' IDMs, one cell's training beside another's phase 1) run side by side. A cell is finished
-    when its last stage is; its seconds are those of the stages it was the first to plan."""
+    when its last stage is; its line carries no ETA (cells finish in bursts at the end here: the stage line's ETA
+    is the one that holds)."""
     import ray
 
     total_cpus = int(ray.cluster_resources().get("CPU", 1))
@@ -245,7 +246,6 @@ def _submit(nodes: dict[Path, StageNode], pending_cells: list[Cell], progress: P
     progress.start(len(pending_cells))
     built: set[Path] = set()
     refs: dict = {}
-    work = {id(c): 0.0 for c in pending_cells}
     left = {id(c): {p.out_dir for p in c.todo} for c in pending_cells}
 
     def submit_ready() -> None:  # no more at once than the cluster runs, so the order above holds
@@ -264,11 +264,10 @@ def _submit(nodes: dict[Path, StageNode], pending_cells: list[Cell], progress: P
         seconds = ray.get(ready[0])  # a stage that failed for good raises here, with its error
         built.add(node.stage.out_dir)
         stages.built(node.stage.rule.name, node.owner.label, seconds, len(waiting))
-        work[id(node.owner)] += seconds
         for cell in node.cells:
             left[id(cell)].discard(node.stage.out_dir)
             if not left[id(cell)]:
-                progress.finish(cell.label, work[id(cell)])
+                progress.finish(cell.label)
         submit_ready()
     if len(built) < len(nodes):  # cannot happen for a DAG; a scheduling bug must not pass as a finished grid
         raise RuntimeError(f"grid stopped with {len(nodes) - len(built)} stage(s) unbuilt")
