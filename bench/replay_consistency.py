@@ -6,7 +6,9 @@ open loop in the simulator from the video's initial state (`dreamfoca.eval.repla
 - fresh held-out expert episodes (the IDM's own held-out set), at the same keyframe stride, cut to the synthetic
   videos' length (`synth.max_keyframes`) and whole,
 
-and, as the check of the replay itself, the held-out episodes' own recorded actions (a perfect labeller).
+and, as the check of the replay itself, the held-out episodes' own recorded actions (a perfect labeller). Each
+source also reports where its replays grasp (`grasp_height_cm`: the hand's height at the first close command), so
+a source that fails for a hand that closes above the cube shows it.
 
 Reads the stages it needs (they must be done); writes nothing into the outputs tree.
 
@@ -87,7 +89,8 @@ def main() -> None:
     result["seconds"] = round(time.time() - start, 1)
     write_json_atomic(args.out, result)
     for name, r in result["sources"].items():
-        print(f"{name:20s} {r['achieved']:4d} / {r['videos']:4d} = {r['share']}")
+        print(f"{name:22s} {r['achieved']:4d} / {r['videos']:4d} = {r['share']}, grasp at "
+              f"{r['grasp_height_cm']['mean']} ± {r['grasp_height_cm']['std']} cm")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from dreamfoca.data.recording import record_episode
-from dreamfoca.eval.replay import ReplayJob, replay_consistency, replay_success
+from dreamfoca.eval.replay import ReplayJob, replay, replay_consistency, replay_success
 from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.experts import ScriptedExpert
 from dreamfoca.worldmodel.oracle import instruction_task
@@ -50,6 +50,31 @@ def test_replay_passes_the_experts_motion_and_fails_a_motion_without_it():
                                   ReplayJob("object_red_plate", 5, OTHER, variation)])
     assert summary["videos"] == 3 and summary["achieved"] == 2 and summary["share"] == round(2 / 3, 4)
     assert summary["per_instruction"] == {OTHER: {"videos": 1, "achieved": 1}, OWN: {"videos": 2, "achieved": 1}}
+    assert summary["grasp_height_cm"]["videos"] == 3  # all three open the gripper, then close it
+
+
+def test_the_grasp_height_is_where_the_replayed_hand_first_closes_after_opening():
+    """The expert's replay closes where the recorded hand was when it first closed, down at the cube; the same
+    commands without the hand's motion close at the start height; a gripper that never opens never grasps."""
+    ep = record_episode(TabletopEnv("object_red_plate", max_steps=200), seed=5)
+    grip = ep.action[:, 3]
+    first_close = int(np.argmax((grip > 0) & (np.cumsum(grip <= 0) > 0)))
+    expert = replay(ReplayJob("object_red_plate", 5, OWN, ep.action))
+    assert expert.achieved and abs(expert.grasp_height - ep.state[first_close, 2]) < 1e-4
+    assert expert.grasp_height < ep.state[0, 2] - 0.05  # the hand went down to the cube first
+    still = ep.action.copy()
+    still[:, :3] = 0.0
+    idle = replay(ReplayJob("object_red_plate", 5, OWN, still))
+    assert not idle.achieved and abs(idle.grasp_height - ep.state[0, 2]) < 0.005
+    closed = ep.action.copy()
+    closed[:, 3] = 1.0
+    assert replay(ReplayJob("object_red_plate", 5, OWN, closed)).grasp_height is None
+    summary = replay_consistency([ReplayJob("object_red_plate", 5, OWN, ep.action),
+                                  ReplayJob("object_red_plate", 5, OWN, still),
+                                  ReplayJob("object_red_plate", 5, OWN, closed)])
+    heights = 100 * np.array([expert.grasp_height, idle.grasp_height])
+    assert summary["grasp_height_cm"] == {"videos": 2, "mean": round(float(heights.mean()), 2),
+                                          "std": round(float(heights.std(ddof=1)), 2)}
 
 
 def test_an_interrupted_idm_training_resumes_to_the_uninterrupted_weights(tmp_path):

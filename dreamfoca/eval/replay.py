@@ -30,25 +30,52 @@ class ReplayJob:
     actions: np.ndarray
 
 
-def replay_success(job: ReplayJob) -> bool:
-    """Whether replaying the job's actions open loop from its initial state achieves its instruction (the
-    replay lasts as long as the video: no step limit beyond its actions)."""
+@dataclass(frozen=True)
+class Replay:
+    """What one open-loop replay did: whether it achieved its instruction, and the hand's height (m) when its
+    first close command after an open one came (None when the gripper never closes that way, as in a push that
+    starts closed, or the replay succeeded before): where the labelled motion grasps."""
+
+    achieved: bool
+    grasp_height: float | None
+
+
+def replay(job: ReplayJob) -> Replay:
+    """The job's actions open loop from its initial state, pursuing its instruction (the replay lasts as long
+    as the video: no step limit beyond its actions); it stops at the first step where the instruction holds."""
     env = TabletopEnv(job.source_task, max_steps=max(1, len(job.actions)))
     try:
         env.reset_state(job.demo_seed)
         env.retarget(instruction_task(job.source_task, job.instruction))
+        opened, grasp = False, None
         for action in job.actions:
+            if action[3] <= 0:
+                opened = True
+            elif opened and grasp is None:
+                grasp = float(env.hand_pos()[2])
             success, _ = env.advance(action)
             if success:
-                return True
-        return False
+                return Replay(True, grasp)
+        return Replay(False, grasp)
     finally:
         env.close()
 
 
+def replay_success(job: ReplayJob) -> bool:
+    """Whether replaying the job's actions open loop from its initial state achieves its instruction."""
+    return replay(job).achieved
+
+
 def replay_consistency(jobs: Iterable[ReplayJob]) -> dict:
-    """The share of videos whose replay achieves their instruction, overall and per instruction."""
-    return replay_summary((job.instruction, replay_success(job)) for job in jobs)
+    """The share of videos whose replay achieves their instruction, overall and per instruction, and the
+    replayed hand's grasp height (`Replay`; mean and sample std in cm over the videos that grasp)."""
+    done = [(job.instruction, replay(job)) for job in jobs]
+    summary = replay_summary((instruction, r.achieved) for instruction, r in done)
+    heights = 100 * np.array([r.grasp_height for _, r in done if r.grasp_height is not None])
+    summary["grasp_height_cm"] = {"videos": len(heights),
+                                  "mean": round(float(heights.mean()), 2) if len(heights) else None,
+                                  "std": round(float(heights.std(ddof=1)), 2) if len(heights) > 1 else None}
+    return summary
 
 
 def replay_summary(outcomes: Iterable[tuple[str, bool]]) -> dict:
