@@ -45,14 +45,16 @@ METHODS: dict[str, tuple[str, dict]] = {
                                                              **ORACLE}),
     "igm_oracle": ("IGM oracle videos", {"evaluate.policy": "igm", "igm.pseudo_source": "synthetic", **ORACLE}),
     "igm_real": ("IGM real-video labels", {"evaluate.policy": "igm", "igm.pseudo_source": "real"}),
+    # IGM on only the videos whose labels replay to their instruction: what the replay test is worth as a filter
+    "igm_replay": ("IGM replay-filtered", {"evaluate.policy": "igm", "igm.replay_filter": True}),
     "act": ("LeRobot ACT (peer)", {}),
 }
 # paired comparisons in report.md (A against B), where the grid has both: every method against the baseline, then
 # the decomposition (+ world-model videos in phase 1 or co-trained over implicit alone, + oracle videos over them),
-# the two recipes against each other, and IGM against its oracle and its labels of real videos
+# the two recipes against each other, and IGM against its oracle, its labels of real videos and its replay filter
 PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp"),
          ("foca_cotrain", "foca_imp"), ("foca_dg", "foca_dg_oracle"), ("foca_cotrain_oracle", "foca_cotrain"),
-         ("foca_cotrain", "foca_dg"), ("igm", "igm_oracle"), ("igm", "igm_real")]
+         ("foca_cotrain", "foca_dg"), ("igm", "igm_oracle"), ("igm", "igm_real"), ("igm_replay", "igm")]
 NOVEL_TITLE = ("# Novel tasks: instructions demonstrated nowhere (synth.novel_tasks), known to a method only through "
                "the synthetic videos of them")
 # methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)
