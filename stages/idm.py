@@ -151,7 +151,7 @@ def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
                "labels": c.igm.labels,
                "mean_pseudo_speed": float(np.mean([v.speed for v in log if v.kept])), "labelled_videos": len(log),
                "replay_filter": bool(c.igm.replay_filter),
-               "replay_consistency": replay_summary((v.instruction, v.achieved) for v in log)}
+               "replay_consistency": replay_summary((v.instruction, v.replay) for v in log)}
 
 
 def run_igm(ctx: StageContext) -> None:

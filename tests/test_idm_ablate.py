@@ -185,7 +185,7 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     assert igm["pseudo_episodes"] > 0 and igm["synthetic_fraction"] == 0.5
     replay = igm["replay_consistency"]  # every labelled video replayed in the simulator, per instruction
     assert replay["videos"] == igm["pseudo_episodes"] == sum(v["videos"] for v in replay["per_instruction"].values())
-    assert 0 <= replay["achieved"] <= replay["videos"]
+    assert 0 <= replay["achieved"] <= replay["videos"] and replay["grasp_height_cm"]["videos"] <= replay["videos"]
     idm = json.loads((_done(outputs / "idm")[0] / "metrics.json").read_text())
     assert not any((d / "train_state.pt").exists() for d in _done(outputs / "idm"))  # dropped once idm.pt is written
     assert igm["labels"] == "state" and 0.5 < idm["follow_gain"] < 1.0  # the actuators lag the commanded target
@@ -315,6 +315,7 @@ def test_replay_filter_keeps_exactly_the_videos_whose_labels_replay(smoke_synth)
     from dreamfoca.artifacts import Demos, Pretrain
     from dreamfoca.data.frames import load_video_frames
     from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
+    from dreamfoca.eval.replay import replay_summary
     from dreamfoca.idm.label import dataset_videos, pseudo_episodes
     from dreamfoca.sim.env import CAMERAS
 
@@ -339,6 +340,11 @@ def test_replay_filter_keeps_exactly_the_videos_whose_labels_replay(smoke_synth)
     kept, log = runs[True]
     assert [v.index for v in log] == picked and [v.achieved for v in log] == [k % 2 == 0 for k in picked]
     assert [v.kept for v in log] == [v.achieved for v in log] and runs[False][1][0].speed == log[0].speed
+    # the expert's motion grasps on the way to its success; standing still never closes the gripper
+    assert [v.replay.grasp_height is not None for v in log] == [k % 2 == 0 for k in picked]
+    grasps = replay_summary((v.instruction, v.replay) for v in log)["grasp_height_cm"]
+    heights = [100 * v.replay.grasp_height for v in log if v.replay.grasp_height is not None]
+    assert grasps["videos"] == len(heights) and grasps["mean"] == round(float(np.mean(heights)), 2)
     assert [e.meta["source_episode"] for e in kept] == [k for k in picked if k % 2 == 0]
     cam = CAMERAS[0]
     frames = load_video_frames(ds, IMAGE_KEY.format(cam))

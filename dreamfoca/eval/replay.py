@@ -67,23 +67,25 @@ def replay_success(job: ReplayJob) -> bool:
 
 
 def replay_consistency(jobs: Iterable[ReplayJob]) -> dict:
-    """The share of videos whose replay achieves their instruction, overall and per instruction, and the
-    replayed hand's grasp height (`Replay`; mean and sample std in cm over the videos that grasp)."""
-    done = [(job.instruction, replay(job)) for job in jobs]
-    summary = replay_summary((instruction, r.achieved) for instruction, r in done)
-    heights = 100 * np.array([r.grasp_height for _, r in done if r.grasp_height is not None])
-    summary["grasp_height_cm"] = {"videos": len(heights),
-                                  "mean": round(float(heights.mean()), 2) if len(heights) else None,
-                                  "std": round(float(heights.std(ddof=1)), 2) if len(heights) > 1 else None}
-    return summary
+    """The share of videos whose replay achieves their instruction, overall and per instruction, and where the
+    replayed hand grasps (`replay_summary`)."""
+    return replay_summary((job.instruction, replay(job)) for job in jobs)
 
 
-def replay_summary(outcomes: Iterable[tuple[str, bool]]) -> dict:
-    """`replay_consistency` of replays already run: (instruction, achieved) per video."""
+def replay_summary(outcomes: Iterable[tuple[str, Replay]]) -> dict:
+    """`replay_consistency` of replays already run, (instruction, Replay) per video: how many achieved their
+    instruction, overall and per instruction, and the replayed hand's grasp height (mean and sample std in cm
+    over the videos that grasp)."""
     per: dict[str, list[bool]] = {}
-    for instruction, ok in outcomes:
-        per.setdefault(instruction, []).append(ok)
-    outcomes = [ok for oks in per.values() for ok in oks]
-    return {"videos": len(outcomes), "achieved": int(sum(outcomes)),
-            "share": round(sum(outcomes) / len(outcomes), 4) if outcomes else None,
-            "per_instruction": {k: {"videos": len(v), "achieved": int(sum(v))} for k, v in sorted(per.items())}}
+    heights = []
+    for instruction, r in outcomes:
+        per.setdefault(instruction, []).append(r.achieved)
+        if r.grasp_height is not None:
+            heights.append(100 * r.grasp_height)
+    achieved = [ok for oks in per.values() for ok in oks]
+    return {"videos": len(achieved), "achieved": int(sum(achieved)),
+            "share": round(sum(achieved) / len(achieved), 4) if achieved else None,
+            "per_instruction": {k: {"videos": len(v), "achieved": int(sum(v))} for k, v in sorted(per.items())},
+            "grasp_height_cm": {"videos": len(heights),
+                                "mean": round(float(np.mean(heights)), 2) if heights else None,
+                                "std": round(float(np.std(heights, ddof=1)), 2) if len(heights) > 1 else None}}

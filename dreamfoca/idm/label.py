@@ -25,7 +25,7 @@ from dreamfoca.data.frames import load_video_frames
 from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, numeric_column, open_dataset
 from dreamfoca.data.recording import Episode
 from dreamfoca.errors import UserFacingError
-from dreamfoca.eval.replay import ReplayJob, replay_success
+from dreamfoca.eval.replay import Replay, ReplayJob, replay
 from dreamfoca.idm import LABELS
 from dreamfoca.idm.model import InverseDynamics
 from dreamfoca.sim.env import CAMERAS, MAX_DELTA
@@ -140,14 +140,19 @@ def dataset_videos(root: Path, vision: FrozenVision, vision_hash: str, cache: Pa
 
 @dataclass(frozen=True)
 class LabelledVideo:
-    """What became of one labelled video: its instruction, whether its labels replayed to it, the labels' mean
-    hand speed |a_xyz| and whether it went into the pseudo-labelled set."""
+    """What became of one labelled video: its instruction, what the open-loop replay of its labels did, the
+    labels' mean hand speed |a_xyz| and whether it went into the pseudo-labelled set."""
 
     index: int
     instruction: str
-    achieved: bool
+    replay: Replay
     speed: float
     kept: bool
+
+    @property
+    def achieved(self) -> bool:
+        """Whether the replay of its labels achieved its instruction."""
+        return self.replay.achieved
 
 
 def pseudo_episodes(videos: Iterable[Video], rows: dict[int, dict], stride: int,
@@ -160,9 +165,9 @@ def pseudo_episodes(videos: Iterable[Video], rows: dict[int, dict], stride: int,
     for k, lat, frames, roi in videos:
         actions, states = label(k, lat)
         r = rows[k]
-        ok = replay_success(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
-        kept = ok or not replay_filter
-        log.append(LabelledVideo(k, r["instruction"], ok, float(np.linalg.norm(actions[:, :3], axis=1).mean()),
+        done = replay(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
+        kept = done.achieved or not replay_filter
+        log.append(LabelledVideo(k, r["instruction"], done, float(np.linalg.norm(actions[:, :3], axis=1).mean()),
                                  kept))
         if not kept:
             continue
