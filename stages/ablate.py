@@ -50,10 +50,12 @@ METHODS: dict[str, tuple[str, dict]] = {
     "act": ("LeRobot ACT (peer)", {}),
 }
 # paired comparisons in report.md (A against B), where the grid has both: every method against the baseline, then
-# the decomposition (+ world-model videos in phase 1 or co-trained over implicit alone, + oracle videos over them),
+# the decomposition (+ world-model videos in phase 1 or co-trained over implicit alone, the same with oracle videos
+# (what a perfect world model would add), + oracle videos over the world model's),
 # the two recipes against each other, and IGM against its oracle, its labels of real videos and its replay filter
 PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp"),
-         ("foca_cotrain", "foca_imp"), ("foca_dg", "foca_dg_oracle"), ("foca_cotrain_oracle", "foca_cotrain"),
+         ("foca_cotrain", "foca_imp"), ("foca_dg_oracle", "foca_imp"), ("foca_cotrain_oracle", "foca_imp"),
+         ("foca_dg", "foca_dg_oracle"), ("foca_cotrain_oracle", "foca_cotrain"),
          ("foca_cotrain", "foca_dg"), ("igm", "igm_oracle"), ("igm", "igm_real"), ("igm_replay", "igm")]
 NOVEL_TITLE = ("# Novel tasks: instructions demonstrated nowhere (synth.novel_tasks), known to a method only through "
                "the synthetic videos of them")
