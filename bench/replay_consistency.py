@@ -8,12 +8,13 @@ open loop in the simulator from the video's initial state (`dreamfoca.eval.repla
 
 and, as the check of the replay itself, the held-out episodes' own recorded actions (a perfect labeller). Each
 source also reports where its replays grasp (`grasp_height_cm`: the hand's height at the first close command), so
-a source that fails for a hand that closes above the cube shows it.
+a source that fails for a hand that closes above the cube shows it. With several `--labels`, the same videos are
+labelled and replayed under each, and each later one is paired with the first, video by video.
 
 Reads the stages it needs (they must be done); writes nothing into the outputs tree.
 
     python bench/replay_consistency.py --outputs /work/quick_outputs --profile quick --regime 10 \\
-        --out docs/results/replay_consistency_quick_regime10.json
+        --out docs/results/replay_consistency_quick_regime10.json [--labels state grasp]
 """
 
 from __future__ import annotations
@@ -22,13 +23,16 @@ import time
 from pathlib import Path
 
 import _bench
+import numpy as np
 import torch
+from scipy.stats import binom
 
 import stages  # noqa: F401  (registers the stages' rules)
 from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Synthetic
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
-from dreamfoca.eval.replay import ReplayJob, replay_consistency
+from dreamfoca.eval.replay import Replay, ReplayJob, replay, replay_consistency, replay_summary
+from dreamfoca.idm import LABELS
 from dreamfoca.idm.label import dataset_videos, episode_replay_jobs, label_video, video_seed
 from dreamfoca.pipeline.cli import stage_dir
 from dreamfoca.pipeline.config import training_seed
@@ -50,9 +54,25 @@ def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path
     return jobs
 
 
+def paired_outcomes(first: list[Replay], other: list[Replay]) -> dict:
+    """Two labellings of the same videos: how many replay under both, under one only, and McNemar's exact
+    two-sided p of the discordant videos (the chance of so lopsided a split were either labelling as good)."""
+    a = np.array([r.achieved for r in first])
+    b = np.array([r.achieved for r in other])
+    only_a, only_b = int((a & ~b).sum()), int((~a & b).sum())
+    n = only_a + only_b
+    p = min(1.0, 2 * float(binom.cdf(min(only_a, only_b), n, 0.5))) if n else 1.0
+    return {"videos": len(a), "both": int((a & b).sum()), "first_only": only_a, "other_only": only_b,
+            "difference": int(b.sum() - a.sum()), "mcnemar_p": round(p, 4)}
+
+
 def main() -> None:
     ap = _bench.tree_parser(__doc__)
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--labels", nargs="+", choices=LABELS,
+                    help="ways of labelling (igm.labels) to replay the same videos under; the first fills "
+                         "`sources`, each other one `compared` with its paired counts against the first "
+                         "(default: the config's igm.labels)")
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
     c, pairs = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
@@ -66,31 +86,55 @@ def main() -> None:
     pre = Pretrain(dirs["pretrain"])
     demos = Demos(dirs["demos"])
     idm, _ = IDMArtifact(dirs["idm"]).load(pre.vision_hash)
-    stride, labels, seed = c.worldmodel.stride, c.igm.labels, training_seed(c)
+    stride, seed = c.worldmodel.stride, training_seed(c)
+    modes = args.labels or [c.igm.labels]
     cache = args.outputs / "_cache" / "features"
     start = time.time()
     result: dict = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides,
-                    "idm_dir": str(dirs["idm"].relative_to(args.outputs)), "stride": stride, "labels": labels,
+                    "idm_dir": str(dirs["idm"].relative_to(args.outputs)), "stride": stride, "labels": modes[0],
                     "max_keyframes": c.synth.max_keyframes, "sources": {}}
-    for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle")):
-        syn = Synthetic(dirs[key])
-        summary = replay_consistency(synthetic_jobs(syn, demos, idm, pre, cache, stride, labels, seed))
-        result["sources"][name] = {"synthesize_dir": str(dirs[key].relative_to(args.outputs)),
-                                   "kept": syn.stats["kept"], "rollouts": syn.stats["rollouts"], **summary}
     held = heldout_episodes(list(TARGET_TASKS), c.idm.heldout_per_task, c.worldmodel.heldout_seed_start,
                             c.sim.image_size, c.sim.max_steps)
     episodes = [ep for ep, _, _ in held]
     latents = [torch.stack([pre.vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1) for ep in episodes]
-    for name, cap in (("heldout_real_cut", c.synth.max_keyframes), ("heldout_real_whole", None)):
-        result["sources"][name] = replay_consistency(
-            episode_replay_jobs(idm, episodes, latents, stride, labels, seed, keyframes=cap))
-    result["sources"]["heldout_expert_actions"] = replay_consistency(
-        ReplayJob(ep.task_name, ep.seed, ep.instruction, ep.action) for ep, _, _ in held)
+
+    def jobs(labels: str) -> dict[str, list[ReplayJob]]:
+        out = {name: synthetic_jobs(Synthetic(dirs[key]), demos, idm, pre, cache, stride, labels, seed)
+               for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle"))}
+        for name, cap in (("heldout_real_cut", c.synth.max_keyframes), ("heldout_real_whole", None)):
+            out[name] = episode_replay_jobs(idm, episodes, latents, stride, labels, seed, keyframes=cap)
+        return out
+
+    replays: dict[str, dict[str, list[Replay]]] = {}
+    for labels in modes:
+        per = jobs(labels)
+        replays[labels] = {name: [replay(j) for j in js] for name, js in per.items()}
+        summaries = {name: replay_summary((j.instruction, r) for j, r in zip(per[name], rs, strict=True))
+                     for name, rs in replays[labels].items()}
+        for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle")):
+            stats = Synthetic(dirs[key]).stats
+            summaries[name] = {"synthesize_dir": str(dirs[key].relative_to(args.outputs)), "kept": stats["kept"],
+                               "rollouts": stats["rollouts"], **summaries[name]}
+        if labels == modes[0]:
+            result["sources"] = summaries
+            result["sources"]["heldout_expert_actions"] = replay_consistency(
+                ReplayJob(ep.task_name, ep.seed, ep.instruction, ep.action) for ep, _, _ in held)
+        else:
+            result.setdefault("compared", {})[labels] = {
+                "sources": summaries,
+                "paired_against_first": {name: paired_outcomes(replays[modes[0]][name], rs)
+                                         for name, rs in replays[labels].items()}}
     result["seconds"] = round(time.time() - start, 1)
     write_json_atomic(args.out, result)
-    for name, r in result["sources"].items():
-        print(f"{name:22s} {r['achieved']:4d} / {r['videos']:4d} = {r['share']}, grasp at "
-              f"{r['grasp_height_cm']['mean']} ± {r['grasp_height_cm']['std']} cm")
+    for labels in modes:
+        rows = result["sources"] if labels == modes[0] else result["compared"][labels]["sources"]
+        for name, r in rows.items():
+            print(f"{labels:6s} {name:22s} {r['achieved']:4d} / {r['videos']:4d} = {r['share']}, grasp at "
+                  f"{r['grasp_height_cm']['mean']} ± {r['grasp_height_cm']['std']} cm")
+        if labels != modes[0]:
+            for name, d in result["compared"][labels]["paired_against_first"].items():
+                print(f"{labels:6s} {name:22s} vs {modes[0]}: {d['difference']:+d} ({d['first_only']} lost, "
+                      f"{d['other_only']} gained), McNemar p = {d['mcnemar_p']}")
 
 
 if __name__ == "__main__":

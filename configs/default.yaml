@@ -171,7 +171,8 @@ igm:
   replay_filter: null      # true: train only on the videos whose pseudo-actions, replayed open loop in the simulator
                            # from the video's initial state, achieve its instruction; null: on every labelled video
   labels: state            # a video's hand actions: state (the IDM's read hand path, keyframe to keyframe) | chunk
-                           # (DreamGen's: the mean of the sliding windows' action chunks); the gripper is chunk's
+                           # (DreamGen's: the mean of the sliding windows' action chunks); the gripper is chunk's |
+                           # grasp (state, the first close moved to the read path's lowest point within idm.horizon)
 
 seeds: 1               # ablate: training seeds seed, seed+1, ... per cell
 ablate:

@@ -91,6 +91,53 @@ def test_state_labels_command_the_hand_path_the_idm_reads_between_keyframes():
     assert not np.allclose(actions[:, :3], chunk[:, :3])
 
 
+class DescentIDM(WindowIndexIDM):
+    """Reads the hand descending 2 cm per keyframe until keyframe 4, then rising; its chunks open the gripper
+    (-1) in the windows before keyframe 2 and close it (+1) from there: a close labelled mid-descent."""
+
+    def predict(self, pair, steps=10, generator=None):
+        out = super().predict(pair, steps, generator)
+        out[:2, :, 3] = -1.0
+        return out
+
+    def predict_state(self, pair):
+        j = torch.arange(len(pair), dtype=torch.float32)
+        z = 0.2 - 0.02 * torch.minimum(j, 8 - j)
+        return torch.stack([torch.zeros_like(j), torch.zeros_like(j), z, torch.zeros_like(j)], dim=1)
+
+
+def test_grasp_labels_close_where_the_read_hand_path_bottoms_out():
+    """A control step's gripper is the mean of the windows covering it (2j <= c < 2j + H), so the chunks first
+    close (> 0) at step 4, 6 or 8 for the horizon H = 2, 4 or 8. The read hand is lowest at keyframe 4 (step 8):
+    within H steps of the close for H = 4 and 8, where the close moves there; for H = 2 the lowest point in
+    reach is keyframe 3 (step 6). The hand path is the state labels' either way."""
+    keyframes = torch.zeros(8, 2, 32, 8, 8)
+    for horizon, state_close, grasp_close in ((2, 4, 6), (4, 6, 8), (8, 8, 8)):
+        idm = DescentIDM(idm_cfg(horizon=horizon))
+        state, _ = label_video(idm, keyframes, stride=2, labels="state")
+        grasp, held = label_video(idm, keyframes, stride=2, labels="grasp")
+        assert np.array_equal(grasp[:, :3], state[:, :3])
+        assert int(np.flatnonzero(state[:, 3] > 0)[0]) == state_close
+        assert int(np.flatnonzero(grasp[:, 3] > 0)[0]) == grasp_close
+        assert np.all(grasp[:grasp_close, 3] <= 0) and np.array_equal(grasp[grasp_close:, 3], state[grasp_close:, 3])
+        assert held[grasp_close, 2] == pytest.approx(held[state_close:state_close + horizon + 1, 2].min())
+
+
+def test_close_at_bottom_leaves_a_gripper_that_never_opens_or_never_closes_again():
+    from dreamfoca.idm.label import close_at_bottom
+
+    height = np.array([0.3, 0.2, 0.1, 0.05, 0.2])
+    for grip in ([1, 1, 1, 1, 1], [1, -1, -1, -1, -1]):
+        actions = np.zeros((5, 4), dtype=np.float32)
+        actions[:, 3] = grip
+        close_at_bottom(actions, height, window=4)
+        assert actions[:, 3].tolist() == grip
+    actions = np.zeros((5, 4), dtype=np.float32)
+    actions[:, 3] = [-1, 1, 1, -1, 1]  # a close at step 1; the lowest height within 2 steps is step 3's
+    close_at_bottom(actions, height, window=2)
+    assert actions[:, 3].tolist() == [-1, -1, -1, -1, 1]
+
+
 def test_follow_gain_is_the_hands_displacement_per_commanded_metre_within_episodes():
     """Two episodes whose hand moves 0.9 · MAX_DELTA · a per step; the jump between them is not a step."""
     from dreamfoca.idm.train import follow_gain

@@ -8,8 +8,11 @@ actions are instead the displacement between consecutive keyframes of the hand p
 reads, spread over the control steps between them and divided by what one unit of action moves the hand
 (`MAX_DELTA` times the simulator's measured follow gain): the labelled path then stays within the reader's
 error of the video's path, where summed chunk labels drift by their accumulated error. The gripper command
-comes from the chunks either way. `pseudo_episodes` turns labelled videos into
-training episodes, replaying each one's labels in the simulator (`dreamfoca.eval.replay`) on the way.
+comes from the chunks either way; `labels="grasp"` is the state path with the first close after an open
+moved to the lowest hand height read within the IDM's horizon after it (`close_at_bottom`): the chunks
+label the close while the hand is still descending, and a hand that closes there grasps above the cube.
+`pseudo_episodes` turns labelled videos into training episodes, replaying each one's labels in the simulator
+(`dreamfoca.eval.replay`) on the way.
 """
 
 from __future__ import annotations
@@ -48,8 +51,8 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, la
     """keyframes (K, views, C, h, w) -> (actions (T, 4), states (T, 4)) at control rate, T = (K−1)·stride + 1.
 
     The last control step repeats the previous action (nothing follows it); states are the IDM's estimate for
-    each keyframe, held over the control steps until the next one. `labels` (`chunk` | `state`, igm.labels) says
-    where the hand's actions come from (module doc).
+    each keyframe, held over the control steps until the next one. `labels` (`chunk` | `state` | `grasp`, igm.labels)
+    says where the hand's actions come from and when the gripper closes (module doc).
     """
     h = model.cfg.horizon
     if h % stride:
@@ -76,13 +79,33 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, la
         sums[c:c + n] += chunks[j, :n]
         counts[c:c + n] += 1
     actions = sums / counts.clamp_min(1)[:, None]
-    if labels == "state" and k > 1:
+    if labels in ("state", "grasp") and k > 1:
         per_step = (states[1:, :3] - states[:-1, :3]) / (stride * MAX_DELTA * model.follow_gain)
         actions[:total - 1, :3] = per_step.repeat_interleave(stride, dim=0).clamp(-1.0, 1.0)
     if total > 1:
         actions[-1] = actions[-2]
-    held_states = states[np.minimum(np.arange(total) // stride, k - 1)]
-    return actions.numpy().astype(np.float32), held_states.numpy().astype(np.float32)
+    held_states = states[np.minimum(np.arange(total) // stride, k - 1)].numpy().astype(np.float32)
+    actions = actions.numpy().astype(np.float32)
+    if labels == "grasp":
+        close_at_bottom(actions, held_states[:, 2], window=h)
+    return actions, held_states
+
+
+def close_at_bottom(actions: np.ndarray, height: np.ndarray, window: int) -> None:
+    """Delay, in place, the first close command (gripper > 0) after an open one (<= 0) in `actions` (T, 4) to
+    the control step of the lowest `height` (T,) among it and the `window` steps after it; the steps in
+    between repeat the open command before it. A video that never opens, or never closes after opening,
+    is left as it is."""
+    grip = actions[:, 3]
+    opened = np.flatnonzero(grip <= 0)
+    if not len(opened):
+        return
+    closes = opened[0] + np.flatnonzero(grip[opened[0]:] > 0)
+    if not len(closes):
+        return
+    first = int(closes[0])
+    bottom = first + int(np.argmin(height[first:first + window + 1]))
+    actions[first:bottom, 3] = actions[first - 1, 3]
 
 
 def episode_replay_jobs(model: InverseDynamics, episodes: list[Episode], latents: list[torch.Tensor], stride: int,
