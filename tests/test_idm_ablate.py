@@ -238,7 +238,7 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
     assert igm["labels"] == "state" and 0.5 < idm["follow_gain"] < 1.0  # the actuators lag the commanded target
     for split in ("heldout_real", "heldout_reconstructed"):
         assert np.isfinite(idm[split]["mae_xyz"]) and idm[split]["magnitude_ratio_xyz"] >= 0
-    assert set(idm["heldout_labels"]) == {"chunk", "state"}
+    assert set(idm["heldout_labels"]) == {"chunk", "state", "grasp"}
     for labelled in idm["heldout_labels"].values():
         oracle = labelled["oracle_video_labels"]
         assert np.isfinite(oracle["mae_xyz"]) and oracle["stride"] == 2
