@@ -98,9 +98,12 @@ def main() -> None:
     episodes = [ep for ep, _, _ in held]
     latents = [torch.stack([pre.vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1) for ep in episodes]
 
+    synthetic = {name: (key, Synthetic(dirs[key]))
+                 for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle"))}
+
     def jobs(labels: str) -> dict[str, list[ReplayJob]]:
-        out = {name: synthetic_jobs(Synthetic(dirs[key]), demos, idm, pre, cache, stride, labels, seed)
-               for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle"))}
+        out = {name: synthetic_jobs(syn, demos, idm, pre, cache, stride, labels, seed)
+               for name, (_, syn) in synthetic.items()}
         for name, cap in (("heldout_real_cut", c.synth.max_keyframes), ("heldout_real_whole", None)):
             out[name] = episode_replay_jobs(idm, episodes, latents, stride, labels, seed, keyframes=cap)
         return out
@@ -111,10 +114,9 @@ def main() -> None:
         replays[labels] = {name: [replay(j) for j in js] for name, js in per.items()}
         summaries = {name: replay_summary((j.instruction, r) for j, r in zip(per[name], rs, strict=True))
                      for name, rs in replays[labels].items()}
-        for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle")):
-            stats = Synthetic(dirs[key]).stats
-            summaries[name] = {"synthesize_dir": str(dirs[key].relative_to(args.outputs)), "kept": stats["kept"],
-                               "rollouts": stats["rollouts"], **summaries[name]}
+        for name, (key, syn) in synthetic.items():
+            summaries[name] = {"synthesize_dir": str(dirs[key].relative_to(args.outputs)), "kept": syn.stats["kept"],
+                               "rollouts": syn.stats["rollouts"], **summaries[name]}
         if labels == modes[0]:
             result["sources"] = summaries
             result["sources"]["heldout_expert_actions"] = replay_consistency(
