@@ -162,6 +162,9 @@ idm:                   # DreamGen's inverse dynamics model (stage idm), trained 
   steps: 3000
   batch: 64
   lr: 0.0005
+  blur: null           # max Gaussian blur (px) of a blurred copy of the training frames that half of each
+                       # minibatch's pairs read, so the IDM reads a smeared generated gripper where it is
+                       # (frames.blurred); null: sharp frames only
   heldout_per_task: 2
 
 igm:

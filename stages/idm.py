@@ -82,22 +82,27 @@ def run_idm(ctx: StageContext) -> None:
     pre = Pretrain(ctx.inputs["pretrain"], ctx.device)
     inputs = PolicyInputs(pre.vision, pre.vision_hash, ctx.feature_cache)
     demos = Demos(ctx.inputs["demos"])
-    play = inputs.dataset(Suite(ctx.inputs["play"]).dataset)
-    real = inputs.dataset(demos.dataset, episodes=demos.regime(c.regime))
+    sources = [(Suite(ctx.inputs["play"]).dataset, None), (demos.dataset, demos.regime(c.regime))]
+    play, real = (inputs.dataset(root, episodes=picked) for root, picked in sources)
     data = concat_data([play, real])
+    degraded = None
+    if c.idm.blur:  # the same frames blurred: generated frames are smeared, and a reader of sharp ones misreads them
+        degraded = concat_data([inputs.dataset(root, episodes=picked, blur=c.idm.blur)
+                                for root, picked in sources]).grids
     torch.manual_seed(training_seed(c))
     model = InverseDynamics(IDMConfig.from_cfg(c))
     set_state_stats(model, data)
     model.follow_gain.fill_(follow_gain(data))
     state_path = ctx.out_dir / "train_state.pt"  # a killed stage resumes here
     losses = train_idm(model, data, idm_optimisation(c.idm.steps, c.idm.lr), c.idm.batch, training_seed(c),
-                       log=ctx.logger.info, track=ctx.tracker.writer("idm"), device=ctx.device, state_path=state_path)
+                       log=ctx.logger.info, track=ctx.tracker.writer("idm"), device=ctx.device, state_path=state_path,
+                       degraded=degraded)
     model_hash = save_checkpoint(ctx.out_dir / "idm.pt", "idm", asdict(model.cfg), model.state_dict(),
                                  {"vision_hash": pre.vision_hash, "horizon": c.idm.horizon})
     loss_curves({"idm": losses}, ctx.out_dir / "loss.png", f"idm ({c.idm.objective}, H={c.idm.horizon})")
     write_json_atomic(ctx.out_dir / "metrics.json", {
-        "objective": c.idm.objective, "horizon": c.idm.horizon, "follow_gain": float(model.follow_gain),
-        "train_frames": data.frames,
+        "objective": c.idm.objective, "horizon": c.idm.horizon, "blur": c.idm.blur,
+        "follow_gain": float(model.follow_gain), "train_frames": data.frames,
         "train_episodes": data.episodes, "play_episodes": play.episodes, "demo_episodes": real.episodes,
         "model_hash": model_hash, "vision_hash": pre.vision_hash, "final_loss": float(np.mean(losses[-50:])),
         **_heldout_errors(model, pre.vision, c),
@@ -179,7 +184,8 @@ register(Rule(
     name="idm", run=run_idm, needs=("pretrain", "play", "demos"), version="2",
     doc="inverse dynamics model (frames t, t+H -> a_t..a_{t+H-1}) on play + the regime's demos, held-out error",
     keys=("seed", "train_seed", "regime", *IDMConfig.keys(), "sim.image_size", "sim.max_steps", "idm.steps",
-          "idm.batch", "idm.lr", "idm.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.stride"),
+          "idm.batch", "idm.lr", "idm.blur", "idm.heldout_per_task", "worldmodel.heldout_seed_start",
+          "worldmodel.stride"),
     outputs=("idm.pt", "metrics.json", "loss.png")))
 
 

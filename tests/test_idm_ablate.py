@@ -157,6 +157,38 @@ def test_follow_gain_is_the_hands_displacement_per_commanded_metre_within_episod
     assert follow_gain(data) == pytest.approx(0.9, abs=1e-5)  # float32 states
 
 
+def test_blurred_frames_are_seeded_and_smear_detail_up_to_their_sigma():
+    """A one-pixel checkerboard: sigma 0 leaves it, blur flattens it, the same seed blurs alike."""
+    from dreamfoca.data.frames import blurred
+
+    board = (np.indices((16, 16)).sum(0) % 2 * 255).astype(np.uint8)
+    frames = np.repeat(np.stack([board] * 3, -1)[None], 8, axis=0)
+    assert np.array_equal(blurred(frames, 0.0, seed=0), frames)
+    soft = blurred(frames, 3.0, seed=0)
+    assert np.array_equal(soft, blurred(frames, 3.0, seed=0))
+    assert not np.array_equal(soft, blurred(frames, 3.0, seed=1))
+    contrast = soft.astype(float).std(axis=(1, 2, 3))
+    assert contrast.min() < 30 and contrast.max() > contrast.min() + 10  # each frame its own sigma, up to 3 px
+
+
+def test_idm_batches_read_half_their_pairs_from_the_degraded_frames_and_keep_the_targets():
+    from dreamfoca.idm.train import DEGRADED_SHARE, idm_batch
+    from dreamfoca.policy.data import PolicyData
+
+    n = 40
+    data = PolicyData(grids=torch.arange(n, dtype=torch.float32).view(n, 1, 1, 1, 1).expand(n, 2, 1, 1, 1),
+                      state=torch.randn(n, 4), action=torch.randn(n, 4), roi=None, starts=np.array([0, 25]),
+                      ends=np.array([25, 40]), instructions=["a", "b"], task_ids=np.array([0, 1]))
+    degraded = -1.0 - data.grids  # every degraded frame is told apart from its sharp one by its sign
+    sharp = idm_batch(data, 2000, 4, np.random.default_rng(0))
+    mixed = idm_batch(data, 2000, 4, np.random.default_rng(0), degraded)
+    assert all(torch.equal(a, b) for a, b in zip(sharp[1:], mixed[1:], strict=True))  # actions, mask, state
+    neg = mixed[0][:, :, 0, 0, 0, 0] < 0  # (B, 2): which frame of each pair was read degraded
+    assert torch.equal(neg[:, 0], neg[:, 1])  # both frames of a pair alike
+    assert float(neg[:, 0].float().mean()) == pytest.approx(DEGRADED_SHARE, abs=0.04)
+    assert torch.equal(torch.where(mixed[0] < 0, -1.0 - mixed[0], mixed[0]), sharp[0])  # the same frames
+
+
 def test_idm_learns_actions_from_frame_pairs():
     """Regression IDM on a toy world where the future feature is the present plus the summed actions."""
     torch.manual_seed(0)
@@ -422,3 +454,22 @@ def test_igm_replay_filter_that_keeps_nothing_is_a_one_line_error(smoke_synth, c
                        "so igm.replay_filter=true leaves nothing to train on; set igm.replay_filter=null")
     out = stage_dir(filtered, "igm", smoke_synth)
     assert out != stage_dir(plain, "igm", smoke_synth) and not (out / "done.json").exists()
+
+
+def test_idm_blur_trains_on_a_blurred_copy_of_the_same_frames(smoke_synth):
+    """`idm.blur` re-keys the idm stage, encodes a blurred copy of every training frame once (its own cache
+    entry), and leaves the sharp features as they were; null (the default) is the IDM without it."""
+    outputs = smoke_synth
+    args = ["stage=idm", "profile=smoke", "idm.blur=2"]
+    assert main([*args, f"outputs={outputs}"]) == 0
+    blurred_dir = stage_dir(args, "idm", outputs)
+    assert blurred_dir != stage_dir(["stage=idm", "profile=smoke"], "idm", outputs)
+    assert json.loads((blurred_dir / "metrics.json").read_text())["blur"] == 2
+    cache = outputs / "_cache" / "features"
+    soft = sorted(cache.glob("features_*_blur2.pt"))
+    assert len(soft) == 2  # play and demos
+    for path in soft:
+        sharp = torch.load(path.with_name(path.name.replace("_blur2", "")))
+        blurred = torch.load(path)
+        assert [t.shape for t in sharp] == [t.shape for t in blurred]
+        assert not torch.equal(torch.cat(sharp), torch.cat(blurred))

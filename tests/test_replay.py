@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from dreamfoca.data.recording import record_episode
-from dreamfoca.eval.replay import ReplayJob, replay, replay_consistency, replay_success
+from dreamfoca.eval.replay import ReplayJob, replay, replay_consistency
 from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.experts import ScriptedExpert
 from dreamfoca.worldmodel.oracle import instruction_task
@@ -35,16 +35,16 @@ def _retargeted_expert_actions(source: str, seed: int, instruction: str) -> np.n
 def test_replay_passes_the_experts_motion_and_fails_a_motion_without_it():
     ep = record_episode(TabletopEnv("object_red_plate", max_steps=200), seed=5)
     assert ep.success and ep.instruction == OWN
-    assert replay_success(ReplayJob("object_red_plate", 5, OWN, ep.action))
+    assert replay(ReplayJob("object_red_plate", 5, OWN, ep.action)).achieved
     still = ep.action.copy()
     still[:, :3] = 0.0  # the gripper opens and closes where it starts: nothing is moved
-    assert not replay_success(ReplayJob("object_red_plate", 5, OWN, still))
-    assert not replay_success(ReplayJob("object_red_plate", 5, OTHER, ep.action))  # the red cube is not blue
+    assert not replay(ReplayJob("object_red_plate", 5, OWN, still)).achieved
+    assert not replay(ReplayJob("object_red_plate", 5, OTHER, ep.action)).achieved  # the red cube is not blue
     late = ReplayJob("object_red_plate", 6, OWN, ep.action)  # another layout: the motion misses the cube
-    assert not replay_success(late)
+    assert not replay(late).achieved
     # a prompt variation on the same layout, as an oracle video of it would show it
     variation = _retargeted_expert_actions("object_red_plate", 5, OTHER)
-    assert replay_success(ReplayJob("object_red_plate", 5, OTHER, variation))
+    assert replay(ReplayJob("object_red_plate", 5, OTHER, variation)).achieved
     summary = replay_consistency([ReplayJob("object_red_plate", 5, OWN, ep.action),
                                   ReplayJob("object_red_plate", 5, OWN, still),
                                   ReplayJob("object_red_plate", 5, OTHER, variation)])

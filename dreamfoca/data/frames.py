@@ -10,6 +10,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+from PIL import Image, ImageFilter
 
 from dreamfoca.data.lerobot_io import DatasetError
 
@@ -50,3 +51,12 @@ def pretrain_heldout(n_episodes: int) -> tuple[list[int], list[int]]:
     base video model, for their metrics."""
     val = [i for i in range(n_episodes) if i % 10 == 9] or [n_episodes - 1]
     return [i for i in range(n_episodes) if i not in val] or val, val
+
+
+def blurred(frames: np.ndarray, max_sigma: float, seed: int) -> np.ndarray:
+    """(N, H, W, 3) uint8 frames, each Gaussian-blurred with its own standard deviation drawn uniformly from
+    [0, `max_sigma`] pixels (seeded, so the same frames blur alike every time): sharp real frames made to look
+    like a video model's, whose fine detail (the fingers, a cube's edges) is smeared."""
+    sigmas = np.random.default_rng(seed).uniform(0.0, max_sigma, len(frames))
+    return np.stack([np.asarray(Image.fromarray(f).filter(ImageFilter.GaussianBlur(float(s))))
+                     for f, s in zip(frames, sigmas, strict=True)]) if len(frames) else frames.copy()

@@ -61,11 +61,6 @@ def replay(job: ReplayJob) -> Replay:
         env.close()
 
 
-def replay_success(job: ReplayJob) -> bool:
-    """Whether replaying the job's actions open loop from its initial state achieves its instruction."""
-    return replay(job).achieved
-
-
 def replay_consistency(jobs: Iterable[ReplayJob]) -> dict:
     """The share of videos whose replay achieves their instruction, overall and per instruction, and where the
     replayed hand grasps (`replay_summary`)."""

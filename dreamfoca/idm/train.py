@@ -14,12 +14,21 @@ from dreamfoca.sim.env import MAX_DELTA
 from dreamfoca.tracking import Track
 from dreamfoca.training import RESUME_EVERY, Optimisation, fit
 
+DEGRADED_SHARE = 0.5  # of the pairs of a minibatch, when degraded frames are given: those read from them
 
-def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generator):
-    """Frame pairs (t, min(t+H, last)) with a_t..a_{t+H-1}, masked past the episode end."""
+
+def idm_batch(data: PolicyData, batch: int, horizon: int, rng: np.random.Generator,
+              degraded: torch.Tensor | None = None):
+    """Frame pairs (t, min(t+H, last)) with a_t..a_{t+H-1}, masked past the episode end. With `degraded` (V
+    features of the same frames, degraded: aligned with `data.grids`), `DEGRADED_SHARE` of the pairs are read
+    from it, both frames of a pair alike; without, the draws are exactly those of a batch without it."""
     ep, t = sample_frames(data, batch, rng)
     last = data.ends[ep] - 1
-    pair = torch.stack([data.grids[t], data.grids[np.minimum(t + horizon, last)]], dim=1)
+    t2 = np.minimum(t + horizon, last)
+    pair = torch.stack([data.grids[t], data.grids[t2]], dim=1)
+    if degraded is not None:
+        use = torch.from_numpy(rng.random(batch) < DEGRADED_SHARE)[:, None, None, None, None, None]
+        pair = torch.where(use, torch.stack([degraded[t], degraded[t2]], dim=1), pair)
     idx = t[:, None] + np.arange(horizon)[None]
     valid = torch.from_numpy(idx < data.ends[ep][:, None])
     return pair, data.action[np.minimum(idx, last[:, None])], valid, data.state[t]
@@ -45,9 +54,13 @@ def idm_optimisation(steps: int, lr: float) -> Optimisation:
 
 def train_idm(model: InverseDynamics, data: PolicyData, opt: Optimisation, batch: int, seed: int,
               log: Callable[[str], None] = print, track: Track | None = None, device: str = "cpu",
-              state_path: Path | None = None) -> list[float]:
-    """Train the IDM in place on frame pairs of `data`; returns the per-step loss. With `state_path` it resumes
-    from (and keeps) a resume state there, so an interrupted training ends with the uninterrupted weights."""
+              state_path: Path | None = None, degraded: torch.Tensor | None = None) -> list[float]:
+    """Train the IDM in place on frame pairs of `data` (some read from `degraded` frames, see `idm_batch`);
+    returns the per-step loss. With `state_path` it resumes from (and keeps) a resume state there, so an
+    interrupted training ends with the uninterrupted weights."""
+    if degraded is not None and degraded.shape != data.grids.shape:
+        raise ValueError(f"degraded features {tuple(degraded.shape)} are not aligned with the training frames "
+                         f"{tuple(data.grids.shape)}")
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
@@ -55,7 +68,8 @@ def train_idm(model: InverseDynamics, data: PolicyData, opt: Optimisation, batch
         loss = model.loss(*pairs)
         return loss, {"loss": loss}
 
-    history = fit(model, objective, lambda r: idm_batch(data, batch, model.cfg.horizon, r), opt, rng,
+    history = fit(model, objective, lambda r: idm_batch(data, batch, model.cfg.horizon, r, degraded), opt,
+                  rng,
                   params=list(model.parameters()), state_path=state_path, desc="idm", log=log, track=track,
                   hint="lower idm.lr", device=device)
     return history["loss"]

@@ -59,10 +59,11 @@ class PolicyData:
 
 def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path,
                      episodes: list[int] | None = None, need_actions: bool = True, need_roi: bool = False,
-                     sample_stride: int = 1) -> PolicyData:
+                     sample_stride: int = 1, blur: float | None = None) -> PolicyData:
     """Read a LeRobot dataset (optionally a subset of its episodes) into a PolicyData. The dataset's fps gives
     `row_steps`; `sample_stride` > 1 marks rows that hold a frame over several control steps (a pseudo-labelled
-    video at control rate): samples then start only on the rows that carry their own frame."""
+    video at control rate): samples then start only on the rows that carry their own frame. With `blur`, the
+    features are of the frames blurred (`encoded_dataset`)."""
     required = [IMAGE_KEY.format(c) for c in CAMERAS]
     required += ["action", "observation.state"] if need_actions else []
     if need_roi:
@@ -75,7 +76,7 @@ def load_policy_data(root: Path, vision: FrozenVision, vision_hash: str, cache_d
                                f"(demos do) or run the grounder, or turn the loss off (losses without 'exp')"
                                ) from None
         raise
-    latents = encoded_dataset(root, vision, vision_hash, cache_dir)
+    latents = encoded_dataset(root, vision, vision_hash, cache_dir, blur)
     slices = episode_slices(ds)
     picked = list(range(len(slices))) if episodes is None else list(episodes)
     bad = [i for i in picked if not 0 <= i < len(slices)]

@@ -16,7 +16,7 @@ import torch
 from dreamfoca.annotate.caption import conditioning_prompt, training_prompt
 from dreamfoca.annotate.grounded import GroundedAnnotator
 from dreamfoca.atomic import atomic_path
-from dreamfoca.data.frames import episode_slices, load_video_frames
+from dreamfoca.data.frames import blurred, episode_slices, load_video_frames
 from dreamfoca.data.grounder import gripper_centroids
 from dreamfoca.data.lerobot_io import IMAGE_KEY, numeric_column, open_dataset
 from dreamfoca.sim.env import CAMERAS
@@ -42,14 +42,21 @@ def _cached(path: Path, make: Callable[[], list[torch.Tensor]]) -> list[torch.Te
     return tensors
 
 
-def encoded_dataset(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path) -> list[torch.Tensor]:
-    """Per episode, standardised V features (T, 2, C, h, w) for (agentview, wrist), from the cache if present."""
+def encoded_dataset(root: Path, vision: FrozenVision, vision_hash: str, cache_dir: Path,
+                    blur: float | None = None) -> list[torch.Tensor]:
+    """Per episode, standardised V features (T, 2, C, h, w) for (agentview, wrist), from the cache if present.
+    With `blur`, of the frames blurred first (`frames.blurred`, up to `blur` px, one seed per camera)."""
+    def frames(ds, view: int) -> np.ndarray:
+        pixels = load_video_frames(ds, IMAGE_KEY.format(CAMERAS[view]))
+        return pixels if blur is None else blurred(pixels, blur, seed=view)
+
     def make() -> list[torch.Tensor]:
         ds = open_dataset(root, required=[IMAGE_KEY.format(c) for c in CAMERAS], check_videos=False)
-        latents = torch.stack([vision.encode_uint8(load_video_frames(ds, IMAGE_KEY.format(c))) for c in CAMERAS], 1)
+        latents = torch.stack([vision.encode_uint8(frames(ds, v)) for v in range(len(CAMERAS))], 1)
         return [latents[s].clone() for s in episode_slices(ds)]
 
-    return _cached(cache_dir / f"features_{dataset_identity(root)}_{vision_hash}.pt", make)
+    tag = "" if blur is None else f"_blur{blur:g}"
+    return _cached(cache_dir / f"features_{dataset_identity(root)}_{vision_hash}{tag}.pt", make)
 
 
 def gripper_tracks(root: Path, cache_dir: Path) -> list[torch.Tensor]:
