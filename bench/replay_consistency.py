@@ -9,12 +9,14 @@ open loop in the simulator from the video's initial state (`dreamfoca.eval.repla
 and, as the check of the replay itself, the held-out episodes' own recorded actions (a perfect labeller). Each
 source also reports where its replays grasp (`grasp_height_cm`: the hand's height at the first close command), so
 a source that fails for a hand that closes above the cube shows it. With several `--labels`, the same videos are
-labelled and replayed under each, and each later one is paired with the first, video by video.
+labelled and replayed under each, and each later one is paired with the first, video by video. `--idm KEY=VALUE`
+adds a second IDM (the idm stage planned with those overrides too, e.g. `idm.blur=3`; it must be built): it
+labels the same videos under each labelling as well, each paired with the first IDM's same labelling.
 
 Reads the stages it needs (they must be done); writes nothing into the outputs tree.
 
     python bench/replay_consistency.py --outputs /work/quick_outputs --profile quick --regime 10 \\
-        --out docs/results/replay_consistency_quick_regime10.json [--labels state grasp]
+        --out docs/results/replay_consistency_quick_regime10.json [--labels state grasp] [--idm idm.blur=3]
 """
 
 from __future__ import annotations
@@ -73,6 +75,9 @@ def main() -> None:
                     help="ways of labelling (igm.labels) to replay the same videos under; the first fills "
                          "`sources`, each other one `compared` with its paired counts against the first "
                          "(default: the config's igm.labels)")
+    ap.add_argument("--idm", nargs="+", default=[], metavar="KEY=VALUE",
+                    help="overrides of a second IDM (idm.* keys) whose labels of the same videos are paired with "
+                         "the first IDM's, labelling by labelling")
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
     c, pairs = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
@@ -80,12 +85,20 @@ def main() -> None:
     igm = ["stage=igm", *base]
     dirs = {s: stage_dir(igm, s, args.outputs) for s in ("pretrain", "demos", "idm", "synthesize")}
     dirs["oracle"] = stage_dir([*igm, "synthesize.source=oracle"], "synthesize", args.outputs)
+    if args.idm:
+        if any(not a.startswith("idm.") for a in args.idm):
+            raise SystemExit(f"error: --idm takes idm.* overrides only (got {' '.join(args.idm)}): the videos "
+                             f"and the other stages stay the first IDM's")
+        _bench.bench_config([*args.overrides, *args.idm], profile=args.profile, regime=args.regime)  # checks them
+        dirs["idm_other"] = stage_dir([*igm, *args.idm], "idm", args.outputs)
     missing = [str(d) for d in dirs.values() if not (d / "done.json").exists()]
     if missing:
         raise SystemExit(f"not built yet: {', '.join(missing)}; run the ablation (or those stages) first")
     pre = Pretrain(dirs["pretrain"])
     demos = Demos(dirs["demos"])
-    idm, _ = IDMArtifact(dirs["idm"]).load(pre.vision_hash)
+    idms = {"": IDMArtifact(dirs["idm"]).load(pre.vision_hash)[0]}
+    if args.idm:
+        idms[" ".join(args.idm)] = IDMArtifact(dirs["idm_other"]).load(pre.vision_hash)[0]
     stride, seed = c.worldmodel.stride, training_seed(c)
     modes = args.labels or [c.igm.labels]
     cache = args.outputs / "_cache" / "features"
@@ -101,41 +114,51 @@ def main() -> None:
     synthetic = {name: (key, Synthetic(dirs[key]))
                  for name, key in (("worldmodel", "synthesize"), ("oracle", "oracle"))}
 
-    def jobs(labels: str) -> dict[str, list[ReplayJob]]:
+    def jobs(idm, labels: str) -> dict[str, list[ReplayJob]]:
         out = {name: synthetic_jobs(syn, demos, idm, pre, cache, stride, labels, seed)
                for name, (_, syn) in synthetic.items()}
         for name, cap in (("heldout_real_cut", c.synth.max_keyframes), ("heldout_real_whole", None)):
             out[name] = episode_replay_jobs(idm, episodes, latents, stride, labels, seed, keyframes=cap)
         return out
 
+    if args.idm:
+        result["other_idm"] = {"overrides": args.idm, "idm_dir": str(dirs["idm_other"].relative_to(args.outputs))}
     replays: dict[str, dict[str, list[Replay]]] = {}
-    for labels in modes:
-        per = jobs(labels)
-        replays[labels] = {name: [replay(j) for j in js] for name, js in per.items()}
-        summaries = {name: replay_summary((j.instruction, r) for j, r in zip(per[name], rs, strict=True))
-                     for name, rs in replays[labels].items()}
-        for name, (key, syn) in synthetic.items():
-            summaries[name] = {"synthesize_dir": str(dirs[key].relative_to(args.outputs)), "kept": syn.stats["kept"],
-                               "rollouts": syn.stats["rollouts"], **summaries[name]}
-        if labels == modes[0]:
-            result["sources"] = summaries
-            result["sources"]["heldout_expert_actions"] = replay_consistency(
-                ReplayJob(ep.task_name, ep.seed, ep.instruction, ep.action) for ep, _, _ in held)
-        else:
-            result.setdefault("compared", {})[labels] = {
-                "sources": summaries,
-                "paired_against_first": {name: paired_outcomes(replays[modes[0]][name], rs)
-                                         for name, rs in replays[labels].items()}}
+    for variant, idm in idms.items():
+        for labels in modes:
+            key = f"{variant} {labels}".strip()  # the first IDM's labellings are named by their labels alone
+            per = jobs(idm, labels)
+            replays[key] = {name: [replay(j) for j in js] for name, js in per.items()}
+            summaries = {name: replay_summary((j.instruction, r) for j, r in zip(per[name], rs, strict=True))
+                         for name, rs in replays[key].items()}
+            for name, (stage, syn) in synthetic.items():
+                summaries[name] = {"synthesize_dir": str(dirs[stage].relative_to(args.outputs)),
+                                   "kept": syn.stats["kept"], "rollouts": syn.stats["rollouts"], **summaries[name]}
+            if key == modes[0]:
+                result["sources"] = summaries
+                result["sources"]["heldout_expert_actions"] = replay_consistency(
+                    ReplayJob(ep.task_name, ep.seed, ep.instruction, ep.action) for ep, _, _ in held)
+                continue
+            entry = {"sources": summaries,
+                     "paired_against_first": {name: paired_outcomes(replays[modes[0]][name], rs)
+                                              for name, rs in replays[key].items()}}
+            if variant:  # the same labelling by the first IDM
+                entry["paired_against_first_idm"] = {name: paired_outcomes(replays[labels][name], rs)
+                                                     for name, rs in replays[key].items()}
+            result.setdefault("compared", {})[key] = entry
     result["seconds"] = round(time.time() - start, 1)
     write_json_atomic(args.out, result)
-    for labels in modes:
-        rows = result["sources"] if labels == modes[0] else result["compared"][labels]["sources"]
+    for key in replays:
+        rows = result["sources"] if key == modes[0] else result["compared"][key]["sources"]
         for name, r in rows.items():
-            print(f"{labels:6s} {name:22s} {r['achieved']:4d} / {r['videos']:4d} = {r['share']}, grasp at "
+            print(f"{key:6s} {name:22s} {r['achieved']:4d} / {r['videos']:4d} = {r['share']}, grasp at "
                   f"{r['grasp_height_cm']['mean']} ± {r['grasp_height_cm']['std']} cm")
-        if labels != modes[0]:
-            for name, d in result["compared"][labels]["paired_against_first"].items():
-                print(f"{labels:6s} {name:22s} vs {modes[0]}: {d['difference']:+d} ({d['first_only']} lost, "
+        if key == modes[0]:
+            continue
+        fields = [(modes[0], "paired_against_first"), (key.split()[-1], "paired_against_first_idm")]
+        for against, field in fields[:1] if fields[1][0] == modes[0] else fields:  # the same pairing once
+            for name, d in result["compared"][key].get(field, {}).items():
+                print(f"{key:6s} {name:22s} vs {against}: {d['difference']:+d} ({d['first_only']} lost, "
                       f"{d['other_only']} gained), McNemar p = {d['mcnemar_p']}")
 
 

@@ -53,10 +53,16 @@ def pretrain_heldout(n_episodes: int) -> tuple[list[int], list[int]]:
     return [i for i in range(n_episodes) if i not in val] or val, val
 
 
+def gaussian_blur(frame: np.ndarray, sigma: float) -> np.ndarray:
+    """One (H, W, 3) uint8 frame blurred by a Gaussian of standard deviation `sigma` pixels."""
+    return np.asarray(Image.fromarray(frame).filter(ImageFilter.GaussianBlur(float(sigma))))
+
+
 def blurred(frames: np.ndarray, max_sigma: float, seed: int) -> np.ndarray:
     """(N, H, W, 3) uint8 frames, each Gaussian-blurred with its own standard deviation drawn uniformly from
     [0, `max_sigma`] pixels (seeded, so the same frames blur alike every time): sharp real frames made to look
     like a video model's, whose fine detail (the fingers, a cube's edges) is smeared."""
     sigmas = np.random.default_rng(seed).uniform(0.0, max_sigma, len(frames))
-    return np.stack([np.asarray(Image.fromarray(f).filter(ImageFilter.GaussianBlur(float(s))))
-                     for f, s in zip(frames, sigmas, strict=True)]) if len(frames) else frames.copy()
+    if not len(frames):
+        return frames.copy()
+    return np.stack([gaussian_blur(f, s) for f, s in zip(frames, sigmas, strict=True)])
