@@ -81,6 +81,7 @@ worldmodel:            # the video model, in V's latent space
                        # regime's scenes (their grounded prompts and maps), so the few demos specialise the base
                        # without replacing what the play data taught it (null: the demos only)
   sample_steps: 8      # Euler steps per chunk
+  sample_noise: null   # eta in [0, 1]: each step draws this share of fresh noise (VideoModel.sample); null: Euler
   guidance: 8.0        # classifier-free guidance weight (1 = off); chosen by the critic's kept count on the quick
                        # regime-10 synthesize plan (README, world model section)
   track_guidance: null # with track: the same guidance on the gripper track, against a branch without it (one more

@@ -108,10 +108,10 @@ def run(ctx: StageContext) -> None:
     held_latent = heldout_latents(held, vision)
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
                                          w.stride, w.sample_steps, w.guidance, c.seed,
-                                         track_guidance=w.track_guidance)
+                                         track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)
     critic = Critic(Critic.calibrate([ep.latents for ep in train_eps], w.stride))
     swap = {name: swap_test(m, vision, held, critic, SWAP_MAX_KEYFRAMES, w.stride, w.sample_steps, w.guidance,
-                            c.seed, track_guidance=w.track_guidance)
+                            c.seed, track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)
             for name, m in (("finetuned", model), ("base", base))}
     horizon_s = [round((k + 1) * w.stride / CONTROL_HZ, 2) for k in range(w.eval_keyframes)]
     metric_lines({n: s["psnr_moving"] for n, s in summary.items()}, horizon_s, ctx.out_dir / "psnr_moving.png",
@@ -138,8 +138,9 @@ def run(ctx: StageContext) -> None:
 
 
 # the held-out figures and the swap test sample the model; a new sampling setting re-measures the same weights
-_SAMPLING_KEYS = ("worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance",
-                  "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start", "worldmodel.eval_keyframes")
+_SAMPLING_KEYS = ("worldmodel.sample_steps", "worldmodel.sample_noise", "worldmodel.guidance",
+                  "worldmodel.track_guidance", "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start",
+                  "worldmodel.eval_keyframes")
 
 register(Rule(
     name="finetune_video", run=run, needs=("pretrain", "pretrain_video", "demos", "annotate"), version="3",

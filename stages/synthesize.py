@@ -163,7 +163,7 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
         z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
         lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, steps=w.sample_steps,
                       guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch), gripper=gripper(batch),
-                      track_guidance=w.track_guidance)
+                      track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)
         for j, lj in zip(batch, lat, strict=True):
             if j["id"] in missing:
                 frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))
@@ -275,7 +275,8 @@ def _needs(cfg) -> tuple[str, ...]:
 
 
 # how the video model is sampled and its frames decoded: the simulator's videos read none of it
-SAMPLING_KEYS = ("worldmodel.sample_steps", "worldmodel.guidance", "worldmodel.track_guidance", "worldmodel.composite")
+SAMPLING_KEYS = ("worldmodel.sample_steps", "worldmodel.sample_noise", "worldmodel.guidance",
+                 "worldmodel.track_guidance", "worldmodel.composite")
 
 
 def _sampling_keys(cfg) -> tuple[str, ...]:

@@ -72,6 +72,33 @@ def test_flow_matching_recovers_text_conditioned_targets():
         assert (out[:, 1] - (z0 + other)).abs().mean() > 4 * err  # the text, not the frame, decides
 
 
+def test_stochastic_sampling_lands_on_the_prediction_and_is_seeded():
+    """A model whose head predicts one fixed residual whatever it sees: every sampler lands on it exactly (the last
+    step is x-hat itself). A random model: noise 0 is the Euler sample bit for bit, noise > 0 draws fresh noise
+    each step (another sample, the same for the same generator)."""
+    torch.manual_seed(0)
+    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+    model = VideoModel(cfg)
+    z0 = torch.randn(1, 2, 4, 8, 8)
+
+    def sample(noise: float | None, steps: int = 6) -> torch.Tensor:
+        kwargs = {} if noise is None else {"noise": noise}
+        return model.sample(z0, ["go"], steps=steps, guidance=2.0, generator=torch.Generator().manual_seed(5),
+                            **kwargs)
+
+    assert torch.equal(sample(0.0), sample(None))
+    assert torch.equal(sample(1.0), sample(1.0))
+    assert not torch.allclose(sample(1.0), sample(0.0), atol=1e-3)
+    assert not torch.allclose(sample(0.5), sample(1.0), atol=1e-3)
+    head = model.head[-1]
+    with torch.no_grad():
+        head.weight.zero_()
+        head.bias.copy_(torch.linspace(-1, 1, head.bias.numel()))
+    fixed = z0[:, :, None] + head.bias.view(1, 1, 2, 4, 1, 1)  # (B, views, K, C, h, w): the residual per channel
+    for noise in (0.0, 0.5, 1.0):
+        torch.testing.assert_close(sample(noise), fixed, rtol=0, atol=1e-5)
+
+
 def test_cell_attention_starts_as_the_conv_block_and_joins_the_views(tmp_path):
     """With attention_heads the model starts exactly as its convolutional part (zero output projections) and, once
     trained, one view's noisy chunk informs the other view's prediction, which the conv-only model (views as

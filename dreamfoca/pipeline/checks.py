@@ -153,6 +153,8 @@ VALUE_CHECKS: dict[str, Check] = {
     else "must be a positive integer (heads), or null for none",
     "worldmodel.track_guidance": positive_or_null,
     "worldmodel.composite": positive_or_null,
+    "worldmodel.sample_noise": lambda v: None if v is None or fraction(v) is None
+    else "must be between 0 and 1, or null",
     "worldmodel.base_grounding": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_play": lambda v: None if v in (None, True, False) else "must be true, false or null",
@@ -175,7 +177,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "evaluate.suite": one_of("target", "play", "novel"), "evaluate.horizon_factor": positive, "evaluate.videos": NONNEG,
     "evaluate.envs": POS,
     "idm.horizon": POS, "idm.objective": one_of("regression", "flow"), "idm.steps": POS, "idm.batch": POS,
-    "idm.lr": positive, "idm.heldout_per_task": POS,
+    "idm.lr": positive, "idm.heldout_per_task": POS, "idm.blur": positive_or_null,
     "igm.synthetic_fraction": fraction, "igm.pseudo_source": one_of("synthetic", "real"), "igm.labels": one_of(*LABELS),
     "igm.replay_filter": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "seeds": POS,

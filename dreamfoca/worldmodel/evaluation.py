@@ -39,12 +39,13 @@ def gripper_agreement(p: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
 @torch.no_grad()
 def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episodes, keyframes: int, stride: int,
                      steps: int, guidance: float, seed: int, composite: float | None = None,
-                     recorded_track: bool = False, track_guidance: float | None = None) -> tuple[dict, dict]:
+                     recorded_track: bool = False, track_guidance: float | None = None,
+                     noise: float = 0.0) -> tuple[dict, dict]:
     """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0
     (composited onto the real first frame with a `composite` threshold, see `decoding`). With `recorded_track`
     a model with a track follows the episode's recorded one (its real keyframes' gripper centroids) instead of
     its regressor's: how faithfully it draws the gripper where it is told. `track_guidance` weighs a model's
-    track in sampling (`VideoModel.sample`; models without one ignore it).
+    track in sampling (`VideoModel.sample`; models without one ignore it), `noise` makes its steps stochastic.
 
     `gripper_found` / `gripper_located` (per horizon) and their `_share` (all keyframes) are agentview-only: of
     the keyframes whose real frame shows the gripper (to the grounder), the share where the predicted frame shows
@@ -72,7 +73,8 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         for name, model in models.items():
             given = torch.from_numpy(real_grip)[None] if recorded_track and model.cfg.track else None
             lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i,
-                          grounding=maps, gripper=gripper, given_track=given, track_guidance=track_guidance)[0]
+                          grounding=maps, gripper=gripper, given_track=given, track_guidance=track_guidance,
+                          noise=noise)[0]
             decoded = torch.stack([decode_rollout(vision, lat[v], real[0, v], composite) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
@@ -155,7 +157,7 @@ def swap_alternative(task_name: str) -> str | None:
 @torch.no_grad()
 def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic, keyframes: int, stride: int,
               steps: int, guidance: float, seed: int, composite: float | None = None,
-              track_guidance: float | None = None) -> dict:
+              track_guidance: float | None = None, noise: float = 0.0) -> dict:
     """Same real first frame, own vs another instruction: do the videos differ and follow their own text?
 
     Each video is judged on both instructions; `instruction_margin` is the mean, over both videos of every
@@ -175,7 +177,7 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
             text = prompt if name == "own" else conditioning_prompt(alt, sections)
             maps = episode_maps(ep, instruction, z0.shape[-1])[None]
             lat = rollout(model, z0, [text], keyframes=horizon, steps=steps, guidance=guidance, seed=seed + i,
-                          grounding=maps, gripper=gripper, track_guidance=track_guidance)[0]
+                          grounding=maps, gripper=gripper, track_guidance=track_guidance, noise=noise)[0]
             videos[name] = to_uint8(decode_rollout(vision, lat[0], real0[0, 0], composite))
         own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
         alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))

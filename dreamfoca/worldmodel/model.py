@@ -218,8 +218,12 @@ class VideoModel(nn.Module):
     @torch.no_grad()
     def sample(self, z0: torch.Tensor, prompts: list[str], steps: int = 8, guidance: float = 1.0,
                generator: torch.Generator | None = None, grounding: torch.Tensor | None = None,
-               track: torch.Tensor | None = None, track_guidance: float | None = None) -> torch.Tensor:
+               track: torch.Tensor | None = None, track_guidance: float | None = None,
+               noise: float = 0.0) -> torch.Tensor:
         """Euler integration of the flow from noise to a residual chunk; returns absolute latents (B,2,K,C,h,w).
+        `noise` (eta in [0, 1]) makes each step stochastic: the next point is tau' x-hat + (1 - tau') n, where n
+        mixes fresh noise (share eta) with the noise the current point implies (the rest, sqrt(1 - eta^2)); 0 is the
+        Euler step itself. Fresh noise lets each step correct where the previous x-hat averaged over outcomes.
         `guidance` weighs the instruction (text and grounding against none); `track` (B, K, 2) conditions both of
         its branches alike (it is where the gripper is, not the text). `track_guidance` weighs the track the same
         way, against a third branch without it: the prediction is uncond + guidance (cond - uncond) +
@@ -241,6 +245,11 @@ class VideoModel(nn.Module):
                 pred = uncond + guidance * (cond - uncond)
             if track_guidance is not None and track_guidance != 1.0 and track is not None:
                 pred = pred + (track_guidance - 1.0) * (cond - self(x, tau, z0, text, sigma, grounding, None))
+            if noise and i < steps - 1:  # the last step lands on x-hat either way
+                implied = (x - taus[i] * pred) / (1.0 - taus[i]).clamp_min(0.05)
+                fresh = torch.randn(x.shape, generator=generator).to(device)
+                x = taus[i + 1] * pred + (1.0 - taus[i + 1]) * (noise * fresh + (1.0 - noise ** 2) ** 0.5 * implied)
+                continue
             velocity = (pred - x) / (1.0 - taus[i]).clamp_min(0.05)
             x = x + (taus[i + 1] - taus[i]) * velocity
         return z0[:, :, None] + x
