@@ -69,8 +69,7 @@ def train_idm(model: InverseDynamics, data: PolicyData, opt: Optimisation, batch
         return loss, {"loss": loss}
 
     history = fit(model, objective, lambda r: idm_batch(data, batch, model.cfg.horizon, r, degraded), opt,
-                  rng,
-                  params=list(model.parameters()), state_path=state_path, desc="idm", log=log, track=track,
+                  rng, params=list(model.parameters()), state_path=state_path, desc="idm", log=log, track=track,
                   hint="lower idm.lr", device=device)
     return history["loss"]
 

@@ -236,8 +236,8 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     (B, >= keyframes, 2) gives every future keyframe's centroid (a recorded track: how faithfully the model draws
     the gripper where it is told, apart from where the regressor would put it; held at its last point past its
     end). `track_guidance` weighs the track in every chunk's sampling and `noise` makes its steps stochastic
-    (`VideoModel.sample`). Computed on the
-    model's device, returned on z0's; the noise comes from a CPU generator, the same on every device."""
+    (`VideoModel.sample`). Computed on the model's device, returned on z0's; the noise comes from a CPU
+    generator, the same on every device."""
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
     if model.cfg.track and gripper is None and given_track is None:
