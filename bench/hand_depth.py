@@ -128,7 +128,7 @@ def main() -> None:
             for key, given in (("rollout", None), ("rollout_recorded_track", recorded)):
                 lat = rollout(model, real[:1], [prompt], keyframes=k, steps=w.sample_steps, guidance=w.guidance,
                               seed=seed + i, grounding=maps, gripper=grip0, given_track=given,
-                              track_guidance=w.track_guidance)[0]
+                              track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)[0]
                 variants[key] = generated(lat)
             for key, kf in variants.items():
                 z = read(kf)
@@ -148,7 +148,7 @@ def main() -> None:
             lat = rollout(model, encode({cam: f[:1] for cam, f in cframes.items()}), [prompt],
                           keyframes=model.cfg.keyframes, steps=w.sample_steps, guidance=w.guidance, seed=seed + i,
                           grounding=maps, gripper=first_gripper(cframes[CAMERAS[0]][:1]), given_track=ctrack,
-                          track_guidance=w.track_guidance)[0]
+                          track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)[0]
             chunk.append((float(read(generated(lat))[args.before]), float(ep.state[bottom, 2])))
         result["sets"][name] = {key: summary(*row) for key, row in rows.items()}
         result["sets"][name]["one_chunk"] = {

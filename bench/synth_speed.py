@@ -37,6 +37,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=8)
     ap.add_argument("--guidance", type=float, nargs="+", default=[1.0, 1.5])
     ap.add_argument("--track-guidance", type=float, help="also weigh a tracked model's track (a third branch)")
+    ap.add_argument("--noise", type=float, default=0.0, help="stochastic steps' share of fresh noise "
+                    "(worldmodel.sample_noise; 0: Euler steps)")
     ap.add_argument("--train-batch", type=int, default=32)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--pretrain-dir", default="", help="a pretrain stage dir (V)")
@@ -69,13 +71,14 @@ def main() -> None:
     gripper = torch.rand(args.batch, 2) if cfg.track else None
     result: dict = {"batch": args.batch, "keyframes": args.keyframes, "euler_steps": args.steps,
                     "threads": args.threads, "hidden": cfg.hidden, "K": cfg.keyframes,
-                    "grounding_channels": g_ch, "track": cfg.track, "track_guidance": args.track_guidance}
+                    "grounding_channels": g_ch, "track": cfg.track, "track_guidance": args.track_guidance,
+                    "noise": args.noise}
     rollout(model, z0[:2], prompts[:2], keyframes=cfg.keyframes, steps=2,  # warm-up
             grounding=None if maps is None else maps[:2], gripper=None if gripper is None else gripper[:2])
     for g in args.guidance:
         start = time.perf_counter()
         lat = rollout(model, z0, prompts, keyframes=args.keyframes, steps=args.steps, guidance=g, grounding=maps,
-                      gripper=gripper, track_guidance=args.track_guidance)
+                      gripper=gripper, track_guidance=args.track_guidance, noise=args.noise)
         gen_s = time.perf_counter() - start
         start = time.perf_counter()
         for v in range(2):

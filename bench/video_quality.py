@@ -142,6 +142,7 @@ def main() -> None:
                     "chunk instead of worldmodel.sample_steps (a sampling setting the stage was not run with)")
     ap.add_argument("--guidance", type=float, help="likewise for worldmodel.guidance")
     ap.add_argument("--track-guidance", type=float, help="likewise for worldmodel.track_guidance")
+    ap.add_argument("--sample-noise", type=float, help="likewise for worldmodel.sample_noise (0: Euler steps)")
     ap.add_argument("--composite", type=float, help="decode composited onto the real first frame with this change "
                     "threshold (worldmodel.composite, which synthesize reads; the stage's own figures never are)")
     ap.add_argument("--recorded-track", action="store_true", help="a model with a gripper track follows each "
@@ -184,15 +185,16 @@ def main() -> None:
     steps = args.sample_steps or w.sample_steps
     guidance = w.guidance if args.guidance is None else args.guidance
     track_guidance = w.track_guidance if args.track_guidance is None else args.track_guidance
+    noise = (w.sample_noise or 0.0) if args.sample_noise is None else args.sample_noise
     composite = args.composite if args.composite is not None else w.composite
-    own_sampling = (steps, guidance, track_guidance, composite, args.on, per_task, args.recorded_track,
-                    args.seed_start) == (w.sample_steps, w.guidance, w.track_guidance, None, "heldout",
-                                         w.heldout_per_task, False, None)
+    own_sampling = (steps, guidance, track_guidance, noise, composite, args.on, per_task, args.recorded_track,
+                    args.seed_start) == (w.sample_steps, w.guidance, w.track_guidance, w.sample_noise or 0.0, None,
+                                         "heldout", w.heldout_per_task, False, None)
     start = time.time()
     base = PretrainVideo(dirs["pretrain_video"]).load(pre.vision_hash)
     summary, _ = evaluate_heldout({"finetuned": model, "base": base}, pre.vision, held,
                                   w.eval_keyframes, w.stride, steps, guidance, c.seed, composite,
-                                  recorded_track=args.recorded_track, track_guidance=track_guidance)
+                                  recorded_track=args.recorded_track, track_guidance=track_guidance, noise=noise)
     ceiling = reconstruction_ceiling(pre.vision, held, w.eval_keyframes, w.stride)
     oracle = oracle_ceiling(held, w.eval_keyframes, w.stride, c.sim.image_size, c.sim.max_steps)
     recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
@@ -205,7 +207,8 @@ def main() -> None:
         "finetune_video_dir": str(dirs["finetune_video"].relative_to(args.outputs)), "model_hash": model_hash,
         "episodes": args.on, "heldout_episodes": len(held),
         "horizon_s": round(w.eval_keyframes * w.stride / CONTROL_HZ, 2),
-        "sampling": {"steps": steps, "guidance": guidance, "track_guidance": track_guidance, "composite": composite,
+        "sampling": {"steps": steps, "guidance": guidance, "track_guidance": track_guidance, "noise": noise,
+                     "composite": composite,
                      "recorded_track": args.recorded_track, "the_stage's_own": own_sampling},
         "gripper_found_share": {n: s["gripper_found_share"] for n, s in summary.items()},
         "gripper_located_share": {n: s["gripper_located_share"] for n, s in summary.items()},

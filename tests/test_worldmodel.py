@@ -393,6 +393,15 @@ def test_video_quality_on_more_heldout_episodes_and_two_models_paired(smoke_synt
     for model in ("finetuned", "base", "copy_first_frame"):
         assert q["gripper_located_per_episode"][model][:n] == fm["heldout"][model]["gripper_located_per_episode"]
     assert q["located_vs_base"]["tasks"] == n and q["sampling"]["the_stage's_own"] is False
+    # a sampling setting the stage was not run with reaches the sampler: stochastic steps move the fine-tuned
+    # model's figures, never the copy-first-frame row's
+    noisy = outputs.parent / "vq_noise.json"
+    subprocess.run([sys.executable, str(bench / "video_quality.py"), "--outputs", str(outputs), "--profile", "smoke",
+                    "--regime", "100", "--sample-noise", "1", "--out", str(noisy)], check=True, capture_output=True)
+    nq = json.loads(noisy.read_text())
+    assert nq["sampling"]["noise"] == 1.0 and nq["sampling"]["the_stage's_own"] is False
+    assert nq["heldout"]["copy_first_frame"]["psnr"] == fm["heldout"]["copy_first_frame"]["psnr"]
+    assert nq["heldout"]["finetuned"]["psnr"] != fm["heldout"]["finetuned"]["psnr"]
 
     def compare(*args: str) -> dict:
         subprocess.run([sys.executable, str(bench / "video_paired.py"), *args, "--out", str(paired)], check=True,
