@@ -5,7 +5,7 @@ world-model quality gates read:
 - gripper presence: of the agentview keyframes whose real frame shows the gripper, the share where the
   generated one does too (found), and shows it within one latent cell of the real one (located);
 - moving-pixel PSNR and whole-frame SSIM at the last horizon (2.4 s at the quick profile), fine-tuned against
-  copy-first-frame;
+  copy-first-frame (both views; `per_view` gives each alone);
 - the swap test's own-instruction score and margin, as the stage recorded them;
 - the same figures for V's reconstruction of the real keyframes (decode(encode(real))): what a video model
   whose latents were perfect would score, i.e. how much of the gap is V's and how much the video model's;
@@ -74,9 +74,11 @@ def _scores(pairs, keyframes: int) -> dict:
     per: dict[str, list[list[float]]] = {}
     grip: dict[str, list[np.ndarray]] = {"found": [], "located": []}
     for pred, real in pairs:
-        for v in range(2):
+        for v, cam in enumerate(CAMERAS):
             for key, values in horizon_metrics(pred[None, :, v], real[None, :, v]).items():
-                per.setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
+                padded = values + [np.nan] * (keyframes - len(values))
+                per.setdefault(key, []).append(padded)
+                per.setdefault(f"{key}_{cam}", []).append(padded)
         agree = gripper_agreement(gripper_centroids(to_uint8(pred[1:, 0])), gripper_centroids(to_uint8(real[1:, 0])))
         for key, vals in agree.items():
             grip[key].append(vals)
@@ -86,10 +88,17 @@ def _scores(pairs, keyframes: int) -> dict:
     return out
 
 
+def _per_view(scores: dict) -> dict:
+    """Last-horizon moving-pixel PSNR and SSIM of each view alone (the gates average both)."""
+    return {cam: {"psnr_moving_last": scores[f"psnr_moving_{cam}"][-1], "ssim_last": scores[f"ssim_{cam}"][-1]}
+            for cam in CAMERAS}
+
+
 def _headline(scores: dict) -> dict:
-    """The gate figures of a `_scores` result: last-horizon SSIM and moving-pixel PSNR, gripper shares."""
+    """The gate figures of a `_scores` result: last-horizon SSIM and moving-pixel PSNR (both views, and each
+    alone), gripper shares."""
     return {"ssim_last": scores["ssim"][-1], "psnr_moving_last": scores["psnr_moving"][-1],
-            "gripper_found_share": scores["gripper_found_share"],
+            "per_view": _per_view(scores), "gripper_found_share": scores["gripper_found_share"],
             "gripper_located_share": scores["gripper_located_share"]}
 
 
@@ -218,6 +227,7 @@ def main() -> None:
         "psnr_moving_finetuned_minus_copy": round(ft["psnr_moving"][-1] - copy["psnr_moving"][-1], 3),
         "ssim_last": {n: s["ssim"][-1] for n, s in summary.items()},
         "ssim_finetuned_minus_copy": round(ft["ssim"][-1] - copy["ssim"][-1], 3),
+        "per_view": {n: _per_view(s) for n, s in summary.items()},
         "swap_own_instruction_score": swap.get("own_instruction_score"), "swap_margin": swap.get("instruction_margin"),
         "recomputed_equals_recorded": {k: summary["finetuned"][k] == recorded["heldout"]["finetuned"][k]
                                        for k in ("psnr", "ssim", "psnr_moving")} if own_sampling else None,

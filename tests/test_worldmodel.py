@@ -340,6 +340,10 @@ def test_pretrain_finetune_synthesize_chain(smoke_synth):
     fm = json.loads((ft / "metrics.json").read_text())
     assert set(fm["heldout"]) == {"finetuned", "base", "copy_first_frame"}
     assert all(len(v["psnr_moving"]) == len(v["gripper_found"]) == 4 for v in fm["heldout"].values())
+    for v in fm["heldout"].values():  # each view alone; both views' figure is their mean (every episode has both)
+        assert len(v["psnr_moving_wrist"]) == 4
+        for key in ("psnr", "ssim"):  # (a view without moving pixels leaves psnr_moving's mean to the other)
+            assert np.allclose(v[key], (np.array(v[f"{key}_agentview"]) + v[f"{key}_wrist"]) / 2, atol=1e-3)
     assert all(0.0 <= v["gripper_located_share"] <= v["gripper_found_share"] <= 1.0 for v in fm["heldout"].values())
     assert fm["swap_test"]["finetuned"]["pairs"] == fm["heldout_episodes"]  # every target scene has 2+ tasks
     assert 0.0 <= fm["swap_test"]["finetuned"]["own_instruction_score"] <= 1.0

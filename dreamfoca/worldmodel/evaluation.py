@@ -47,6 +47,7 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     its regressor's: how faithfully it draws the gripper where it is told. `track_guidance` weighs a model's
     track in sampling (`VideoModel.sample`; models without one ignore it), `noise` makes its steps stochastic.
 
+    `psnr`, `ssim` and `psnr_moving` average both views; `psnr_agentview`, `ssim_wrist`, ... are one view's.
     `gripper_found` / `gripper_located` (per horizon) and their `_share` (all keyframes) are agentview-only: of
     the keyframes whose real frame shows the gripper (to the grounder), the share where the predicted frame shows
     it too, and shows it where the real one is (`gripper_agreement`). `gripper_located_per_episode` is that share
@@ -81,10 +82,12 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         grip_real += int((~np.isnan(real_grip[:, 0])).sum())
         pad = [np.nan] * (keyframes - k)
         for name, pred in preds.items():
-            for v in range(2):
+            for v, cam in enumerate(CAMERAS):
                 m = horizon_metrics(pred[None, :, v], real[None, :, v])
                 for key, values in m.items():
-                    per_model[name].setdefault(key, []).append(values + [np.nan] * (keyframes - len(values)))
+                    padded = values + [np.nan] * (keyframes - len(values))
+                    per_model[name].setdefault(key, []).append(padded)  # both views
+                    per_model[name].setdefault(f"{key}_{cam}", []).append(padded)  # this view alone
             agree = gripper_agreement(gripper_centroids(to_uint8(pred[1:, 0])), real_grip)
             for key, per_frame in agree.items():
                 grip_counts[name][key] += int(np.nansum(per_frame))
