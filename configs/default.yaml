@@ -64,6 +64,8 @@ worldmodel:            # the video model, in V's latent space
   batch: 32
   pretrain_steps: 6000
   pretrain_lr: 0.001
+  precision: null      # bf16: pretrain_video and finetune_video train under bfloat16 autocast (the weights, gradients
+                       # and optimiser state stay float32; sampling runs in float32); null: float32 throughout
   variant: full        # fine-tuning: full | lora
   lora_rank: 8
   grounding: true      # fine-tuning adds instruction grounding maps (the named objects' boxes in the first frame)

@@ -75,7 +75,7 @@ def train(ctx: StageContext, base: VideoModel, train_eps: list[LatentEpisode], r
                                motion_weight=w.motion_weight or 0.0,
                                extra=play_eps if w.finetune_play_share else None,
                                extra_share=w.finetune_play_share or 0.0,
-                               track_extra=play_eps if w.track_play else None)
+                               track_extra=play_eps if w.track_play else None, precision=w.precision)
     return model, {"losses": losses, "train_loss_before": before, "trainable_params": trainable,
                    "play_episodes": len(play_eps or [])}
 
@@ -148,6 +148,7 @@ register(Rule(
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
           "worldmodel.grounding", "worldmodel.track", "worldmodel.track_play", "worldmodel.motion_weight",
           "worldmodel.finetune_play_share", "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch",
+          "worldmodel.precision",
           "worldmodel.stride", *_SAMPLING_KEYS),
     outputs=("video.pt", "metrics.json", "loss.png", "psnr_moving.png", "heldout_preview.png"),
     measure_keys=_SAMPLING_KEYS,

@@ -33,7 +33,7 @@ def run(ctx: StageContext) -> None:
                                batch=w.batch, lr=w.pretrain_lr, seed=c.seed, log=ctx.logger.info,
                                desc="base video model", track=ctx.tracker.writer("video_base"), device=ctx.device,
                                state_path=ctx.out_dir / "train_state.pt",  # a killed stage resumes here
-                               motion_weight=w.base_motion_weight or 0.0)
+                               motion_weight=w.base_motion_weight or 0.0, precision=w.precision)
     video_hash = save_video_model(ctx.out_dir / "video_base.pt", model, extra={"vision_hash": pre.vision_hash})
     loss_curves({"base video model": losses}, ctx.out_dir / "loss.png", "pretrain_video: base video model")
     write_json_atomic(ctx.out_dir / "metrics.json", {
@@ -49,6 +49,7 @@ register(Rule(
     name="pretrain_video", run=run, needs=("pretrain", "play"), version="1",
     doc="the base video model in V's latent space, trained on play data",
     keys=("seed", *VideoModelConfig.keys(), "worldmodel.batch", "worldmodel.pretrain_steps",
-          "worldmodel.pretrain_lr", "worldmodel.base_grounding", "worldmodel.base_motion_weight"),
+          "worldmodel.pretrain_lr", "worldmodel.base_grounding", "worldmodel.base_motion_weight",
+          "worldmodel.precision"),
     outputs=("video_base.pt", "metrics.json", "loss.png"),
 ))

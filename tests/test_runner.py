@@ -41,6 +41,7 @@ def test_unknown_key_names_the_closest_keys(capsys):
     ("ablate.methods=[baseline,fcoa_imp]", "has unknown ['fcoa_imp'] (did you mean foca_imp?)"),
     ("annotate.prompt_variations=[{source: nope, instruction: x}]", "('nope' is not one"),
     ("worldmodel.track_guidance=0", "worldmodel.track_guidance=0 must be positive, or null"),
+    ("worldmodel.precision=fp16", "worldmodel.precision='fp16' must be one of ['bf16'], or null for float32"),
     ("worldmodel.track_guidance=2", "worldmodel.track=None must be true when worldmodel.track_guidance is set"),
 ])
 def test_bad_values_fail_at_load_before_anything_is_written(tmp_path, capsys, arg, message):

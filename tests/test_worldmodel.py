@@ -22,6 +22,7 @@ from dreamfoca.data.recording import record_episode
 from dreamfoca.pipeline.cli import main, stage_dir
 from dreamfoca.sim.env import TabletopEnv
 from dreamfoca.sim.tasks import SCENES
+from dreamfoca.training import Optimisation
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision, save_vision
 from dreamfoca.vision.train import train_vision
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
@@ -176,6 +177,39 @@ def test_interrupted_v_and_video_model_trainings_end_with_the_uninterrupted_weig
                                  checkpoint_every=3)) == 8
     for (name, a), b in zip(reference.state_dict().items(), resumed.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
+
+
+def test_bf16_video_training_keeps_float32_weights_resumes_exactly_and_learns_what_float32_does(tmp_path):
+    """`worldmodel.precision=bf16` runs the objective under bfloat16 autocast: the weights stay float32 and move
+    away from float32 training's only by rounding (the two loss curves agree to a few percent), a stopped run
+    resumes to the uninterrupted run's weights, and an unknown precision is refused."""
+    cfg = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
+    episodes = [LatentEpisode(torch.randn(6, 2, 4, 8, 8, generator=torch.Generator().manual_seed(i)), "go")
+                for i in range(3)]
+
+    def video_model() -> VideoModel:
+        torch.manual_seed(1)
+        return VideoModel(cfg)
+
+    fp32, bf16 = video_model(), video_model()
+    loss32 = train_video_model(fp32, episodes, steps=30, batch=4, lr=3e-3, seed=3)
+    loss16 = train_video_model(bf16, episodes, steps=30, batch=4, lr=3e-3, seed=3, precision="bf16")
+    assert all(p.dtype == torch.float32 for p in bf16.parameters())
+    assert loss16 != loss32 and not torch.equal(fp32.stem.weight, bf16.stem.weight)
+    assert np.mean(loss16[-10:]) < 0.8 * np.mean(loss16[:5])  # it learns
+    assert abs(np.mean(loss16[-10:]) - np.mean(loss32[-10:])) < 0.05 * np.mean(loss32[-10:])
+
+    state = tmp_path / "train_state.pt"
+    with pytest.raises(_Stop):
+        train_video_model(video_model(), episodes, steps=30, batch=4, lr=3e-3, seed=3, track=_stop_at(10),
+                          state_path=state, checkpoint_every=7, precision="bf16")
+    resumed = video_model()
+    train_video_model(resumed, episodes, steps=30, batch=4, lr=3e-3, seed=3, state_path=state, checkpoint_every=7,
+                      precision="bf16")
+    for (name, a), b in zip(bf16.state_dict().items(), resumed.state_dict().values(), strict=True):
+        assert torch.equal(a, b), name
+    with pytest.raises(ValueError, match="precision 'fp8' is not one of"):
+        Optimisation(steps=1, lr=1e-3, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False, precision="fp8")
 
 
 def test_motion_weights_put_the_moving_cell_on_a_par_with_the_static_ones():

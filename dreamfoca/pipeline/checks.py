@@ -17,6 +17,7 @@ from omegaconf import DictConfig
 from dreamfoca.configuration import check_all
 from dreamfoca.idm import LABELS
 from dreamfoca.tracking import BACKENDS
+from dreamfoca.training import PRECISIONS
 
 Check = Callable[[Any], str | None]
 
@@ -152,6 +153,8 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.attention_heads": lambda v: None if v is None or (isinstance(v, int) and v >= 1)
     else "must be a positive integer (heads), or null for none",
     "worldmodel.track_guidance": positive_or_null,
+    "worldmodel.precision": lambda v: None if v is None or v in PRECISIONS
+    else f"must be one of {sorted(PRECISIONS)}, or null for float32",
     "worldmodel.composite": positive_or_null,
     "worldmodel.sample_noise": lambda v: None if v is None or fraction(v) is None
     else "must be between 0 and 1, or null",

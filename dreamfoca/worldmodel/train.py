@@ -148,7 +148,7 @@ def flow_loss(model: VideoModel, b: VideoBatch, gen: torch.Generator | None = No
     if model.cfg.track:
         track = b.track + TRACK_JITTER * torch.randn(b.track.shape, generator=gen).to(b.track.device)
     text = encode_prompts(model, b.prompts) if text is None else text
-    pred = model(x_tau, tau, b.z0, text, b.sigma, b.grounding, track)
+    pred = model(x_tau, tau, b.z0, text, b.sigma, b.grounding, track).float()  # float32 under autocast too
     if not motion_weight:
         return torch.nn.functional.mse_loss(pred, b.residual)
     w = motion_weights(b.residual, motion_weight)
@@ -185,13 +185,13 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
                       state_path: Path | None = None, checkpoint_every: int = RESUME_EVERY,
                       motion_weight: float = 0.0, extra: list[LatentEpisode] | None = None,
                       extra_share: float = 0.0, track_extra: list[LatentEpisode] | None = None,
-                      track_only: bool = False) -> list[float]:
+                      track_only: bool = False, precision: str | None = None) -> list[float]:
     """Train the video model's trainable parameters in place (flow matching on keyframe residuals, weighted
     toward moving cells by `motion_weight`; `extra_share` of every minibatch from the `extra` episodes; as many
     samples again from `track_extra` for the track regressor alone, see `make_batch`); with `track_only` the
-    track regressor (and the text encoder it reads) alone, on its loss alone. With
-    `state_path` it resumes from (and keeps) a resume state there, written every `checkpoint_every` steps and
-    every `RESUME_SECONDS`."""
+    track regressor (and the text encoder it reads) alone, on its loss alone. `precision`: None (float32) or
+    `bf16` autocast (`Optimisation.precision`). With `state_path` it resumes from (and keeps) a resume state
+    there, written every `checkpoint_every` steps and every `RESUME_SECONDS`."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
 
@@ -202,7 +202,7 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
         return video_objective(model, b, motion_weight)
 
     opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False,
-                       checkpoint_every=checkpoint_every)
+                       checkpoint_every=checkpoint_every, precision=precision)
 
     def batches(r: np.random.Generator):
         return make_batch(episodes, model, batch, r, extra=extra, extra_share=extra_share, track_extra=track_extra)
