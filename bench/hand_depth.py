@@ -44,6 +44,7 @@ from dreamfoca.sim.env import CAMERAS, TabletopEnv
 from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.vision.encoder import to_uint8
 from dreamfoca.worldmodel.grounding import episode_maps
+from dreamfoca.worldmodel.model import Sampling
 from dreamfoca.worldmodel.track import first_gripper
 from dreamfoca.worldmodel.train import rollout
 
@@ -87,7 +88,7 @@ def main() -> None:
     idm, _ = IDMArtifact(dirs["idm"]).load(pre.vision_hash)
     model, _ = FinetunedVideo(dirs["finetune_video"]).load(pre.vision_hash, w.stride)
     model.eval()
-    stride, seed = w.stride, training_seed(c)
+    stride, seed, sampling = w.stride, training_seed(c), Sampling.from_cfg(c)
     start = time.time()
 
     def read(keyframes: torch.Tensor) -> np.ndarray:
@@ -126,9 +127,8 @@ def main() -> None:
                 variants[f"frames_blur{sigma:g}"] = encode({cam: np.stack([gaussian_blur(x, sigma) for x in f])
                                                             for cam, f in frames.items()})
             for key, given in (("rollout", None), ("rollout_recorded_track", recorded)):
-                lat = rollout(model, real[:1], [prompt], keyframes=k, steps=w.sample_steps, guidance=w.guidance,
-                              seed=seed + i, grounding=maps, gripper=grip0, given_track=given,
-                              track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)[0]
+                lat = rollout(model, real[:1], [prompt], keyframes=k, sampling=sampling, seed=seed + i,
+                              grounding=maps, gripper=grip0, given_track=given)[0]
                 variants[key] = generated(lat)
             for key, kf in variants.items():
                 z = read(kf)
@@ -146,9 +146,8 @@ def main() -> None:
             # started mid-episode is not
             ctrack = torch.from_numpy(gripper_centroids(cframes[CAMERAS[0]][1:]))[None]
             lat = rollout(model, encode({cam: f[:1] for cam, f in cframes.items()}), [prompt],
-                          keyframes=model.cfg.keyframes, steps=w.sample_steps, guidance=w.guidance, seed=seed + i,
-                          grounding=maps, gripper=first_gripper(cframes[CAMERAS[0]][:1]), given_track=ctrack,
-                          track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)[0]
+                          keyframes=model.cfg.keyframes, sampling=sampling, seed=seed + i, grounding=maps,
+                          gripper=first_gripper(cframes[CAMERAS[0]][:1]), given_track=ctrack)[0]
             chunk.append((float(read(generated(lat))[args.before]), float(ep.state[bottom, 2])))
         result["sets"][name] = {key: summary(*row) for key, row in rows.items()}
         result["sets"][name]["one_chunk"] = {

@@ -26,7 +26,7 @@ from dreamfoca.atomic import write_json_atomic
 from dreamfoca.pipeline.config import load_config
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig
 from dreamfoca.worldmodel.grounding import CHANNELS
-from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig, with_grounding, with_track
+from dreamfoca.worldmodel.model import Sampling, VideoModel, VideoModelConfig, with_grounding, with_track
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, video_objective
 
 
@@ -73,12 +73,13 @@ def main() -> None:
                     "threads": args.threads, "hidden": cfg.hidden, "K": cfg.keyframes,
                     "grounding_channels": g_ch, "track": cfg.track, "track_guidance": args.track_guidance,
                     "noise": args.noise}
-    rollout(model, z0[:2], prompts[:2], keyframes=cfg.keyframes, steps=2,  # warm-up
+    rollout(model, z0[:2], prompts[:2], keyframes=cfg.keyframes, sampling=Sampling.euler(2),  # warm-up
             grounding=None if maps is None else maps[:2], gripper=None if gripper is None else gripper[:2])
     for g in args.guidance:
         start = time.perf_counter()
-        lat = rollout(model, z0, prompts, keyframes=args.keyframes, steps=args.steps, guidance=g, grounding=maps,
-                      gripper=gripper, track_guidance=args.track_guidance, noise=args.noise)
+        sampling = Sampling(steps=args.steps, guidance=g, track_guidance=args.track_guidance, noise=args.noise)
+        lat = rollout(model, z0, prompts, keyframes=args.keyframes, sampling=sampling, grounding=maps,
+                      gripper=gripper)
         gen_s = time.perf_counter() - start
         start = time.perf_counter()
         for v in range(2):

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import json
 import time
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import _bench
@@ -57,6 +58,7 @@ from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.vision.encoder import to_tensor, to_uint8
 from dreamfoca.worldmodel.evaluation import evaluate_heldout, gripper_agreement
 from dreamfoca.worldmodel.metrics import horizon_metrics
+from dreamfoca.worldmodel.model import Sampling
 from dreamfoca.worldmodel.oracle import oracle_video
 
 
@@ -191,19 +193,19 @@ def main() -> None:
         own = min(per_task, w.heldout_per_task)
         held = heldout_episodes(tasks, own, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps) + \
             heldout_episodes(tasks, per_task - own, w.heldout_seed_start + own, c.sim.image_size, c.sim.max_steps)
-    steps = args.sample_steps or w.sample_steps
-    guidance = w.guidance if args.guidance is None else args.guidance
-    track_guidance = w.track_guidance if args.track_guidance is None else args.track_guidance
-    noise = (w.sample_noise or 0.0) if args.sample_noise is None else args.sample_noise
+    stage_sampling = Sampling.from_cfg(c)
+    given = {"steps": args.sample_steps, "guidance": args.guidance, "track_guidance": args.track_guidance,
+             "noise": args.sample_noise}
+    sampling = replace(stage_sampling, **{k: v for k, v in given.items() if v is not None})
     composite = args.composite if args.composite is not None else w.composite
-    own_sampling = (steps, guidance, track_guidance, noise, composite, args.on, per_task, args.recorded_track,
-                    args.seed_start) == (w.sample_steps, w.guidance, w.track_guidance, w.sample_noise or 0.0, None,
-                                         "heldout", w.heldout_per_task, False, None)
+    own_sampling = sampling == stage_sampling and (composite, args.on, per_task, args.recorded_track,
+                                                   args.seed_start) == (None, "heldout", w.heldout_per_task, False,
+                                                                        None)
     start = time.time()
     base = PretrainVideo(dirs["pretrain_video"]).load(pre.vision_hash)
     summary, _ = evaluate_heldout({"finetuned": model, "base": base}, pre.vision, held,
-                                  w.eval_keyframes, w.stride, steps, guidance, c.seed, composite,
-                                  recorded_track=args.recorded_track, track_guidance=track_guidance, noise=noise)
+                                  w.eval_keyframes, w.stride, sampling, c.seed, composite,
+                                  recorded_track=args.recorded_track)
     ceiling = reconstruction_ceiling(pre.vision, held, w.eval_keyframes, w.stride)
     oracle = oracle_ceiling(held, w.eval_keyframes, w.stride, c.sim.image_size, c.sim.max_steps)
     recorded = json.loads((dirs["finetune_video"] / "metrics.json").read_text())
@@ -216,8 +218,7 @@ def main() -> None:
         "finetune_video_dir": str(dirs["finetune_video"].relative_to(args.outputs)), "model_hash": model_hash,
         "episodes": args.on, "heldout_episodes": len(held),
         "horizon_s": round(w.eval_keyframes * w.stride / CONTROL_HZ, 2),
-        "sampling": {"steps": steps, "guidance": guidance, "track_guidance": track_guidance, "noise": noise,
-                     "composite": composite,
+        "sampling": {**asdict(sampling), "composite": composite,
                      "recorded_track": args.recorded_track, "the_stage's_own": own_sampling},
         "gripper_found_share": {n: s["gripper_found_share"] for n, s in summary.items()},
         "gripper_located_share": {n: s["gripper_located_share"] for n, s in summary.items()},

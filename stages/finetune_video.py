@@ -35,7 +35,7 @@ from dreamfoca.worldmodel.evaluation import (
     track_located,
 )
 from dreamfoca.worldmodel.grounding import CHANNELS
-from dreamfoca.worldmodel.model import VideoModel, with_grounding, with_track
+from dreamfoca.worldmodel.model import Sampling, VideoModel, with_grounding, with_track
 from dreamfoca.worldmodel.train import LatentEpisode, train_video_model, validation_loss
 
 
@@ -106,12 +106,11 @@ def run(ctx: StageContext) -> None:
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
     held_latent = heldout_latents(held, vision)
+    sampling = Sampling.from_cfg(c)
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
-                                         w.stride, w.sample_steps, w.guidance, c.seed,
-                                         track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)
+                                         w.stride, sampling, c.seed)
     critic = Critic(Critic.calibrate([ep.latents for ep in train_eps], w.stride))
-    swap = {name: swap_test(m, vision, held, critic, SWAP_MAX_KEYFRAMES, w.stride, w.sample_steps, w.guidance,
-                            c.seed, track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)
+    swap = {name: swap_test(m, vision, held, critic, SWAP_MAX_KEYFRAMES, w.stride, sampling, c.seed)
             for name, m in (("finetuned", model), ("base", base))}
     horizon_s = [round((k + 1) * w.stride / CONTROL_HZ, 2) for k in range(w.eval_keyframes)]
     metric_lines({n: s["psnr_moving"] for n, s in summary.items()}, horizon_s, ctx.out_dir / "psnr_moving.png",
@@ -138,8 +137,7 @@ def run(ctx: StageContext) -> None:
 
 
 # the held-out figures and the swap test sample the model; a new sampling setting re-measures the same weights
-_SAMPLING_KEYS = ("worldmodel.sample_steps", "worldmodel.sample_noise", "worldmodel.guidance",
-                  "worldmodel.track_guidance", "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start",
+_SAMPLING_KEYS = (*Sampling.keys(), "worldmodel.heldout_per_task", "worldmodel.heldout_seed_start",
                   "worldmodel.eval_keyframes")
 
 register(Rule(

@@ -37,6 +37,7 @@ from dreamfoca.worldmodel.critic import Critic
 from dreamfoca.worldmodel.data import encoded_dataset, first_frames
 from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import instruction_maps
+from dreamfoca.worldmodel.model import Sampling
 from dreamfoca.worldmodel.oracle import oracle_video
 from dreamfoca.worldmodel.track import first_gripper
 from dreamfoca.worldmodel.train import rollout
@@ -126,7 +127,7 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
     s, w = ctx.cfg.synth, ctx.cfg.worldmodel
     model, model_hash = FinetunedVideo(ctx.inputs["finetune_video"]).load(pre.vision_hash, w.stride)
     model.to(ctx.device)
-    vision, stride = pre.vision, w.stride
+    vision, stride, sampling = pre.vision, w.stride, Sampling.from_cfg(ctx.cfg)
 
     def horizon(j: dict) -> int:
         length = len(latents[j["source_episode"]])
@@ -161,9 +162,8 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
     bar = tqdm(total=len(missing), desc="synthesize")
     for k, batch in batches:
         z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
-        lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, steps=w.sample_steps,
-                      guidance=w.guidance, seed=batch[0]["seed"], grounding=grounding(batch), gripper=gripper(batch),
-                      track_guidance=w.track_guidance, noise=w.sample_noise or 0.0)
+        lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, sampling=sampling, seed=batch[0]["seed"],
+                      grounding=grounding(batch), gripper=gripper(batch))
         for j, lj in zip(batch, lat, strict=True):
             if j["id"] in missing:
                 frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))
@@ -275,8 +275,7 @@ def _needs(cfg) -> tuple[str, ...]:
 
 
 # how the video model is sampled and its frames decoded: the simulator's videos read none of it
-SAMPLING_KEYS = ("worldmodel.sample_steps", "worldmodel.sample_noise", "worldmodel.guidance",
-                 "worldmodel.track_guidance", "worldmodel.composite")
+SAMPLING_KEYS = (*Sampling.keys(), "worldmodel.composite")
 
 
 def _sampling_keys(cfg) -> tuple[str, ...]:

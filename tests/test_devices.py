@@ -20,7 +20,7 @@ from dreamfoca.policy.losses import policy_losses
 from dreamfoca.policy.model import VLA
 from dreamfoca.vision.encoder import FrozenVision
 from dreamfoca.vision.train import foreground_weight
-from dreamfoca.worldmodel.model import VideoModel
+from dreamfoca.worldmodel.model import Sampling, VideoModel
 from dreamfoca.worldmodel.train import LatentEpisode, flow_loss, make_batch, rollout
 
 META = torch.device("meta")
@@ -109,7 +109,8 @@ def test_the_video_model_trains_and_rolls_out_wherever_it_is():
     loss = flow_loss(model, to_device(batch, META))
     loss.backward()
     assert loss.is_meta
-    out = rollout(model, batch.z0.to(META), ["move 0", "move 1", "move 1", "move 2"], keyframes=3, steps=2)
+    out = rollout(model, batch.z0.to(META), ["move 0", "move 1", "move 1", "move 2"], keyframes=3,
+                  sampling=Sampling.euler(2))
     assert out.is_meta and out.shape == (4, 2, 4, 8, 4, 4)
 
 

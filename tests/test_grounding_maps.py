@@ -15,7 +15,7 @@ from dreamfoca.sim.regions import project_points
 from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.grounding import CHANNELS, box_coverage, goal_maps, instruction_maps, region_box
-from dreamfoca.worldmodel.model import VideoModel, with_grounding
+from dreamfoca.worldmodel.model import Sampling, VideoModel, with_grounding
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, train_video_model
 
 TINY = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
@@ -102,7 +102,7 @@ def test_with_grounding_starts_exactly_at_the_base_model(tmp_path):
     with pytest.raises(ValueError, match="already reads"):
         with_grounding(grounded, CHANNELS)
     with pytest.raises(ValueError, match="pass rollout"):
-        rollout(grounded, z0[:1], ["go"], keyframes=2, steps=2)
+        rollout(grounded, z0[:1], ["go"], keyframes=2, sampling=Sampling.euler(2))
 
 
 def test_make_batch_drops_grounding_with_the_text():
@@ -136,7 +136,8 @@ def test_fine_tuning_learns_to_follow_the_grounding_maps():
         episodes.append(LatentEpisode(torch.stack([z0, z0 + step, z0 + 2 * step]), "move it", maps))
     train_video_model(model, episodes, steps=400, batch=16, lr=3e-3, seed=0, desc="grounded")
     for name, (maps, step) in futures.items():
-        out = rollout(model, z0[None], ["move it"], keyframes=1, steps=10, seed=1, grounding=maps[None])[0]
+        out = rollout(model, z0[None], ["move it"], keyframes=1, sampling=Sampling.euler(10), seed=1,
+                      grounding=maps[None])[0]
         other = [s for k, (_, s) in futures.items() if k != name][0]
         err = (out[:, 1] - step).abs().sum()
         assert err < 0.25 * step.abs().sum(), (name, float(err))

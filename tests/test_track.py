@@ -13,7 +13,7 @@ from _configs import video_cfg
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.evaluation import track_located
 from dreamfoca.worldmodel.grounding import CHANNELS
-from dreamfoca.worldmodel.model import VideoModel, with_grounding, with_track
+from dreamfoca.worldmodel.model import Sampling, VideoModel, with_grounding, with_track
 from dreamfoca.worldmodel.track import track_loss, track_maps
 from dreamfoca.worldmodel.train import LatentEpisode, flow_loss, make_batch, rollout, train_video_model, video_objective
 
@@ -80,7 +80,7 @@ def test_with_track_starts_exactly_at_the_base_model(tmp_path):
     with pytest.raises(ValueError, match="before the gripper track"):
         with_grounding(with_track(VideoModel(TINY)), CHANNELS)
     with pytest.raises(ValueError, match="pass rollout"):
-        rollout(tracked, z0[:1], ["go"], keyframes=2, steps=2, grounding=maps[:1])
+        rollout(tracked, z0[:1], ["go"], keyframes=2, sampling=Sampling.euler(2), grounding=maps[:1])
     with pytest.raises(ValueError, match="no gripper centroids"):
         make_batch([LatentEpisode(torch.zeros(3, 2, 4, 8, 8), "go", maps[0])], tracked, 4, np.random.default_rng(0))
 
@@ -99,14 +99,15 @@ def test_the_video_model_draws_the_gripper_where_the_track_puts_it():
     z0 = episodes[0].latents[:1]
     for cols in paths.values():
         track = torch.tensor([[centre(c) for c in cols[1:3]]])
-        out = model.sample(z0, ["move it"], steps=10, generator=torch.Generator().manual_seed(1), track=track)[0]
+        out = model.sample(z0, ["move it"], Sampling.euler(10), generator=torch.Generator().manual_seed(1),
+                           track=track)[0]
         assert drawn_column(out.transpose(0, 1)) == cols[1:3]
         # a given (recorded) track replaces the regressor's in a rollout, chunk after chunk
         given = torch.tensor([[centre(c) for c in cols[1:]]])
-        out = rollout(model, z0, ["move it"], keyframes=4, steps=10, seed=1, given_track=given)[0]
+        out = rollout(model, z0, ["move it"], keyframes=4, sampling=Sampling.euler(10), seed=1, given_track=given)[0]
         assert drawn_column(out.transpose(0, 1)[1:]) == cols[1:]
     with pytest.raises(ValueError, match=">= 4 keyframes"):
-        rollout(model, z0, ["move it"], keyframes=4, steps=2, given_track=given[:, :3])
+        rollout(model, z0, ["move it"], keyframes=4, sampling=Sampling.euler(2), given_track=given[:, :3])
 
 
 def test_a_tracked_model_predicts_the_track_and_chains_it_over_chunks():
@@ -121,7 +122,8 @@ def test_a_tracked_model_predicts_the_track_and_chains_it_over_chunks():
     assert track_located(model, episodes) == 1.0
     assert track_located(model, episodes, keyframes=4) == 1.0  # two chained chunks
     for (prompt, cols), ep in zip(paths.items(), episodes, strict=True):
-        out = rollout(model, ep.latents[:1], [prompt], keyframes=4, steps=10, seed=1, gripper=ep.gripper[:1])[0]
+        out = rollout(model, ep.latents[:1], [prompt], keyframes=4, sampling=Sampling.euler(10), seed=1,
+                      gripper=ep.gripper[:1])[0]
         assert drawn_column(out.transpose(0, 1)[1:]) == cols[1:], prompt
 
 
@@ -163,8 +165,8 @@ def test_track_guidance_weighs_the_track_against_a_branch_without_it():
 
     def one_step(tg: float | None) -> torch.Tensor:
         gen = torch.Generator().manual_seed(3)
-        return model.sample(z0, ["move it"], steps=1, guidance=2.0, generator=gen, track=track,
-                            track_guidance=tg)
+        sampling = replace(Sampling.euler(1, guidance=2.0), track_guidance=tg)
+        return model.sample(z0, ["move it"], sampling, generator=gen, track=track)
 
     # a fresh track's stem weights are zero: no branch differs, whatever the weight
     torch.testing.assert_close(one_step(3.0), one_step(None))
@@ -182,8 +184,9 @@ def test_track_guidance_weighs_the_track_against_a_branch_without_it():
 
     def on_track(tg: float | None) -> float:
         """Mean agentview channel 0 on the track's cells minus the rest of the row, over the chunk."""
-        out = model.sample(z0, ["move it"], steps=10, generator=torch.Generator().manual_seed(1), track=track,
-                           track_guidance=tg)[0, 0, :, 0, ROW]  # (K, columns)
+        sampling = replace(Sampling.euler(10), track_guidance=tg)
+        out = model.sample(z0, ["move it"], sampling, generator=torch.Generator().manual_seed(1),
+                           track=track)[0, 0, :, 0, ROW]  # (K, columns)
         cols = paths["left"][1:3]
         mask = torch.zeros_like(out, dtype=torch.bool)
         mask[torch.arange(2), torch.tensor(cols)] = True

@@ -28,7 +28,7 @@ from dreamfoca.vision.train import train_vision
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
-from dreamfoca.worldmodel.model import VideoModel
+from dreamfoca.worldmodel.model import Sampling, VideoModel
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, motion_weights, rollout, train_video_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,7 +65,7 @@ def test_flow_matching_recovers_text_conditioned_targets():
         episodes.append(LatentEpisode(frames, prompt))
     train_video_model(model, episodes, steps=400, batch=16, lr=3e-3, seed=0, desc="toy")
     for prompt, p in pattern.items():
-        out = rollout(model, z0[None], [prompt], keyframes=2, steps=10, seed=1)[0]  # (2, 3, 4, 8, 8)
+        out = rollout(model, z0[None], [prompt], keyframes=2, sampling=Sampling.euler(10), seed=1)[0]  # (2, 3, 4, 8, 8)
         target = torch.stack([z0, z0 + p, z0 + 2 * p]).transpose(0, 1)
         err = (out[:, 1] - target[:, 1]).abs().mean()
         other = [q for k, q in pattern.items() if k != prompt][0]
@@ -83,9 +83,8 @@ def test_stochastic_sampling_lands_on_the_prediction_and_is_seeded():
     z0 = torch.randn(1, 2, 4, 8, 8)
 
     def sample(noise: float | None, steps: int = 6) -> torch.Tensor:
-        kwargs = {} if noise is None else {"noise": noise}
-        return model.sample(z0, ["go"], steps=steps, guidance=2.0, generator=torch.Generator().manual_seed(5),
-                            **kwargs)
+        sampling = Sampling(steps=steps, guidance=2.0, track_guidance=None, noise=noise)
+        return model.sample(z0, ["go"], sampling, generator=torch.Generator().manual_seed(5))
 
     assert torch.equal(sample(0.0), sample(None))
     assert torch.equal(sample(1.0), sample(1.0))

@@ -19,7 +19,7 @@ from dreamfoca.worldmodel.critic import Critic
 from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
-from dreamfoca.worldmodel.model import VideoModel
+from dreamfoca.worldmodel.model import Sampling, VideoModel
 from dreamfoca.worldmodel.track import first_gripper
 from dreamfoca.worldmodel.train import LatentEpisode, rollout
 
@@ -38,14 +38,13 @@ def gripper_agreement(p: np.ndarray, r: np.ndarray) -> dict[str, np.ndarray]:
 
 @torch.no_grad()
 def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episodes, keyframes: int, stride: int,
-                     steps: int, guidance: float, seed: int, composite: float | None = None,
-                     recorded_track: bool = False, track_guidance: float | None = None,
-                     noise: float = 0.0) -> tuple[dict, dict]:
+                     sampling: Sampling, seed: int, composite: float | None = None,
+                     recorded_track: bool = False) -> tuple[dict, dict]:
     """Per model: metrics per horizon averaged over episodes and views; plus decoded videos of episode 0
     (composited onto the real first frame with a `composite` threshold, see `decoding`). With `recorded_track`
     a model with a track follows the episode's recorded one (its real keyframes' gripper centroids) instead of
-    its regressor's: how faithfully it draws the gripper where it is told. `track_guidance` weighs a model's
-    track in sampling (`VideoModel.sample`; models without one ignore it), `noise` makes its steps stochastic.
+    its regressor's: how faithfully it draws the gripper where it is told. Every model samples as `sampling`
+    says (`VideoModel.sample`; a model without a track ignores its track guidance).
 
     `psnr`, `ssim` and `psnr_moving` average both views; `psnr_agentview`, `ssim_wrist`, ... are one view's.
     `gripper_found` / `gripper_located` (per horizon) and their `_share` (all keyframes) are agentview-only: of
@@ -73,9 +72,8 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         real_grip = gripper_centroids(to_uint8(real[1:, 0]))  # once per episode, for every model
         for name, model in models.items():
             given = torch.from_numpy(real_grip)[None] if recorded_track and model.cfg.track else None
-            lat = rollout(model, z0, [prompt], keyframes=k, steps=steps, guidance=guidance, seed=seed + i,
-                          grounding=maps, gripper=gripper, given_track=given, track_guidance=track_guidance,
-                          noise=noise)[0]
+            lat = rollout(model, z0, [prompt], keyframes=k, sampling=sampling, seed=seed + i, grounding=maps,
+                          gripper=gripper, given_track=given)[0]
             decoded = torch.stack([decode_rollout(vision, lat[v], real[0, v], composite) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
@@ -159,8 +157,7 @@ def swap_alternative(task_name: str) -> str | None:
 
 @torch.no_grad()
 def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic, keyframes: int, stride: int,
-              steps: int, guidance: float, seed: int, composite: float | None = None,
-              track_guidance: float | None = None, noise: float = 0.0) -> dict:
+              sampling: Sampling, seed: int, composite: float | None = None) -> dict:
     """Same real first frame, own vs another instruction: do the videos differ and follow their own text?
 
     Each video is judged on both instructions; `instruction_margin` is the mean, over both videos of every
@@ -179,8 +176,8 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
         for name, instruction in (("own", ep.instruction), ("alt", alt)):
             text = prompt if name == "own" else conditioning_prompt(alt, sections)
             maps = episode_maps(ep, instruction, z0.shape[-1])[None]
-            lat = rollout(model, z0, [text], keyframes=horizon, steps=steps, guidance=guidance, seed=seed + i,
-                          grounding=maps, gripper=gripper, track_guidance=track_guidance, noise=noise)[0]
+            lat = rollout(model, z0, [text], keyframes=horizon, sampling=sampling, seed=seed + i, grounding=maps,
+                          gripper=gripper)[0]
             videos[name] = to_uint8(decode_rollout(vision, lat[0], real0[0, 0], composite))
         own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
         alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))

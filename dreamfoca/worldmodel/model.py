@@ -63,6 +63,31 @@ class VideoModelConfig(FromConfig):
                              f"worldmodel.hidden={self.hidden}")
 
 
+@dataclass(frozen=True, kw_only=True)
+class Sampling(FromConfig):
+    """How `VideoModel.sample` draws a chunk (all worldmodel.*). steps (sample_steps): Euler steps from noise to
+    the residual. guidance: the classifier-free guidance weight on the instruction (text and grounding maps
+    against neither; 1 = off). track_guidance: the same weight on the gripper track, against a branch without it
+    (one more model call per step); None: the track is an ordinary input. noise (sample_noise): eta in [0, 1],
+    the share of fresh noise each step draws; 0 (null in the YAML): the Euler step itself."""
+
+    YAML: ClassVar[dict[str, str]] = {"steps": "worldmodel.sample_steps", "guidance": "worldmodel.guidance",
+                                      "track_guidance": "worldmodel.track_guidance", "noise": "worldmodel.sample_noise"}
+
+    steps: int
+    guidance: float
+    track_guidance: float | None
+    noise: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "noise", float(self.noise or 0.0))  # null in the YAML: the Euler step
+
+    @classmethod
+    def euler(cls, steps: int, guidance: float = 1.0) -> Sampling:
+        """Deterministic Euler steps without track guidance (and without any guidance unless given)."""
+        return cls(steps=steps, guidance=guidance, track_guidance=None, noise=0.0)
+
+
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
     half = dim // 2
     freqs = torch.exp(-math.log(1000.0) * torch.arange(half, dtype=torch.float32, device=t.device) / half)
@@ -216,21 +241,23 @@ class VideoModel(nn.Module):
         return self.head(hid).reshape(b, views, k, c, h, w)
 
     @torch.no_grad()
-    def sample(self, z0: torch.Tensor, prompts: list[str], steps: int = 8, guidance: float = 1.0,
+    def sample(self, z0: torch.Tensor, prompts: list[str], sampling: Sampling,
                generator: torch.Generator | None = None, grounding: torch.Tensor | None = None,
-               track: torch.Tensor | None = None, track_guidance: float | None = None,
-               noise: float = 0.0) -> torch.Tensor:
-        """Euler integration of the flow from noise to a residual chunk; returns absolute latents (B,2,K,C,h,w).
-        `noise` (eta in [0, 1]) makes each step stochastic: the next point is tau' x-hat + (1 - tau') n, where n
-        mixes fresh noise (share eta) with the noise the current point implies (the rest, sqrt(1 - eta^2)); 0 is the
-        Euler step itself. Fresh noise lets each step correct where the previous x-hat averaged over outcomes.
-        `guidance` weighs the instruction (text and grounding against none); `track` (B, K, 2) conditions both of
-        its branches alike (it is where the gripper is, not the text). `track_guidance` weighs the track the same
-        way, against a third branch without it: the prediction is uncond + guidance (cond - uncond) +
-        (track_guidance - 1)(cond - no track); None or 1 costs nothing and leaves the track an ordinary input.
-        Runs on z0's device; the noise comes from the CPU `generator`, the same on every device."""
+               track: torch.Tensor | None = None) -> torch.Tensor:
+        """Integration of the flow from noise to a residual chunk in `sampling.steps` steps; returns absolute
+        latents (B, 2, K, C, h, w). `sampling.noise` (eta in [0, 1]) makes each step stochastic: the next point is
+        tau' x-hat + (1 - tau') n, where n mixes fresh noise (share eta) with the noise the current point implies
+        (the rest, sqrt(1 - eta^2)); 0 is the Euler step itself. Fresh noise lets each step correct where the
+        previous x-hat averaged over outcomes. `sampling.guidance` weighs the instruction (text and grounding
+        against none); `track` (B, K, 2) conditions both of its branches alike (it is where the gripper is, not the
+        text). `sampling.track_guidance` weighs the track the same way, against a third branch without it: the
+        prediction is uncond + guidance (cond - uncond) + (track_guidance - 1)(cond - no track); None or 1 costs
+        nothing and leaves the track an ordinary input. Runs on z0's device; the noise comes from the CPU
+        `generator`, the same on every device."""
         b, device = z0.shape[0], z0.device
         cfg = self.cfg
+        steps, guidance, track_guidance, noise = sampling.steps, sampling.guidance, sampling.track_guidance, \
+            sampling.noise
         x = torch.randn(b, 2, cfg.keyframes, cfg.latent_channels, cfg.grid, cfg.grid, generator=generator).to(device)
         text = self.text_embedding(prompts, b)
         null = self.text_embedding(None, b)

@@ -12,7 +12,7 @@ import torch
 
 from dreamfoca.tracking import Track
 from dreamfoca.training import RESUME_EVERY, Optimisation, fit
-from dreamfoca.worldmodel.model import VideoModel
+from dreamfoca.worldmodel.model import Sampling, VideoModel
 from dreamfoca.worldmodel.track import TRACK_JITTER, track_loss
 
 
@@ -224,10 +224,9 @@ def validation_loss(model: VideoModel, episodes: list[LatentEpisode], batches: i
 
 
 @torch.no_grad()
-def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: int, steps: int = 8,
-            guidance: float = 1.0, seed: int = 0, grounding: torch.Tensor | None = None,
-            gripper: torch.Tensor | None = None, given_track: torch.Tensor | None = None,
-            track_guidance: float | None = None, noise: float = 0.0) -> torch.Tensor:
+def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: int, sampling: Sampling,
+            seed: int = 0, grounding: torch.Tensor | None = None, gripper: torch.Tensor | None = None,
+            given_track: torch.Tensor | None = None) -> torch.Tensor:
     """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first.
 
     `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. `gripper` (B, 2): the
@@ -235,9 +234,8 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     each chunk's track is predicted from the first frame and where the previous one ended, unless `given_track`
     (B, >= keyframes, 2) gives every future keyframe's centroid (a recorded track: how faithfully the model draws
     the gripper where it is told, apart from where the regressor would put it; held at its last point past its
-    end). `track_guidance` weighs the track in every chunk's sampling and `noise` makes its steps stochastic
-    (`VideoModel.sample`). Computed on the model's device, returned on z0's; the noise comes from a CPU
-    generator, the same on every device."""
+    end). Every chunk is drawn as `sampling` says (`VideoModel.sample`). Computed on the model's device,
+    returned on z0's; the noise comes from a CPU generator, the same on every device."""
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
     if model.cfg.track and gripper is None and given_track is None:
@@ -262,8 +260,7 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
             elapsed = torch.full((z0.shape[0],), float(have * model.cfg.stride), device=device)
             track = model.predict_track(z0, text, grounding, point, elapsed)
             point = track[:, -1]
-        chunk = model.sample(current, prompts, steps=steps, guidance=guidance, generator=gen, grounding=grounding,
-                             track=track, track_guidance=track_guidance, noise=noise)
+        chunk = model.sample(current, prompts, sampling, generator=gen, grounding=grounding, track=track)
         frames.append(chunk)
         have += chunk.shape[2]
         current = chunk[:, :, -1]
