@@ -35,7 +35,6 @@ from dreamfoca.annotate.grounded import GroundedAnnotator
 from dreamfoca.artifacts import Demos, FinetunedVideo, IDMArtifact, Pretrain
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.frames import gaussian_blur
-from dreamfoca.data.grounder import gripper_centroids
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.recording import record_episode
 from dreamfoca.pipeline.cli import stage_dir
@@ -45,7 +44,7 @@ from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.vision.encoder import to_uint8
 from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.model import Sampling
-from dreamfoca.worldmodel.track import first_gripper
+from dreamfoca.worldmodel.track import track_points
 from dreamfoca.worldmodel.train import rollout
 
 
@@ -120,8 +119,9 @@ def main() -> None:
             frames = {cam: ep.images[cam][idx] for cam in CAMERAS}
             real = encode(frames)
             maps = episode_maps(ep, ep.instruction, real.shape[-1])[None]
-            grip0 = first_gripper(frames[CAMERAS[0]][:1])
-            recorded = torch.from_numpy(gripper_centroids(frames[CAMERAS[0]][1:]))[None]
+            hand = model.cfg.hand  # a hand track starts from, and records, the hand's state too
+            grip0 = track_points(frames[CAMERAS[0]][:1], ep.state[idx[:1]] if hand else None)
+            recorded = track_points(frames[CAMERAS[0]][1:], ep.state[idx[1:]] if hand else None)[None]
             variants = {"frames_real": real}
             for sigma in args.blur:
                 variants[f"frames_blur{sigma:g}"] = encode({cam: np.stack([gaussian_blur(x, sigma) for x in f])
@@ -144,10 +144,11 @@ def main() -> None:
             cframes = {cam: ep.images[cam][cidx] for cam in CAMERAS}
             # the recorded track: the regressor reads the time since the episode's first frame, which a chunk
             # started mid-episode is not
-            ctrack = torch.from_numpy(gripper_centroids(cframes[CAMERAS[0]][1:]))[None]
+            ctrack = track_points(cframes[CAMERAS[0]][1:], ep.state[cidx[1:]] if hand else None)[None]
             lat = rollout(model, encode({cam: f[:1] for cam, f in cframes.items()}), [prompt],
                           keyframes=model.cfg.keyframes, sampling=sampling, seed=seed + i, grounding=maps,
-                          gripper=first_gripper(cframes[CAMERAS[0]][:1]), given_track=ctrack)[0]
+                          gripper=track_points(cframes[CAMERAS[0]][:1], ep.state[cidx[:1]] if hand else None),
+                          given_track=ctrack)[0]
             chunk.append((float(read(generated(lat))[args.before]), float(ep.state[bottom, 2])))
         result["sets"][name] = {key: summary(*row) for key, row in rows.items()}
         result["sets"][name]["one_chunk"] = {

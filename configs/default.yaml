@@ -73,6 +73,9 @@ worldmodel:            # the video model, in V's latent space
                        # episode's declared sub-goals (needs grounding: true); null: fine-tuning adds them
   track: null          # true: fine-tuning adds a gripper-track regressor, and the video model draws the agentview
                        # gripper where its track puts it (worldmodel/track.py); null: the model places it itself
+  track_hand: null     # true (with track): the track also carries the hand's position and finger gap per keyframe
+                       # (observation.state); the regressor predicts them and both views read them, so the wrist
+                       # view, which moves with the hand, is told its height; null: the agentview centroids alone
   track_play: null     # true: the track regressor also learns from the base's play episodes in the regime's scenes
                        # (as many per minibatch as demos; the video model still learns from the demos alone)
   finetune_steps: 3000

@@ -34,12 +34,12 @@ from dreamfoca.sim.instructions import parse_instruction
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS, novel_tasks, novel_variations
 from dreamfoca.vision.encoder import to_tensor, to_uint8
 from dreamfoca.worldmodel.critic import Critic
-from dreamfoca.worldmodel.data import encoded_dataset, first_frames
+from dreamfoca.worldmodel.data import encoded_dataset, first_frames, first_states
 from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import instruction_maps
 from dreamfoca.worldmodel.model import Sampling
 from dreamfoca.worldmodel.oracle import oracle_video
-from dreamfoca.worldmodel.track import first_gripper
+from dreamfoca.worldmodel.track import track_points
 from dreamfoca.worldmodel.train import rollout
 
 
@@ -154,10 +154,13 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
                                              SCENES[TARGET_TASKS[j["source_task"]].scene], model.cfg.grid)
                             for j in batch])
 
+    states = first_states(demos.dataset, sorted({j["source_episode"] for j in todo})) if model.cfg.hand else {}
+
     def gripper(batch: list[dict]) -> torch.Tensor | None:
         if not model.cfg.track:
             return None
-        return first_gripper(np.stack([firsts[j["source_episode"]][CAMERAS[0]] for j in batch]))
+        return track_points(np.stack([firsts[j["source_episode"]][CAMERAS[0]] for j in batch]),
+                            np.stack([states[j["source_episode"]] for j in batch]) if model.cfg.hand else None)
 
     bar = tqdm(total=len(missing), desc="synthesize")
     for k, batch in batches:

@@ -11,10 +11,10 @@ import torch
 from _configs import video_cfg
 
 from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
-from dreamfoca.worldmodel.evaluation import track_located
+from dreamfoca.worldmodel.evaluation import track_hand_height_error, track_located
 from dreamfoca.worldmodel.grounding import CHANNELS
 from dreamfoca.worldmodel.model import Sampling, VideoModel, with_grounding, with_track
-from dreamfoca.worldmodel.track import track_loss, track_maps
+from dreamfoca.worldmodel.track import HAND_SCALE, hand_features, track_dims, track_loss, track_maps
 from dreamfoca.worldmodel.train import LatentEpisode, flow_loss, make_batch, rollout, train_video_model, video_objective
 
 TINY = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
@@ -193,3 +193,53 @@ def test_track_guidance_weighs_the_track_against_a_branch_without_it():
         return float(out[mask].mean() - out[~mask].mean())
 
     assert on_track(2.0) > on_track(None) + 0.15
+
+
+def hand_episode(zs: list[float], prompt: str) -> LatentEpisode:
+    """The toy gripper on one fixed path in the agentview, while the hand's height `zs` (metres) decides the wrist
+    view: its channel 1 is the height in track units everywhere (the wrist camera sees how high the hand is)."""
+    cols = [4, 3, 2, 1, 0]
+    ep = toy_episode(cols, prompt)
+    state = np.array([[0.0, 0.05, z, 0.08] for z in zs], dtype=np.float32)
+    for t, z in enumerate(zs):
+        ep.latents[t, 1, 1] = z * HAND_SCALE
+    return LatentEpisode(ep.latents, prompt, None, torch.cat([ep.gripper, hand_features(state)], dim=-1))
+
+
+def test_a_hand_track_tells_the_wrist_view_the_hands_height():
+    """Two episodes with the same first frame, prompt and agentview path, one descending and one hovering: only
+    the hand's state tells them apart. A hand track's model draws each one's wrist view at its own height, the
+    regressor learns the height from the prompt, and a track of the wrong width is a clear error."""
+    torch.manual_seed(0)
+    base = VideoModel(replace(TINY, track_hidden=16, track_blocks=2))
+    model = with_track(base, hand=True)
+    assert model.cfg.hand and track_dims(True) == 6
+    x, z0 = torch.randn(2, 2, 2, 4, 8, 8), torch.randn(2, 2, 4, 8, 8)
+    tau, sigma, text = torch.rand(2), torch.zeros(2), torch.randn(2, 16)
+    points = torch.rand(2, 2, 6)
+    torch.testing.assert_close(model(x, tau, z0, text, sigma, None, points), base(x, tau, z0, text, sigma))
+    assert model.predict_track(z0, text, None, points[:, 0], torch.zeros(2)).shape == (2, 2, 6)
+    with pytest.raises(ValueError, match="hand needs track"):
+        replace(TINY, hand=True)
+    pred, real = torch.zeros(1, 1, 6), torch.tensor([[[float("nan"), 0.0, 0.3, 0.0, 0.4, 0.0]]])
+    assert float(track_loss(pred, real, torch.tensor([True]))) == pytest.approx(0.25)  # unseen centroid: hand only
+
+    heights = {"go down": [0.20, 0.17, 0.14, 0.11, 0.08], "stay up": [0.20] * 5}
+    same = [hand_episode(zs, "move it") for zs in heights.values()]  # one prompt: only the hand tells them apart
+    train_video_model(model, same, steps=1000, batch=16, lr=3e-3, seed=0, desc="hand")
+    drawn = {}
+    for (name, zs), ep in zip(heights.items(), same, strict=True):
+        out = rollout(model, ep.latents[:1], ["move it"], keyframes=4, sampling=Sampling.euler(10), seed=1,
+                      given_track=ep.gripper[None, 1:])[0]
+        drawn[name] = out[1, 1:, 1].mean(dim=(-2, -1))  # the wrist view's channel 1 per keyframe
+        torch.testing.assert_close(drawn[name], torch.tensor(zs[1:]) * HAND_SCALE, atol=0.1, rtol=0)
+        assert drawn_column(out.transpose(0, 1)[1:]) == [3, 2, 1, 0]  # the agentview follows the centroids
+    assert float(drawn["stay up"][-1] - drawn["go down"][-1]) > 0.45  # 0.6 apart in the recorded states
+    # told apart by their prompts, the regressor predicts each one's heights, chunk after chunk
+    named = [hand_episode(zs, prompt) for prompt, zs in heights.items()]
+    assert track_hand_height_error(model, named, keyframes=4) > 1.0  # cm: it never saw these prompts
+    train_video_model(model, named, steps=300, batch=16, lr=3e-3, seed=0, desc="hand track", track_only=True)
+    assert track_hand_height_error(model, named, keyframes=4) < 0.5
+    with pytest.raises(ValueError, match="has 6 numbers per keyframe"):
+        rollout(model, named[0].latents[:1], ["go down"], keyframes=2, sampling=Sampling.euler(2),
+                gripper=named[0].gripper[:1, :2])

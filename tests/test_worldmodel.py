@@ -29,6 +29,7 @@ from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.critic import Critic, subgoal_visible_done
 from dreamfoca.worldmodel.metrics import moving_mask, psnr, ssim
 from dreamfoca.worldmodel.model import Sampling, VideoModel
+from dreamfoca.worldmodel.track import HAND_SCALE
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, motion_weights, rollout, train_video_model
 
 REPO = Path(__file__).resolve().parents[1]
@@ -537,6 +538,31 @@ def test_a_tracked_video_model_fine_tunes_and_synthesizes_on_the_same_base(smoke
     capsys.readouterr()
     assert main([*args[:2], "worldmodel.track=sometimes", f"outputs={outputs}"]) == 2  # (YAML reads yes as true)
     assert "worldmodel.track='sometimes' must be true, false or null" in capsys.readouterr().err
+
+
+def test_a_hand_track_fine_tunes_synthesizes_and_reports_its_height_error(smoke_synth):
+    """worldmodel.track_hand=true: the track carries the demos' recorded hand states beside the centroids, the
+    stage records the regressor's held-out hand-height error, and synthesize starts each rollout's track from its
+    source demo's first state."""
+    from dreamfoca.artifacts import Demos
+    from dreamfoca.worldmodel.data import episode_tracks, first_states, state_action_columns
+
+    outputs = smoke_synth
+    args = ["stage=synthesize", "profile=smoke", "worldmodel.track=true", "worldmodel.track_hand=true"]
+    assert main([*args, f"outputs={outputs}"]) == 0
+    ft = stage_dir(args, "finetune_video", outputs)
+    assert ft != stage_dir(args[:3], "finetune_video", outputs)
+    tuned, _ = load_video_model(ft / "video.pt")
+    assert tuned.cfg.track and tuned.cfg.hand and tuned.hand is not None
+    metrics = json.loads((ft / "metrics.json").read_text())
+    assert 0.0 <= metrics["heldout_track_hand_height_error_cm"] < 30.0
+    dataset = Demos(stage_dir(args, "demos", outputs)).dataset
+    tracks, (states, _) = episode_tracks(dataset, outputs / "_cache" / "features", True), state_action_columns(dataset)
+    assert tracks[0].shape == (len(states[0]), 6)
+    np.testing.assert_allclose(tracks[0][:, 2:].numpy(), states[0] * HAND_SCALE, rtol=1e-6)
+    np.testing.assert_array_equal(first_states(dataset, [1])[1], states[1][0])
+    stats = json.loads((stage_dir(args, "synthesize", outputs) / "synth_stats.json").read_text())
+    assert stats["rollouts"] > 0 and stats["video_model_hash"] == metrics["model_hash"]
 
 
 def test_dataset_without_images_is_a_clear_error(tmp_path):

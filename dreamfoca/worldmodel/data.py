@@ -23,6 +23,7 @@ from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import FrozenVision
 from dreamfoca.worldmodel.grounding import goal_maps, instruction_maps
+from dreamfoca.worldmodel.track import hand_features
 from dreamfoca.worldmodel.train import LatentEpisode
 
 
@@ -70,6 +71,16 @@ def gripper_tracks(root: Path, cache_dir: Path) -> list[torch.Tensor]:
     return _cached(cache_dir / f"gripper_{dataset_identity(root)}.pt", make)
 
 
+def episode_tracks(root: Path, cache_dir: Path, hand: bool) -> list[torch.Tensor]:
+    """Per episode, its track in every frame (`track.track_dims`): the gripper's centroid (`gripper_tracks`), with
+    `hand` followed by the recorded hand state (`observation.state`, scaled as `track.hand_features` does)."""
+    centroids = gripper_tracks(root, cache_dir)
+    if not hand:
+        return centroids
+    states, _ = state_action_columns(root)
+    return [torch.cat([c, hand_features(st)], dim=-1) for c, st in zip(centroids, states, strict=True)]
+
+
 def suite_prompts(rows: list[dict], states: list[np.ndarray], actions: list[np.ndarray]) -> list[str]:
     """Conditioning prompts for suite episodes without an annotate stage (play): grounded sections."""
     annotator = GroundedAnnotator()
@@ -97,10 +108,11 @@ def latent_episodes(latents: list[torch.Tensor], prompts: list[str], indices: li
 
 
 def suite_episodes(root: Path, rows: list[dict], vision: FrozenVision, vision_hash: str, cache_dir: Path,
-                   grounded: bool, indices: list[int] | None = None, tracked: bool = False) -> list[LatentEpisode]:
+                   grounded: bool, indices: list[int] | None = None, tracked: bool = False,
+                   hand: bool = False) -> list[LatentEpisode]:
     """A suite's (play's) episodes `indices` (default all) for the video model: V features, grounded prompts,
     with `grounded` each episode's first-frame maps of its task's declared sub-goals (as fine-tuning builds
-    them from an instruction), with `tracked` its gripper centroids (`gripper_tracks`)."""
+    them from an instruction), with `tracked` its track (`episode_tracks`, the hand's states too with `hand`)."""
     latents = encoded_dataset(root, vision, vision_hash, cache_dir)
     idx = list(range(len(latents))) if indices is None else list(indices)
     states, actions = state_action_columns(root)
@@ -111,7 +123,7 @@ def suite_episodes(root: Path, rows: list[dict], vision: FrozenVision, vision_ha
         grid = latents[0].shape[-1]
         firsts = first_frames(root, idx)
         maps = {i: goal_maps(firsts[i], ALL_TASKS[rows[i]["task_name"]].subgoals, grid) for i in idx}
-    tracks = gripper_tracks(root, cache_dir) if tracked else None
+    tracks = episode_tracks(root, cache_dir, hand) if tracked else None
     return [LatentEpisode(latents[i], prompts[i], None if maps is None else maps[i],
                           None if tracks is None else tracks[i]) for i in idx]
 
@@ -124,11 +136,17 @@ def first_frames(root: Path, episodes: list[int]) -> dict[int, dict[str, np.ndar
     return {e: {c: frames[c][slices[e].start] for c in CAMERAS} for e in episodes}
 
 
+def first_states(root: Path, episodes: list[int]) -> dict[int, np.ndarray]:
+    """Each listed episode's recorded state (`observation.state`) in its first frame, where a hand track starts."""
+    states, _ = state_action_columns(root)
+    return {e: states[e][0] for e in episodes}
+
+
 def demo_episodes(root: Path, rows: list[dict], regime: list[int], vision: FrozenVision, vision_hash: str,
-                  cache_dir: Path, grounded: bool, tracked: bool) -> list[LatentEpisode]:
+                  cache_dir: Path, grounded: bool, tracked: bool, hand: bool = False) -> list[LatentEpisode]:
     """The regime's demos (annotated `rows`) for the video model, in `regime`'s order: V features, the training
-    prompt, with `grounded` the instruction's grounding maps of the first frame, with `tracked` the gripper's
-    centroids (`gripper_tracks`)."""
+    prompt, with `grounded` the instruction's grounding maps of the first frame, with `tracked` the track
+    (`episode_tracks`, the hand's states too with `hand`)."""
     latents = encoded_dataset(root, vision, vision_hash, cache_dir)
     prompts = [training_prompt(rows[i]) for i in range(len(latents))]
     maps = None
@@ -136,7 +154,7 @@ def demo_episodes(root: Path, rows: list[dict], regime: list[int], vision: Froze
         firsts = first_frames(root, regime)
         maps = {i: instruction_maps(firsts[i], rows[i]["task"], SCENES[TARGET_TASKS[rows[i]["task_name"]].scene],
                                     latents[0].shape[-1]) for i in regime}
-    return latent_episodes(latents, prompts, regime, maps, gripper_tracks(root, cache_dir) if tracked else None)
+    return latent_episodes(latents, prompts, regime, maps, episode_tracks(root, cache_dir, hand) if tracked else None)
 
 
 def scene_episodes(rows: list[dict], scenes: set[str]) -> list[int]:

@@ -20,7 +20,7 @@ from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import Sampling, VideoModel
-from dreamfoca.worldmodel.track import first_gripper
+from dreamfoca.worldmodel.track import HAND_SCALE, hand_features, track_points
 from dreamfoca.worldmodel.train import LatentEpisode, rollout
 
 LOCATED = 0.125  # a generated gripper is where the real one is within one latent cell (1/8 of the image)
@@ -68,10 +68,15 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         z0 = torch.stack([vision.encode(real[:1, v]) for v in range(2)], dim=1)  # (1, 2, C, h, w)
         preds = {"copy_first_frame": real[:1].expand(k + 1, -1, -1, -1, -1)}
         maps = episode_maps(ep, ep.instruction, z0.shape[-1])[None]
-        gripper = first_gripper(ep.images[CAMERAS[0]][:1])
         real_grip = gripper_centroids(to_uint8(real[1:, 0]))  # once per episode, for every model
         for name, model in models.items():
-            given = torch.from_numpy(real_grip)[None] if recorded_track and model.cfg.track else None
+            hand = model.cfg.hand
+            gripper = track_points(ep.images[CAMERAS[0]][:1], ep.state[:1] if hand else None)
+            given = None
+            if recorded_track and model.cfg.track:
+                given = torch.from_numpy(real_grip)[None]
+                if hand:
+                    given = torch.cat([given, hand_features(ep.state[idx[1:]])[None]], dim=-1)
             lat = rollout(model, z0, [prompt], keyframes=k, sampling=sampling, seed=seed + i, grounding=maps,
                           gripper=gripper, given_track=given)[0]
             decoded = torch.stack([decode_rollout(vision, lat[v], real[0, v], composite) for v in range(2)], dim=1)
@@ -107,14 +112,11 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     return summary, previews
 
 
-@torch.no_grad()
-def track_located(model: VideoModel, episodes: list[LatentEpisode], keyframes: int | None = None) -> float | None:
-    """The track regressor alone, its chunks chained as `rollout` chains them (each from the first frame and the
-    previous chunk's last point): of the first `keyframes` keyframes of each episode (default one chunk; fewer
-    in an episode that ends first) whose real frame shows the gripper, the share where the predicted centroid
-    is within `LOCATED` of the real one; None when no keyframe shows it."""
+def _regressed_tracks(model: VideoModel, episodes: list[LatentEpisode], keyframes: int | None):
+    """Per episode long enough, (predicted, real) tracks of its first `keyframes` keyframes (default one chunk),
+    the regressor's chunks chained as `rollout` chains them (each from the first frame and the previous chunk's
+    last point)."""
     k_chunk, stride = model.cfg.keyframes, model.cfg.stride
-    hits, shown = 0, 0
     for ep in episodes:
         k = min(keyframes or k_chunk, (len(ep.latents) - 1) // stride)
         if k < 1:
@@ -126,22 +128,42 @@ def track_located(model: VideoModel, episodes: list[LatentEpisode], keyframes: i
             elapsed = torch.full((1,), float(len(chunks) * k_chunk * stride))
             chunks.append(model.predict_track(ep.latents[:1], text, grounding, point, elapsed)[0])
             point = chunks[-1][-1:]
-        pred = torch.cat(chunks)[:k]
-        real = ep.gripper[stride * np.arange(1, k + 1)]
+        yield torch.cat(chunks)[:k], ep.gripper[stride * np.arange(1, k + 1)]
+
+
+@torch.no_grad()
+def track_located(model: VideoModel, episodes: list[LatentEpisode], keyframes: int | None = None) -> float | None:
+    """The track regressor alone (`_regressed_tracks`): of the first `keyframes` keyframes of each episode
+    (default one chunk; fewer in an episode that ends first) whose real frame shows the gripper, the share where
+    the predicted centroid is within `LOCATED` of the real one; None when no keyframe shows it."""
+    hits, shown = 0, 0
+    for pred, real in _regressed_tracks(model, episodes, keyframes):
         seen = ~torch.isnan(real[:, 0])
-        hits += int((torch.linalg.norm(pred - real, dim=-1)[seen] <= LOCATED).sum())
+        hits += int((torch.linalg.norm(pred[:, :2] - real[:, :2], dim=-1)[seen] <= LOCATED).sum())
         shown += int(seen.sum())
     return round(hits / shown, 3) if shown else None
 
 
-def heldout_latents(episodes, vision: FrozenVision) -> list[LatentEpisode]:
+@torch.no_grad()
+def track_hand_height_error(model: VideoModel, episodes: list[LatentEpisode],
+                            keyframes: int | None = None) -> float | None:
+    """A hand track's regressor alone (`_regressed_tracks`): the mean absolute error of its hand height over the
+    first `keyframes` keyframes of each episode, in cm; None for a track without the hand."""
+    if not model.cfg.hand:
+        return None
+    errors = [(pred[:, 4] - real[:, 4]).abs() for pred, real in _regressed_tracks(model, episodes, keyframes)]
+    return round(100 * float(torch.cat(errors).mean()) / HAND_SCALE, 2) if errors else None
+
+
+def heldout_latents(episodes, vision: FrozenVision, hand: bool = False) -> list[LatentEpisode]:
     """Recorded (`data.heldout`) episodes as LatentEpisodes: V features of both views, the prompt, the grounding
-    maps of the instruction on the first frame and the gripper's centroids in every frame."""
+    maps of the instruction on the first frame and the track in every frame (the gripper's centroids, with
+    `hand` followed by the hand's recorded states)."""
     out = []
     for ep, prompt, _ in episodes:
         latents = torch.stack([vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)
         out.append(LatentEpisode(latents, prompt, episode_maps(ep, ep.instruction, latents.shape[-1]),
-                                 first_gripper(ep.images[CAMERAS[0]])))
+                                 track_points(ep.images[CAMERAS[0]], ep.state if hand else None)))
     return out
 
 
@@ -171,7 +193,7 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
         scene = SCENES[TARGET_TASKS[ep.task_name].scene]
         real0 = torch.stack([to_tensor(ep.images[c][:1]) for c in CAMERAS], dim=1)
         z0 = torch.stack([vision.encode(real0[:, v]) for v in range(2)], dim=1)
-        gripper = first_gripper(ep.images[CAMERAS[0]][:1])
+        gripper = track_points(ep.images[CAMERAS[0]][:1], ep.state[:1] if model.cfg.hand else None)
         videos = {}
         for name, instruction in (("own", ep.instruction), ("alt", alt)):
             text = prompt if name == "own" else conditioning_prompt(alt, sections)

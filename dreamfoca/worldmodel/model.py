@@ -25,7 +25,7 @@ from torch import nn
 
 from dreamfoca.configuration import FromConfig
 from dreamfoca.worldmodel.text import make_text_encoder
-from dreamfoca.worldmodel.track import GripperTrack, track_maps
+from dreamfoca.worldmodel.track import HAND_DIMS, GripperTrack, track_maps
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -35,7 +35,8 @@ class VideoModelConfig(FromConfig):
     self-attention layer over both views' cells in every block, None for none (all worldmodel.*). The rest are
     constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on every conv (attention layers
     stay frozen), grounding_channels > 0 reads per-view instruction grounding maps as extra input channels, track
-    adds the gripper-track regressor (track_hidden wide, track_blocks deep) and reads its K maps."""
+    adds the gripper-track regressor (track_hidden wide, track_blocks deep) and reads its K maps, hand (with track)
+    extends the track by the hand's state per keyframe (`track.py`), which both views read through FiLM."""
 
     YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
                                       "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
@@ -54,6 +55,7 @@ class VideoModelConfig(FromConfig):
     lora_rank: int = 0
     grounding_channels: int = 0
     track: bool = False
+    hand: bool = False
     track_hidden: int = 64
     track_blocks: int = 4
 
@@ -61,6 +63,8 @@ class VideoModelConfig(FromConfig):
         if self.attention_heads and self.hidden % self.attention_heads:
             raise ValueError(f"worldmodel.attention_heads={self.attention_heads} must divide "
                              f"worldmodel.hidden={self.hidden}")
+        if self.hand and not self.track:
+            raise ValueError("a hand track extends the gripper track: hand needs track")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -168,7 +172,12 @@ class VideoModel(nn.Module):
         self.stem = nn.Conv2d(2 * c + 2 * cfg.grounding_channels + (k if cfg.track else 0) + k * c, hdim, 3,
                               padding=1)
         self.track = GripperTrack(c, cfg.grounding_channels, k, cfg.track_hidden, cfg.track_blocks, cfg.text_dim,
-                                  cfg.grid) if cfg.track else None
+                                  cfg.grid, cfg.hand) if cfg.track else None
+        # the hand states of the K keyframes -> a conditioning offset; zero at first, so adding it changes nothing
+        self.hand = nn.Linear(k * HAND_DIMS, cfg.cond_dim) if cfg.hand else None
+        if self.hand is not None:
+            nn.init.zeros_(self.hand.weight)
+            nn.init.zeros_(self.hand.bias)
         self.blocks = nn.ModuleList([
             FiLMBlock(hdim, cfg.cond_dim,
                       CellAttention(hdim, cfg.attention_heads, 2, cfg.grid) if cfg.attention_heads else None)
@@ -223,17 +232,21 @@ class VideoModel(nn.Module):
                 track: torch.Tensor | None = None) -> torch.Tensor:
         """x_tau (B, 2, K, C, h, w), tau (B,), z0 (B, 2, C, h, w), text (B, D), cond_sigma (B,),
         grounding (B, 2, G, h, w) or None (ignored by a model without grounding channels), track (B, K, 2)
-        agentview gripper centroids or None (read only with cfg.track; NaN or None: no map) -> residual."""
+        agentview gripper centroids or None (read only with cfg.track; NaN or None: no map; with cfg.hand (B, K, 6),
+        the hand states after them) -> residual."""
         b, views, k, c, h, w = x_tau.shape
         other = z0.flip(1)
         maps = self.grounding_input(grounding, b, h, w, x_tau.device)
         if self.cfg.track:
             points = track if track is not None else torch.full((b, k, 2), float("nan"), device=x_tau.device)
-            maps.append(track_maps(points, self.cfg.grid)[:, None].expand(-1, views, -1, -1, -1))
+            maps.append(track_maps(points[..., :2], self.cfg.grid)[:, None].expand(-1, views, -1, -1, -1))
         parts = [z0, other, *maps, x_tau.reshape(b, views, k * c, h, w)]
         inp = torch.cat(parts, dim=2).reshape(b * views, -1, h, w).contiguous(memory_format=torch.channels_last)
         base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
-        cond = self.cond(base).repeat_interleave(views, dim=0)
+        cond = self.cond(base)
+        if self.hand is not None and track is not None:
+            cond = cond + self.hand(track[..., 2:].reshape(b, -1))
+        cond = cond.repeat_interleave(views, dim=0)
         cond = cond + self.view_emb(torch.arange(views, device=x_tau.device).repeat(b))
         hid = self.stem(inp)
         for block in self.blocks:
@@ -309,10 +322,10 @@ def with_grounding(base: VideoModel, channels: int) -> VideoModel:
     return _widened(base, replace(base.cfg, grounding_channels=channels), 2 * c, 2 * channels)
 
 
-def with_track(base: VideoModel) -> VideoModel:
-    """A copy of `base` with a new gripper-track regressor whose K maps both views read (`track.py`); before any
-    training its video prediction is exactly `base`'s."""
+def with_track(base: VideoModel, hand: bool = False) -> VideoModel:
+    """A copy of `base` with a new gripper-track regressor whose K maps both views read (`track.py`), with `hand`
+    a track that also carries the hand's states; before any training its video prediction is exactly `base`'s."""
     if base.cfg.track:
         raise ValueError("the model already follows a gripper track")
     c, g = base.cfg.latent_channels, base.cfg.grounding_channels
-    return _widened(base, replace(base.cfg, track=True), 2 * c + 2 * g, base.cfg.keyframes)
+    return _widened(base, replace(base.cfg, track=True, hand=hand), 2 * c + 2 * g, base.cfg.keyframes)

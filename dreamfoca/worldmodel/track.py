@@ -11,6 +11,12 @@ come from the grounder's centroids of the real future keyframes (teacher forcing
 regressor. A chained chunk's track starts from the last point of the previous one, and the regressor reads
 the real first frame, never a generated one, so its input is the same in training and rollout; the time says
 how far along the task is (descending to a cube and lifting it pass the same points).
+
+With `hand` the track also carries the hand itself per keyframe: its position (x, y, z) and finger gap, the
+recorded `observation.state` scaled by `HAND_SCALE`, after the two centroid coordinates. The 2-D centroid does
+not say how high the hand is, and the wrist camera, which moves with the hand, sees exactly that: the regressor
+predicts the hand's next K states from its current one (as deltas), and the video model reads them as one more
+conditioning vector (FiLM) in both views.
 """
 
 from __future__ import annotations
@@ -25,6 +31,25 @@ TRACK_SIGMA = 0.08  # width of a rasterised centroid's Gaussian, in image units 
 TRACK_JITTER = 0.02  # std of the noise on the real centroids the video model is trained on (the regressor errs)
 OFFSET_RANGE = 0.0625  # the regressor's offset from its soft-argmax, at most half a cell each way
 TIME_FEATURES = 16  # sine and cosine features of the time since the first frame, periods 2 to 2**9 frames
+HAND_DIMS = 4  # the hand's x, y, z and finger gap (observation.state)
+HAND_SCALE = 5.0  # metres -> track units: the hand's workspace then spans about what the image's 0..1 does
+
+
+def track_dims(hand: bool) -> int:
+    """Numbers per keyframe of a track: the agentview centroid (u, v), then with `hand` the scaled hand state."""
+    return 2 + (HAND_DIMS if hand else 0)
+
+
+def hand_features(state: np.ndarray) -> torch.Tensor:
+    """(..., 4) recorded `observation.state` (metres) -> the track's hand part, float32."""
+    return torch.from_numpy(np.asarray(state, dtype=np.float32) * HAND_SCALE)
+
+
+def track_points(agentview: np.ndarray, state: np.ndarray | None = None) -> torch.Tensor:
+    """(B, H, W, 3) uint8 agentview frames and, for a hand track, their (B, 4) recorded states -> (B, 2) or (B, 6)
+    track points: of first frames, where a rollout's track starts; of a recorded episode's frames, its real track."""
+    points = first_gripper(agentview)
+    return points if state is None else torch.cat([points, hand_features(state)], dim=-1)
 
 
 def track_maps(points: torch.Tensor, grid: int) -> torch.Tensor:
@@ -52,31 +77,34 @@ def time_features(frames: torch.Tensor) -> torch.Tensor:
 
 
 class GripperTrack(nn.Module):
-    """The track regressor: (first frame's latents, grounding maps, current centroid, time since the first frame,
-    text embedding) -> (B, K, 2) centroids."""
+    """The track regressor: (first frame's latents, grounding maps, current track point, time since the first
+    frame, text embedding) -> (B, K, 2) centroids, or with `hand` (B, K, 6) centroids and hand states."""
 
     def __init__(self, latent_channels: int, grounding_channels: int, keyframes: int, hidden: int, blocks: int,
-                 text_dim: int, grid: int):
+                 text_dim: int, grid: int, hand: bool = False):
         super().__init__()
         self.keyframes, self.grid = keyframes, grid
+        cond = text_dim + TIME_FEATURES + (HAND_DIMS if hand else 0)
         self.stem = nn.Conv2d(2 * latent_channels + 2 * grounding_channels + 1, hidden, 3, padding=1)
         self.norms = nn.ModuleList([nn.GroupNorm(8, hidden) for _ in range(blocks)])
-        self.films = nn.ModuleList([nn.Linear(text_dim + TIME_FEATURES, 2 * hidden) for _ in range(blocks)])
+        self.films = nn.ModuleList([nn.Linear(cond, 2 * hidden) for _ in range(blocks)])
         self.convs = nn.ModuleList([nn.Conv2d(hidden, hidden, 3, padding=1) for _ in range(blocks)])
         self.logits = nn.Conv2d(hidden, keyframes, 1)
         self.offset = nn.Linear(hidden, 2 * keyframes)
+        self.hand = nn.Linear(hidden, HAND_DIMS * keyframes) if hand else None
 
     def forward(self, first: torch.Tensor, grounding: torch.Tensor | None, gripper: torch.Tensor,
                 elapsed: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
-        """first (B, 2, C, h, w) the episode's first frame, grounding (B, 2, G, h, w) or None, gripper (B, 2) with
-        NaN for unseen, elapsed (B,) frames since the first frame, text (B, D)."""
+        """first (B, 2, C, h, w) the episode's first frame, grounding (B, 2, G, h, w) or None, gripper (B, 2) the
+        current centroid with NaN for unseen (B, 6 with the hand state after it), elapsed (B,) frames since the
+        first frame, text (B, D)."""
         b, _, _, h, w = first.shape
         parts = [first.reshape(b, -1, h, w)]
         if grounding is not None:
             parts.append(grounding.reshape(b, -1, h, w))
-        parts.append(track_maps(gripper[:, None], self.grid))
+        parts.append(track_maps(gripper[:, None, :2], self.grid))
         x = self.stem(torch.cat(parts, dim=1))
-        cond = torch.cat([text, time_features(elapsed)], dim=-1)
+        cond = torch.cat([text, time_features(elapsed), *([gripper[:, 2:]] if self.hand is not None else [])], dim=-1)
         for norm, film, conv in zip(self.norms, self.films, self.convs, strict=True):
             scale, shift = film(cond)[:, :, None, None].chunk(2, dim=1)
             x = x + conv(torch.nn.functional.silu(norm(x) * (1 + scale) + shift))
@@ -84,14 +112,23 @@ class GripperTrack(nn.Module):
         centres = (torch.arange(self.grid, dtype=x.dtype, device=x.device) + 0.5) / self.grid  # the grid is square
         u = (weights.sum(dim=2) * centres).sum(dim=-1)
         v = (weights.sum(dim=3) * centres).sum(dim=-1)
-        offset = torch.tanh(self.offset(x.mean(dim=(2, 3)))).reshape(b, self.keyframes, 2) * OFFSET_RANGE
-        return torch.stack([u, v], dim=-1) + offset
+        pooled = x.mean(dim=(2, 3))
+        offset = torch.tanh(self.offset(pooled)).reshape(b, self.keyframes, 2) * OFFSET_RANGE
+        centroids = torch.stack([u, v], dim=-1) + offset
+        if self.hand is None:
+            return centroids
+        hand = gripper[:, None, 2:] + self.hand(pooled).reshape(b, self.keyframes, HAND_DIMS)  # deltas from now
+        return torch.cat([centroids, hand], dim=-1)
 
 
 def track_loss(pred: torch.Tensor, target: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
     """Mean squared distance of predicted to real centroids (B, K, 2), over the keyframes where the real gripper
-    is seen, of the samples `keep` (B,) marks (those whose prompt was not dropped); 0 when there are none."""
+    is seen, of the samples `keep` (B,) marks (those whose prompt was not dropped); 0 when there are none. A hand
+    track (B, K, 6) adds the squared distance of its hand states over every keyframe of those samples (the state is
+    always recorded)."""
     seen = ~torch.isnan(target[..., 0]) & keep[:, None]
-    if not seen.any():
-        return pred.sum() * 0.0
-    return ((pred - torch.nan_to_num(target)) ** 2).sum(dim=-1)[seen].mean()
+    loss = ((pred[..., :2] - torch.nan_to_num(target[..., :2])) ** 2).sum(dim=-1)[seen].mean() if seen.any() \
+        else pred.sum() * 0.0
+    if target.shape[-1] > 2 and keep.any():
+        loss = loss + ((pred[..., 2:] - target[..., 2:]) ** 2).sum(dim=-1)[keep].mean()
+    return loss

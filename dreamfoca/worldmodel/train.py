@@ -13,7 +13,7 @@ import torch
 from dreamfoca.tracking import Track
 from dreamfoca.training import RESUME_EVERY, Optimisation, fit
 from dreamfoca.worldmodel.model import Sampling, VideoModel
-from dreamfoca.worldmodel.track import TRACK_JITTER, track_loss
+from dreamfoca.worldmodel.track import TRACK_JITTER, track_dims, track_loss
 
 
 @dataclass
@@ -230,7 +230,8 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first.
 
     `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. `gripper` (B, 2): the
-    first agentview frame's gripper centroid (`track.first_gripper`, NaN where unseen), for a model with a track:
+    first agentview frame's gripper centroid (`track.track_points`, NaN where unseen; (B, 6) with the hand's
+    state for a hand track), for a model with a track:
     each chunk's track is predicted from the first frame and where the previous one ended, unless `given_track`
     (B, >= keyframes, 2) gives every future keyframe's centroid (a recorded track: how faithfully the model draws
     the gripper where it is told, apart from where the regressor would put it; held at its last point past its
@@ -239,7 +240,13 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
     if model.cfg.track and gripper is None and given_track is None:
-        raise ValueError("this video model follows a gripper track; pass rollout(..., gripper=first_gripper(...))")
+        raise ValueError("this video model follows a gripper track; pass rollout(..., gripper=track_points(...))")
+    dims = track_dims(model.cfg.hand)
+    given = gripper if given_track is None else given_track
+    if model.cfg.track and given.shape[-1] != dims:
+        raise ValueError(f"this video model's track has {dims} numbers per keyframe (the centroid"
+                         f"{' and the hand state' if model.cfg.hand else ''}), got {given.shape[-1]}; build it with "
+                         f"track.track_points(frames{', states' if model.cfg.hand else ''})")
     if given_track is not None and (not model.cfg.track or given_track.shape[1] < keyframes):
         raise ValueError(f"given_track needs a video model with a track and >= {keyframes} keyframes of centroids, "
                          f"got {'no track' if not model.cfg.track else given_track.shape[1]}")
