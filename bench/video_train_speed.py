@@ -47,7 +47,7 @@ class Stepper:
         self.model, self.precision, self.motion_weight = copy.deepcopy(model), precision, motion_weight
         self.params = [p for p in self.model.parameters() if p.requires_grad]
         self.opt = make_optimizer(self.params, Optimisation(steps=1, lr=lr, schedule="one_cycle", warmup=0.1,
-                                                            clip=1.0, fused=False, precision=precision))
+                                                            clip=1.0, fused=False, autocast=precision))
         self.rng = np.random.default_rng(0)
 
     def loss(self, batch) -> torch.Tensor:

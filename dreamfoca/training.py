@@ -37,7 +37,7 @@ from dreamfoca.tracking import Track
 # objective(batch) -> (loss to minimise, named values to log; the loss itself included)
 Objective = Callable[[Any], tuple[torch.Tensor, dict[str, torch.Tensor]]]
 SCHEDULES = ("warmup_cosine", "one_cycle")
-PRECISIONS = {"bf16": torch.bfloat16}  # autocast dtypes of `Optimisation.precision`
+PRECISIONS = {"bf16": torch.bfloat16}  # the dtypes `Optimisation.autocast` names
 RESUME_EVERY = 500  # steps between the resume states of V, the video model and the IDM (a kill loses fewer)
 RESUME_SECONDS = 120.0  # and at most this much training lost to a kill, whatever a step costs
 
@@ -56,7 +56,7 @@ class Optimisation:
     update rule, one kernel per step). weight_decay: AdamW's decoupled decay. checkpoint_every: steps between
     resume states (with a state path; None: only at the end). checkpoint_seconds: also write one when this many
     seconds of training have passed since the last (single process only: under DDP every rank must agree when;
-    None: by steps alone). log_every: steps between log lines. precision: None (float32) or `bf16`: the objective
+    None: by steps alone). log_every: steps between log lines. autocast: None (float32) or `bf16`: the objective
     runs under bfloat16 autocast (convolutions and matrix products in bfloat16, on CPUs with AVX-512 BF16 about
     faster for the video model; `bench/video_train_speed.py`), while the parameters, their gradients and
     the optimiser state stay float32."""
@@ -71,13 +71,13 @@ class Optimisation:
     checkpoint_every: int | None = None
     checkpoint_seconds: float | None = RESUME_SECONDS
     log_every: int = 100
-    precision: str | None = None
+    autocast: str | None = None
 
     def __post_init__(self) -> None:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule {self.schedule!r} is not one of {SCHEDULES}")
-        if self.precision is not None and self.precision not in PRECISIONS:
-            raise ValueError(f"precision {self.precision!r} is not one of {sorted(PRECISIONS)} or null (float32)")
+        if self.autocast is not None and self.autocast not in PRECISIONS:
+            raise ValueError(f"autocast {self.autocast!r} is not one of {sorted(PRECISIONS)} or null (float32)")
 
 
 def warmup_cosine(steps: int, warmup: float) -> Callable[[int], float]:
@@ -153,7 +153,7 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
     started = saved = time.time()
     by_time = opt.checkpoint_seconds is not None and size == 1
     bar = tqdm(range(start_step, opt.steps), desc=desc, initial=start_step, total=opt.steps, disable=rank != 0)
-    cast = PRECISIONS.get(opt.precision)
+    cast = PRECISIONS.get(opt.autocast)
     for step in bar:
         with torch.autocast(device.type, dtype=cast or torch.float32, enabled=cast is not None):
             loss, values = net(to_device(sample(rng), device))

@@ -208,8 +208,8 @@ def test_bf16_video_training_keeps_float32_weights_resumes_exactly_and_learns_wh
                       precision="bf16")
     for (name, a), b in zip(bf16.state_dict().items(), resumed.state_dict().values(), strict=True):
         assert torch.equal(a, b), name
-    with pytest.raises(ValueError, match="precision 'fp8' is not one of"):
-        Optimisation(steps=1, lr=1e-3, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False, precision="fp8")
+    with pytest.raises(ValueError, match="autocast 'fp8' is not one of"):
+        Optimisation(steps=1, lr=1e-3, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False, autocast="fp8")
 
 
 def test_motion_weights_put_the_moving_cell_on_a_par_with_the_static_ones():

@@ -190,7 +190,7 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
     toward moving cells by `motion_weight`; `extra_share` of every minibatch from the `extra` episodes; as many
     samples again from `track_extra` for the track regressor alone, see `make_batch`); with `track_only` the
     track regressor (and the text encoder it reads) alone, on its loss alone. `precision`: None (float32) or
-    `bf16` autocast (`Optimisation.precision`). With `state_path` it resumes from (and keeps) a resume state
+    `bf16` autocast (`Optimisation.autocast`). With `state_path` it resumes from (and keeps) a resume state
     there, written every `checkpoint_every` steps and every `RESUME_SECONDS`."""
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -202,7 +202,7 @@ def train_video_model(model: VideoModel, episodes: list[LatentEpisode], steps: i
         return video_objective(model, b, motion_weight)
 
     opt = Optimisation(steps=steps, lr=lr, schedule="one_cycle", warmup=0.1, clip=1.0, fused=False,
-                       checkpoint_every=checkpoint_every, precision=precision)
+                       checkpoint_every=checkpoint_every, autocast=precision)
 
     def batches(r: np.random.Generator):
         return make_batch(episodes, model, batch, r, extra=extra, extra_share=extra_share, track_extra=track_extra)
