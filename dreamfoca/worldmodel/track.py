@@ -76,6 +76,33 @@ def time_features(frames: torch.Tensor) -> torch.Tensor:
     return torch.cat([torch.sin(angle), torch.cos(angle)], dim=-1)
 
 
+def _film_trunk(stem: nn.Conv2d, norms: nn.ModuleList, films: nn.ModuleList, convs: nn.ModuleList,
+                inp: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+    """The regressor's FiLM conv trunk: the stem, then residual blocks modulated by `cond`."""
+    x = stem(inp)
+    for norm, film, conv in zip(norms, films, convs, strict=True):
+        scale, shift = film(cond)[:, :, None, None].chunk(2, dim=1)
+        x = x + conv(torch.nn.functional.silu(norm(x) * (1 + scale) + shift))
+    return x
+
+
+class HandRegressor(nn.Module):
+    """The hand part of a hand track: a trunk of its own (the centroids' trunk keeps its capacity and gradients),
+    which also reads the hand's current state, -> the K keyframes' state deltas (B, K * HAND_DIMS)."""
+
+    def __init__(self, inputs: int, hidden: int, blocks: int, cond: int, keyframes: int):
+        super().__init__()
+        self.stem = nn.Conv2d(inputs, hidden, 3, padding=1)
+        self.norms = nn.ModuleList([nn.GroupNorm(8, hidden) for _ in range(blocks)])
+        self.films = nn.ModuleList([nn.Linear(cond + HAND_DIMS, 2 * hidden) for _ in range(blocks)])
+        self.convs = nn.ModuleList([nn.Conv2d(hidden, hidden, 3, padding=1) for _ in range(blocks)])
+        self.head = nn.Linear(hidden, HAND_DIMS * keyframes)
+
+    def forward(self, inp: torch.Tensor, cond: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        x = _film_trunk(self.stem, self.norms, self.films, self.convs, inp, torch.cat([cond, state], dim=-1))
+        return self.head(x.mean(dim=(2, 3)))
+
+
 class GripperTrack(nn.Module):
     """The track regressor: (first frame's latents, grounding maps, current track point, time since the first
     frame, text embedding) -> (B, K, 2) centroids, or with `hand` (B, K, 6) centroids and hand states."""
@@ -84,14 +111,14 @@ class GripperTrack(nn.Module):
                  text_dim: int, grid: int, hand: bool = False):
         super().__init__()
         self.keyframes, self.grid = keyframes, grid
-        cond = text_dim + TIME_FEATURES + (HAND_DIMS if hand else 0)
-        self.stem = nn.Conv2d(2 * latent_channels + 2 * grounding_channels + 1, hidden, 3, padding=1)
+        inputs, cond = 2 * latent_channels + 2 * grounding_channels + 1, text_dim + TIME_FEATURES
+        self.stem = nn.Conv2d(inputs, hidden, 3, padding=1)
         self.norms = nn.ModuleList([nn.GroupNorm(8, hidden) for _ in range(blocks)])
         self.films = nn.ModuleList([nn.Linear(cond, 2 * hidden) for _ in range(blocks)])
         self.convs = nn.ModuleList([nn.Conv2d(hidden, hidden, 3, padding=1) for _ in range(blocks)])
         self.logits = nn.Conv2d(hidden, keyframes, 1)
         self.offset = nn.Linear(hidden, 2 * keyframes)
-        self.hand = nn.Linear(hidden, HAND_DIMS * keyframes) if hand else None
+        self.hand = HandRegressor(inputs, hidden, blocks, cond, keyframes) if hand else None
 
     def forward(self, first: torch.Tensor, grounding: torch.Tensor | None, gripper: torch.Tensor,
                 elapsed: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
@@ -103,21 +130,19 @@ class GripperTrack(nn.Module):
         if grounding is not None:
             parts.append(grounding.reshape(b, -1, h, w))
         parts.append(track_maps(gripper[:, None, :2], self.grid))
-        x = self.stem(torch.cat(parts, dim=1))
-        cond = torch.cat([text, time_features(elapsed), *([gripper[:, 2:]] if self.hand is not None else [])], dim=-1)
-        for norm, film, conv in zip(self.norms, self.films, self.convs, strict=True):
-            scale, shift = film(cond)[:, :, None, None].chunk(2, dim=1)
-            x = x + conv(torch.nn.functional.silu(norm(x) * (1 + scale) + shift))
+        inp = torch.cat(parts, dim=1)
+        cond = torch.cat([text, time_features(elapsed)], dim=-1)
+        x = _film_trunk(self.stem, self.norms, self.films, self.convs, inp, cond)
         weights = self.logits(x).reshape(b, self.keyframes, h * w).softmax(dim=-1).reshape(b, self.keyframes, h, w)
         centres = (torch.arange(self.grid, dtype=x.dtype, device=x.device) + 0.5) / self.grid  # the grid is square
         u = (weights.sum(dim=2) * centres).sum(dim=-1)
         v = (weights.sum(dim=3) * centres).sum(dim=-1)
-        pooled = x.mean(dim=(2, 3))
-        offset = torch.tanh(self.offset(pooled)).reshape(b, self.keyframes, 2) * OFFSET_RANGE
+        offset = torch.tanh(self.offset(x.mean(dim=(2, 3)))).reshape(b, self.keyframes, 2) * OFFSET_RANGE
         centroids = torch.stack([u, v], dim=-1) + offset
         if self.hand is None:
             return centroids
-        hand = gripper[:, None, 2:] + self.hand(pooled).reshape(b, self.keyframes, HAND_DIMS)  # deltas from now
+        state = gripper[:, 2:]
+        hand = state[:, None] + self.hand(inp, cond, state).reshape(b, self.keyframes, HAND_DIMS)  # deltas from now
         return torch.cat([centroids, hand], dim=-1)
 
 
