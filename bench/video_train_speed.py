@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from dreamfoca.atomic import write_json_atomic
-from dreamfoca.training import PRECISIONS, Optimisation, gradient_step, make_optimizer
+from dreamfoca.training import Optimisation, autocast, gradient_step, make_optimizer
 from dreamfoca.worldmodel.grounding import CHANNELS
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, video_objective
@@ -51,8 +51,7 @@ class Stepper:
         self.rng = np.random.default_rng(0)
 
     def loss(self, batch) -> torch.Tensor:
-        cast = PRECISIONS.get(self.precision)
-        with torch.autocast("cpu", dtype=cast or torch.float32, enabled=cast is not None):
+        with autocast(self.precision, "cpu"):
             return video_objective(self.model, batch, self.motion_weight)[0]
 
     def run(self, data: list[LatentEpisode], extra: list[LatentEpisode] | None, batch: int, steps: int) -> float:

@@ -57,8 +57,8 @@ class Optimisation:
     resume states (with a state path; None: only at the end). checkpoint_seconds: also write one when this many
     seconds of training have passed since the last (single process only: under DDP every rank must agree when;
     None: by steps alone). log_every: steps between log lines. autocast: None (float32) or `bf16`: the objective
-    runs under bfloat16 autocast (convolutions and matrix products in bfloat16, on CPUs with AVX-512 BF16 about
-    faster for the video model; `bench/video_train_speed.py`), while the parameters, their gradients and
+    runs under bfloat16 autocast (convolutions and matrix products in bfloat16, faster for the video model on CPUs
+    with AVX-512 BF16; `bench/video_train_speed.py`), while the parameters, their gradients and
     the optimiser state stay float32."""
 
     steps: int
@@ -90,6 +90,12 @@ def warmup_cosine(steps: int, warmup: float) -> Callable[[int], float]:
         progress = (step - warm) / max(1, steps - warm)
         return 0.5 * (1 + np.cos(np.pi * min(1.0, progress)))
     return f
+
+
+def autocast(name: str | None, device_type: str) -> torch.autocast:
+    """The autocast context of `Optimisation.autocast` `name` on `device_type`; None: disabled (float32)."""
+    cast = PRECISIONS.get(name)
+    return torch.autocast(device_type, dtype=cast or torch.float32, enabled=cast is not None)
 
 
 def make_optimizer(params: list[nn.Parameter], opt: Optimisation) -> torch.optim.AdamW:
@@ -153,9 +159,8 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
     started = saved = time.time()
     by_time = opt.checkpoint_seconds is not None and size == 1
     bar = tqdm(range(start_step, opt.steps), desc=desc, initial=start_step, total=opt.steps, disable=rank != 0)
-    cast = PRECISIONS.get(opt.autocast)
     for step in bar:
-        with torch.autocast(device.type, dtype=cast or torch.float32, enabled=cast is not None):
+        with autocast(opt.autocast, device.type):
             loss, values = net(to_device(sample(rng), device))
         if not torch.isfinite(loss):
             kept = f"the last good state is {state_path} (step {_steps(history)})" if state_path and \

@@ -23,7 +23,7 @@ from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import FrozenVision
 from dreamfoca.worldmodel.grounding import goal_maps, instruction_maps
-from dreamfoca.worldmodel.track import hand_features
+from dreamfoca.worldmodel.track import with_hand
 from dreamfoca.worldmodel.train import LatentEpisode
 
 
@@ -73,12 +73,12 @@ def gripper_tracks(root: Path, cache_dir: Path) -> list[torch.Tensor]:
 
 def episode_tracks(root: Path, cache_dir: Path, hand: bool) -> list[torch.Tensor]:
     """Per episode, its track in every frame (`track.track_dims`): the gripper's centroid (`gripper_tracks`), with
-    `hand` followed by the recorded hand state (`observation.state`, scaled as `track.hand_features` does)."""
+    `hand` followed by the recorded hand state (`observation.state`, as `track.with_hand` appends it)."""
     centroids = gripper_tracks(root, cache_dir)
     if not hand:
         return centroids
     states, _ = state_action_columns(root)
-    return [torch.cat([c, hand_features(st)], dim=-1) for c, st in zip(centroids, states, strict=True)]
+    return [with_hand(c, st) for c, st in zip(centroids, states, strict=True)]
 
 
 def suite_prompts(rows: list[dict], states: list[np.ndarray], actions: list[np.ndarray]) -> list[str]:

@@ -20,7 +20,7 @@ from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import Sampling, VideoModel
-from dreamfoca.worldmodel.track import HAND_SCALE, hand_features, track_points
+from dreamfoca.worldmodel.track import HAND_SCALE, first_gripper, track_points, with_hand
 from dreamfoca.worldmodel.train import LatentEpisode, rollout
 
 LOCATED = 0.125  # a generated gripper is where the real one is within one latent cell (1/8 of the image)
@@ -68,15 +68,14 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         z0 = torch.stack([vision.encode(real[:1, v]) for v in range(2)], dim=1)  # (1, 2, C, h, w)
         preds = {"copy_first_frame": real[:1].expand(k + 1, -1, -1, -1, -1)}
         maps = episode_maps(ep, ep.instruction, z0.shape[-1])[None]
-        real_grip = gripper_centroids(to_uint8(real[1:, 0]))  # once per episode, for every model
+        first_grip = first_gripper(ep.images[CAMERAS[0]][:1])  # once per episode, for every model
+        real_grip = gripper_centroids(to_uint8(real[1:, 0]))
         for name, model in models.items():
             hand = model.cfg.hand
-            gripper = track_points(ep.images[CAMERAS[0]][:1], ep.state[:1] if hand else None)
+            gripper = with_hand(first_grip, ep.state[:1] if hand else None)
             given = None
             if recorded_track and model.cfg.track:
-                given = torch.from_numpy(real_grip)[None]
-                if hand:
-                    given = torch.cat([given, hand_features(ep.state[idx[1:]])[None]], dim=-1)
+                given = with_hand(torch.from_numpy(real_grip), ep.state[idx[1:]] if hand else None)[None]
             lat = rollout(model, z0, [prompt], keyframes=k, sampling=sampling, seed=seed + i, grounding=maps,
                           gripper=gripper, given_track=given)[0]
             decoded = torch.stack([decode_rollout(vision, lat[v], real[0, v], composite) for v in range(2)], dim=1)

@@ -45,11 +45,16 @@ def hand_features(state: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.asarray(state, dtype=np.float32) * HAND_SCALE)
 
 
+def with_hand(centroids: torch.Tensor, state: np.ndarray | None) -> torch.Tensor:
+    """(..., 2) gripper centroids -> track points: as they are without a `state`, else followed by the (..., 4)
+    recorded states' hand features."""
+    return centroids if state is None else torch.cat([centroids, hand_features(state)], dim=-1)
+
+
 def track_points(agentview: np.ndarray, state: np.ndarray | None = None) -> torch.Tensor:
     """(B, H, W, 3) uint8 agentview frames and, for a hand track, their (B, 4) recorded states -> (B, 2) or (B, 6)
     track points: of first frames, where a rollout's track starts; of a recorded episode's frames, its real track."""
-    points = first_gripper(agentview)
-    return points if state is None else torch.cat([points, hand_features(state)], dim=-1)
+    return with_hand(first_gripper(agentview), state)
 
 
 def track_maps(points: torch.Tensor, grid: int) -> torch.Tensor:
