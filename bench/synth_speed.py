@@ -27,6 +27,7 @@ from dreamfoca.pipeline.config import load_config
 from dreamfoca.vision.encoder import FrozenVision, VisionConfig
 from dreamfoca.worldmodel.grounding import CHANNELS
 from dreamfoca.worldmodel.model import Sampling, VideoModel, VideoModelConfig, with_grounding, with_track
+from dreamfoca.worldmodel.track import MOTION_DIMS, track_dims
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, rollout, video_objective
 
 
@@ -68,18 +69,20 @@ def main() -> None:
     prompts = ["put the red cube on the plate. Setting: a table"] * args.batch
     g_ch = cfg.grounding_channels
     maps = torch.rand(args.batch, 2, g_ch, cfg.grid, cfg.grid) if g_ch else None
-    gripper = torch.rand(args.batch, 2) if cfg.track else None
+    gripper = torch.rand(args.batch, track_dims(cfg.hand)) if cfg.track else None
+    motion = torch.ones(args.batch, MOTION_DIMS) if cfg.motion else None  # features are about 1 (MOTION_SCALE)
     result: dict = {"batch": args.batch, "keyframes": args.keyframes, "euler_steps": args.steps,
                     "threads": args.threads, "hidden": cfg.hidden, "K": cfg.keyframes,
                     "grounding_channels": g_ch, "track": cfg.track, "track_guidance": args.track_guidance,
                     "noise": args.noise}
     rollout(model, z0[:2], prompts[:2], keyframes=cfg.keyframes, sampling=Sampling.euler(2),  # warm-up
-            grounding=None if maps is None else maps[:2], gripper=None if gripper is None else gripper[:2])
+            grounding=None if maps is None else maps[:2], gripper=None if gripper is None else gripper[:2],
+            motion=None if motion is None else motion[:2])
     for g in args.guidance:
         start = time.perf_counter()
         sampling = Sampling(steps=args.steps, guidance=g, track_guidance=args.track_guidance, noise=args.noise)
         lat = rollout(model, z0, prompts, keyframes=args.keyframes, sampling=sampling, grounding=maps,
-                      gripper=gripper)
+                      gripper=gripper, motion=motion)
         gen_s = time.perf_counter() - start
         start = time.perf_counter()
         for v in range(2):

@@ -55,7 +55,7 @@ def train(ctx: StageContext, base: VideoModel, train_eps: list[LatentEpisode], r
             raise ArtifactError(f"{play.root} has no play episode in the regime's scenes ({', '.join(sorted(scenes))})"
                                 f"; set play.tasks=multitask")
         play_eps = suite_episodes(play.dataset, play.rows, vision, vision_hash, ctx.feature_cache, w.grounding,
-                                  chosen, tracked=bool(w.track), hand=bool(w.track_hand))
+                                  chosen, tracked=bool(w.track), hand=bool(w.track_hand), motion=bool(w.track_motion))
         ctx.logger.info(f"fine-tuning on {len(regime)} demos and {len(play_eps)} play episodes of their scenes ("
                         + (f"{w.finetune_play_share:.0%} of each minibatch" if w.finetune_play_share else
                            "the track regressor's alone") + ")")
@@ -63,7 +63,7 @@ def train(ctx: StageContext, base: VideoModel, train_eps: list[LatentEpisode], r
     # a base pretrained with grounding (worldmodel.base_grounding) reads the maps already
     model = with_grounding(base, CHANNELS) if w.grounding and not base.cfg.grounding_channels else copy.deepcopy(base)
     if w.track:
-        model = with_track(model, hand=bool(w.track_hand))
+        model = with_track(model, hand=bool(w.track_hand), motion=bool(w.track_motion))
     if w.variant == "lora":
         model.add_lora(w.lora_rank)
         model.cfg = replace(model.cfg, lora_rank=w.lora_rank)
@@ -92,7 +92,7 @@ def run(ctx: StageContext) -> None:
     regime = demos.regime(c.regime)
     rows = Annotations(ctx.inputs["annotate"]).rows
     train_eps = demo_episodes(demos.dataset, rows, regime, vision, vision_hash, ctx.feature_cache, w.grounding,
-                              bool(w.track), bool(w.track_hand))
+                              bool(w.track), bool(w.track_hand), bool(w.track_motion))
     if ctx.trained is not None and (ctx.trained / "training.json").exists():
         # a run that differs from this one in sampling keys alone (Rule.measure_keys) trained this very model
         ctx.logger.info(f"taking the weights of {ctx.trained}: it trained this model and only samples otherwise")
@@ -106,7 +106,7 @@ def run(ctx: StageContext) -> None:
 
     tasks = sorted({rows[i]["task_name"] for i in regime}, key=list(TARGET_TASKS).index)
     held = heldout_episodes(tasks, w.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)
-    held_latent = heldout_latents(held, vision, bool(w.track_hand))
+    held_latent = heldout_latents(held, vision, bool(w.track_hand), bool(w.track_motion))
     sampling = Sampling.from_cfg(c)
     summary, previews = evaluate_heldout({"finetuned": model, "base": base}, vision, held, w.eval_keyframes,
                                          w.stride, sampling, c.seed)
@@ -147,7 +147,8 @@ register(Rule(
     name="finetune_video", run=run, needs=("pretrain", "pretrain_video", "demos", "annotate"), version="3",
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
-          "worldmodel.grounding", "worldmodel.track", "worldmodel.track_hand", "worldmodel.track_play",
+          "worldmodel.grounding", "worldmodel.track", "worldmodel.track_hand", "worldmodel.track_motion",
+          "worldmodel.track_play",
           "worldmodel.motion_weight",
           "worldmodel.finetune_play_share", "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch",
           "worldmodel.precision",

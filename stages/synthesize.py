@@ -39,7 +39,7 @@ from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import instruction_maps
 from dreamfoca.worldmodel.model import Sampling
 from dreamfoca.worldmodel.oracle import oracle_video
-from dreamfoca.worldmodel.track import track_points
+from dreamfoca.worldmodel.track import motion_features, track_points
 from dreamfoca.worldmodel.train import rollout
 
 
@@ -101,7 +101,7 @@ def run(ctx: StageContext) -> None:
         model_hash = None
         _oracle_rollouts(ctx, pre, demos, todo, critic, cache)
     else:
-        model_hash = _worldmodel_rollouts(ctx, pre, demos, latents, jobs, critic, cache)
+        model_hash = _worldmodel_rollouts(ctx, pre, demos, ann.rows, latents, jobs, critic, cache)
     _write_outputs(ctx, jobs, cache, model_hash, CONTROL_HZ // c.worldmodel.stride, critic.limit)
 
 
@@ -118,9 +118,11 @@ def _oracle_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, todo: list[
         _save_rollout(cache / f"{j['id']}.npz", frames, lat, j, critic, expert_success=np.array(success))
 
 
-def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents, jobs: list[dict], critic: Critic,
-                         cache: Path) -> str:
-    """Roll the fine-tuned video model out for every job not cached yet; returns the model's hash.
+def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: dict[int, dict], latents,
+                         jobs: list[dict], critic: Critic, cache: Path) -> str:
+    """Roll the fine-tuned video model out for every job not cached yet; returns the model's hash. A model whose
+    track regressor reads the described motion is told its source demo's (`rows`: the annotations), a variation
+    too: the same expert style on another goal.
 
     A batch shares one noise generator, so the batches are cut from the whole plan, never from what is left: a
     resumed run regenerates a partly cached batch whole and gives every video an uninterrupted run would."""
@@ -162,11 +164,15 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, latents
         return track_points(np.stack([firsts[j["source_episode"]][CAMERAS[0]] for j in batch]),
                             np.stack([states[j["source_episode"]] for j in batch]) if model.cfg.hand else None)
 
+    def motion(batch: list[dict]) -> torch.Tensor | None:
+        return torch.stack([motion_features(rows[j["source_episode"]]["sections"]) for j in batch]) \
+            if model.cfg.motion else None
+
     bar = tqdm(total=len(missing), desc="synthesize")
     for k, batch in batches:
         z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
         lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, sampling=sampling, seed=batch[0]["seed"],
-                      grounding=grounding(batch), gripper=gripper(batch))
+                      grounding=grounding(batch), gripper=gripper(batch), motion=motion(batch))
         for j, lj in zip(batch, lat, strict=True):
             if j["id"] in missing:
                 frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))

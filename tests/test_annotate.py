@@ -21,8 +21,13 @@ from dreamfoca.annotate.caption import (
     training_prompt,
     validate_variation,
 )
+from dreamfoca.annotate.grounded import gripper_events, motion_stats
+from dreamfoca.annotate.motion import MOTION_SCALE, described_motion
 from dreamfoca.annotate.sections import SECTION_TITLES, AnnotationFormatError, parse_sections, render_sections
+from dreamfoca.artifacts import Demos
 from dreamfoca.pipeline.cli import main
+from dreamfoca.sim.env import CONTROL_HZ
+from dreamfoca.worldmodel.data import state_action_columns
 
 REPO = Path(__file__).resolve().parents[1]
 SYSTEM_PROMPT = (REPO / "prompts" / "structured_annotation.md").read_text()
@@ -71,6 +76,26 @@ def test_grounded_facts_match_the_episode(grounded):
     assert stack["Action Sequence"].count("closes the fingers") == 2  # two grasps for two sub-goals
     push = rows["goal_push_blue_front"]["sections"]
     assert "push" in push["Action Sequence"] and "closes the fingers" not in push["Action Sequence"]
+
+
+def test_the_described_motion_is_the_recorded_one(grounded, smoke_demos):
+    """The motion numbers parsed from each demo's description are the recording's own (peak speed and travelling
+    height to the cm, the first gripper event and the duration to 0.1 s), and a description that does not state
+    them is a clear error."""
+    states, actions = state_action_columns(Demos(smoke_demos).dataset)
+    rows = _rows(grounded / "annotations.jsonl")
+    for r in rows:
+        state, action = states[r["episode_index"]], actions[r["episode_index"]]
+        stats, events = motion_stats(state), gripper_events(state, action)
+        duration = round(stats["duration_s"], 1)
+        recorded = [round(stats["peak_speed_cms"]), round(stats["max_height_cm"]),
+                    round(events[0].step / CONTROL_HZ, 1) if events else duration, duration]
+        np.testing.assert_allclose(described_motion(r["sections"]) * MOTION_SCALE, recorded, atol=1e-4)
+    assert len({tuple(described_motion(r["sections"])) for r in rows}) > 1  # the style varies per episode
+    sections = dict(rows[0]["sections"])
+    sections["Action Sequence"] = sections["Action Sequence"].replace("peak speed", "top speed")
+    with pytest.raises(ValueError, match="'Action Sequence' section does not state its peak speed"):
+        described_motion(sections)
 
 
 def test_finetune_and_synthesis_prompts_are_byte_identical(grounded):

@@ -14,7 +14,14 @@ from dreamfoca.worldmodel.checkpoint import load_video_model, save_video_model
 from dreamfoca.worldmodel.evaluation import track_hand_height_error, track_located
 from dreamfoca.worldmodel.grounding import CHANNELS
 from dreamfoca.worldmodel.model import Sampling, VideoModel, with_grounding, with_track
-from dreamfoca.worldmodel.track import HAND_SCALE, hand_features, track_dims, track_loss, track_maps
+from dreamfoca.worldmodel.track import (
+    HAND_SCALE,
+    hand_features,
+    motion_features,
+    track_dims,
+    track_loss,
+    track_maps,
+)
 from dreamfoca.worldmodel.train import LatentEpisode, flow_loss, make_batch, rollout, train_video_model, video_objective
 
 TINY = video_cfg(latent_channels=4, keyframes=2, stride=1, hidden=32, blocks=2, text_dim=16, cond_dim=32)
@@ -243,3 +250,39 @@ def test_a_hand_track_tells_the_wrist_view_the_hands_height():
     with pytest.raises(ValueError, match="has 6 numbers per keyframe"):
         rollout(model, named[0].latents[:1], ["go down"], keyframes=2, sampling=Sampling.euler(2),
                 gripper=named[0].gripper[:1, :2])
+
+
+def described(peak_speed_cms: float) -> dict[str, str]:
+    """The two sections a described motion is read from, as the grounded annotator words them."""
+    return {"Action Sequence": f"Over 0.5 s the end-effector travels 12 cm: at 0.3 s it closes the fingers on the "
+                               f"red cube; it finishes 8 cm above the table. The motion is smooth and steady (peak "
+                               f"speed {peak_speed_cms:.0f} cm/s, RMS jerk 9 m/s^3).",
+            "Environment Interaction": "The robot lifts carried cubes above the other objects before moving "
+                                       "sideways, travelling at up to 20 cm and descending to 8 cm only above "
+                                       "its targets; no unused object is near its path."}
+
+
+def test_the_described_motion_tells_the_track_regressor_the_hands_pace():
+    """Two episodes alike in first frame, prompt and agentview path whose hands descend at different paces: only
+    their descriptions' peak speeds tell them apart. A regressor that reads the described motion predicts each
+    one's heights; one that does not can only average them; a rollout without the motion is a clear error."""
+    paces = {60.0: [0.20, 0.14, 0.08, 0.08, 0.08], 20.0: [0.20, 0.18, 0.16, 0.14, 0.12]}
+    episodes = []
+    for speed, zs in paces.items():
+        ep = hand_episode(zs, "move it")
+        ep.motion = motion_features(described(speed))
+        episodes.append(ep)
+    assert float(episodes[0].motion[0]) == pytest.approx(3.0)  # 60 cm/s over its 20 cm/s scale
+    errors = {}
+    for reads in (True, False):
+        torch.manual_seed(0)
+        model = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=2)), hand=True, motion=reads)
+        assert model.cfg.motion == reads
+        train_video_model(model, episodes, steps=300, batch=16, lr=3e-3, seed=0, desc="motion", track_only=True)
+        errors[reads] = track_hand_height_error(model, episodes, keyframes=4)
+    assert errors[True] < 0.5 and errors[False] > 1.0, errors  # cm; the paces are 1.5-3 cm apart per keyframe
+    with pytest.raises(ValueError, match="reads the described motion"):
+        rollout(with_track(VideoModel(TINY), hand=True, motion=True), episodes[0].latents[:1], ["move it"],
+                keyframes=2, sampling=Sampling.euler(2), gripper=episodes[0].gripper[:1])
+    with pytest.raises(ValueError, match="motion needs track"):
+        replace(TINY, motion=True)

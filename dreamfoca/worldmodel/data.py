@@ -23,7 +23,7 @@ from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import ALL_TASKS, SCENES, TARGET_TASKS
 from dreamfoca.vision.encoder import FrozenVision
 from dreamfoca.worldmodel.grounding import goal_maps, instruction_maps
-from dreamfoca.worldmodel.track import with_hand
+from dreamfoca.worldmodel.track import motion_features, with_hand
 from dreamfoca.worldmodel.train import LatentEpisode
 
 
@@ -81,14 +81,11 @@ def episode_tracks(root: Path, cache_dir: Path, hand: bool) -> list[torch.Tensor
     return [with_hand(c, st) for c, st in zip(centroids, states, strict=True)]
 
 
-def suite_prompts(rows: list[dict], states: list[np.ndarray], actions: list[np.ndarray]) -> list[str]:
-    """Conditioning prompts for suite episodes without an annotate stage (play): grounded sections."""
+def suite_sections(rows: list[dict], states: list[np.ndarray], actions: list[np.ndarray]) -> list[dict[str, str]]:
+    """The grounded annotator's sections of suite episodes without an annotate stage (play)."""
     annotator = GroundedAnnotator()
-    out = []
-    for row, state, action in zip(rows, states, actions, strict=True):
-        sections = annotator.annotate(ALL_TASKS[row["task_name"]], int(row["seed"]), state, action)
-        out.append(conditioning_prompt(row["instruction"], sections))
-    return out
+    return [annotator.annotate(ALL_TASKS[row["task_name"]], int(row["seed"]), state, action)
+            for row, state, action in zip(rows, states, actions, strict=True)]
 
 
 def state_action_columns(root: Path) -> tuple[list[np.ndarray], list[np.ndarray]]:
@@ -99,25 +96,30 @@ def state_action_columns(root: Path) -> tuple[list[np.ndarray], list[np.ndarray]
 
 
 def latent_episodes(latents: list[torch.Tensor], prompts: list[str], indices: list[int] | None = None,
-                    grounding: dict[int, torch.Tensor] | None = None, gripper: list[torch.Tensor] | None = None):
+                    grounding: dict[int, torch.Tensor] | None = None, gripper: list[torch.Tensor] | None = None,
+                    motion: dict[int, torch.Tensor] | None = None):
     """LatentEpisodes for `indices` (default all); `grounding` maps an episode index to its first-frame maps,
-    `gripper` lists every episode's gripper centroids (`gripper_tracks`)."""
+    `gripper` lists every episode's gripper centroids (`gripper_tracks`), `motion` maps an episode index to its
+    described motion (`annotate.motion`)."""
     idx = range(len(latents)) if indices is None else indices
     return [LatentEpisode(latents[i], prompts[i], None if grounding is None else grounding[i],
-                          None if gripper is None else gripper[i]) for i in idx]
+                          None if gripper is None else gripper[i], None if motion is None else motion[i])
+            for i in idx]
 
 
 def suite_episodes(root: Path, rows: list[dict], vision: FrozenVision, vision_hash: str, cache_dir: Path,
                    grounded: bool, indices: list[int] | None = None, tracked: bool = False,
-                   hand: bool = False) -> list[LatentEpisode]:
-    """A suite's (play's) episodes `indices` (default all) for the video model: V features, grounded prompts,
-    with `grounded` each episode's first-frame maps of its task's declared sub-goals (as fine-tuning builds
-    them from an instruction), with `tracked` its track (`episode_tracks`, the hand's states too with `hand`)."""
+                   hand: bool = False, motion: bool = False) -> list[LatentEpisode]:
+    """A suite's (play's) episodes `indices` (default all) for the video model: V features, prompts from grounded
+    sections, with `grounded` each episode's first-frame maps of its task's declared sub-goals (as fine-tuning
+    builds them from an instruction), with `tracked` its track (`episode_tracks`, the hand's states too with
+    `hand`), with `motion` the motion those sections state (`annotate.motion`)."""
     latents = encoded_dataset(root, vision, vision_hash, cache_dir)
     idx = list(range(len(latents))) if indices is None else list(indices)
     states, actions = state_action_columns(root)
-    prompts = dict(zip(idx, suite_prompts([rows[i] for i in idx], [states[i] for i in idx],
-                                          [actions[i] for i in idx]), strict=True))
+    sections = dict(zip(idx, suite_sections([rows[i] for i in idx], [states[i] for i in idx],
+                                            [actions[i] for i in idx]), strict=True))
+    prompts = {i: conditioning_prompt(rows[i]["instruction"], sections[i]) for i in idx}
     maps = None
     if grounded:
         grid = latents[0].shape[-1]
@@ -125,7 +127,8 @@ def suite_episodes(root: Path, rows: list[dict], vision: FrozenVision, vision_ha
         maps = {i: goal_maps(firsts[i], ALL_TASKS[rows[i]["task_name"]].subgoals, grid) for i in idx}
     tracks = episode_tracks(root, cache_dir, hand) if tracked else None
     return [LatentEpisode(latents[i], prompts[i], None if maps is None else maps[i],
-                          None if tracks is None else tracks[i]) for i in idx]
+                          None if tracks is None else tracks[i], motion_features(sections[i]) if motion else None)
+            for i in idx]
 
 
 def first_frames(root: Path, episodes: list[int]) -> dict[int, dict[str, np.ndarray]]:
@@ -143,10 +146,11 @@ def first_states(root: Path, episodes: list[int]) -> dict[int, np.ndarray]:
 
 
 def demo_episodes(root: Path, rows: list[dict], regime: list[int], vision: FrozenVision, vision_hash: str,
-                  cache_dir: Path, grounded: bool, tracked: bool, hand: bool = False) -> list[LatentEpisode]:
+                  cache_dir: Path, grounded: bool, tracked: bool, hand: bool = False,
+                  motion: bool = False) -> list[LatentEpisode]:
     """The regime's demos (annotated `rows`) for the video model, in `regime`'s order: V features, the training
     prompt, with `grounded` the instruction's grounding maps of the first frame, with `tracked` the track
-    (`episode_tracks`, the hand's states too with `hand`)."""
+    (`episode_tracks`, the hand's states too with `hand`), with `motion` the motion their sections state."""
     latents = encoded_dataset(root, vision, vision_hash, cache_dir)
     prompts = [training_prompt(rows[i]) for i in range(len(latents))]
     maps = None
@@ -154,7 +158,8 @@ def demo_episodes(root: Path, rows: list[dict], regime: list[int], vision: Froze
         firsts = first_frames(root, regime)
         maps = {i: instruction_maps(firsts[i], rows[i]["task"], SCENES[TARGET_TASKS[rows[i]["task_name"]].scene],
                                     latents[0].shape[-1]) for i in regime}
-    return latent_episodes(latents, prompts, regime, maps, episode_tracks(root, cache_dir, hand) if tracked else None)
+    return latent_episodes(latents, prompts, regime, maps, episode_tracks(root, cache_dir, hand) if tracked else None,
+                           {i: motion_features(rows[i]["sections"]) for i in regime} if motion else None)
 
 
 def scene_episodes(rows: list[dict], scenes: set[str]) -> list[int]:

@@ -20,7 +20,7 @@ from dreamfoca.worldmodel.decoding import decode_rollout
 from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import Sampling, VideoModel
-from dreamfoca.worldmodel.track import HAND_SCALE, first_gripper, track_points, with_hand
+from dreamfoca.worldmodel.track import HAND_SCALE, first_gripper, motion_features, track_points, with_hand
 from dreamfoca.worldmodel.train import LatentEpisode, rollout
 
 LOCATED = 0.125  # a generated gripper is where the real one is within one latent cell (1/8 of the image)
@@ -57,7 +57,7 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
     located_per_episode: dict[str, list[float | None]] = {m: [] for m in per_model}
     grip_real = 0
     previews: dict[str, np.ndarray] = {}
-    for i, (ep, prompt, _) in enumerate(episodes):
+    for i, (ep, prompt, sections) in enumerate(episodes):
         k = min(keyframes, (len(ep) - 1) // stride)
         if k < 1:
             for name in per_model:
@@ -70,6 +70,7 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
         maps = episode_maps(ep, ep.instruction, z0.shape[-1])[None]
         first_grip = first_gripper(ep.images[CAMERAS[0]][:1])  # once per episode, for every model
         real_grip = gripper_centroids(to_uint8(real[1:, 0]))
+        motion = motion_features(sections)[None] if any(m.cfg.motion for m in models.values()) else None
         for name, model in models.items():
             hand = model.cfg.hand
             gripper = with_hand(first_grip, ep.state[:1] if hand else None)
@@ -77,7 +78,7 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
             if recorded_track and model.cfg.track:
                 given = with_hand(torch.from_numpy(real_grip), ep.state[idx[1:]] if hand else None)[None]
             lat = rollout(model, z0, [prompt], keyframes=k, sampling=sampling, seed=seed + i, grounding=maps,
-                          gripper=gripper, given_track=given)[0]
+                          gripper=gripper, given_track=given, motion=motion)[0]
             decoded = torch.stack([decode_rollout(vision, lat[v], real[0, v], composite) for v in range(2)], dim=1)
             decoded[0] = real[0]  # frame 0 is the given real frame
             preds[name] = decoded
@@ -125,7 +126,8 @@ def _regressed_tracks(model: VideoModel, episodes: list[LatentEpisode], keyframe
         point, chunks = ep.gripper[:1], []
         while len(chunks) * k_chunk < k:
             elapsed = torch.full((1,), float(len(chunks) * k_chunk * stride))
-            chunks.append(model.predict_track(ep.latents[:1], text, grounding, point, elapsed)[0])
+            motion = ep.motion[None] if model.cfg.motion else None
+            chunks.append(model.predict_track(ep.latents[:1], text, grounding, point, elapsed, motion)[0])
             point = chunks[-1][-1:]
         yield torch.cat(chunks)[:k], ep.gripper[stride * np.arange(1, k + 1)]
 
@@ -154,15 +156,16 @@ def track_hand_height_error(model: VideoModel, episodes: list[LatentEpisode],
     return round(100 * float(torch.cat(errors).mean()) / HAND_SCALE, 2) if errors else None
 
 
-def heldout_latents(episodes, vision: FrozenVision, hand: bool = False) -> list[LatentEpisode]:
+def heldout_latents(episodes, vision: FrozenVision, hand: bool = False, motion: bool = False) -> list[LatentEpisode]:
     """Recorded (`data.heldout`) episodes as LatentEpisodes: V features of both views, the prompt, the grounding
     maps of the instruction on the first frame and the track in every frame (the gripper's centroids, with
-    `hand` followed by the hand's recorded states)."""
+    `hand` followed by the hand's recorded states), with `motion` the motion the episode's sections state."""
     out = []
-    for ep, prompt, _ in episodes:
+    for ep, prompt, sections in episodes:
         latents = torch.stack([vision.encode_uint8(ep.images[cam]) for cam in CAMERAS], 1)
         out.append(LatentEpisode(latents, prompt, episode_maps(ep, ep.instruction, latents.shape[-1]),
-                                 track_points(ep.images[CAMERAS[0]], ep.state if hand else None)))
+                                 track_points(ep.images[CAMERAS[0]], ep.state if hand else None),
+                                 motion_features(sections) if motion else None))
     return out
 
 
@@ -193,12 +196,13 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
         real0 = torch.stack([to_tensor(ep.images[c][:1]) for c in CAMERAS], dim=1)
         z0 = torch.stack([vision.encode(real0[:, v]) for v in range(2)], dim=1)
         gripper = track_points(ep.images[CAMERAS[0]][:1], ep.state[:1] if model.cfg.hand else None)
+        motion = motion_features(sections)[None] if model.cfg.motion else None  # the same style either way
         videos = {}
         for name, instruction in (("own", ep.instruction), ("alt", alt)):
             text = prompt if name == "own" else conditioning_prompt(alt, sections)
             maps = episode_maps(ep, instruction, z0.shape[-1])[None]
             lat = rollout(model, z0, [text], keyframes=horizon, sampling=sampling, seed=seed + i, grounding=maps,
-                          gripper=gripper)[0]
+                          gripper=gripper, motion=motion)[0]
             videos[name] = to_uint8(decode_rollout(vision, lat[0], real0[0, 0], composite))
         own_scores.append(critic.instruction_score(videos["own"], ep.instruction, scene))
         alt_scores.append(critic.instruction_score(videos["alt"], alt, scene))

@@ -36,7 +36,8 @@ class VideoModelConfig(FromConfig):
     constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on every conv (attention layers
     stay frozen), grounding_channels > 0 reads per-view instruction grounding maps as extra input channels, track
     adds the gripper-track regressor (track_hidden wide, track_blocks deep) and reads its K maps, hand (with track)
-    extends the track by the hand's state per keyframe (`track.py`), which both views read through FiLM."""
+    extends the track by the hand's state per keyframe (`track.py`), which both views read through FiLM, motion
+(with track) has the regressor also read the motion the episode's description states (`annotate/motion.py`)."""
 
     YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
                                       "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
@@ -56,6 +57,7 @@ class VideoModelConfig(FromConfig):
     grounding_channels: int = 0
     track: bool = False
     hand: bool = False
+    motion: bool = False
     track_hidden: int = 64
     track_blocks: int = 4
 
@@ -65,6 +67,8 @@ class VideoModelConfig(FromConfig):
                              f"worldmodel.hidden={self.hidden}")
         if self.hand and not self.track:
             raise ValueError("a hand track extends the gripper track: hand needs track")
+        if self.motion and not self.track:
+            raise ValueError("the described motion is read by the track regressor: motion needs track")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -172,7 +176,7 @@ class VideoModel(nn.Module):
         self.stem = nn.Conv2d(2 * c + 2 * cfg.grounding_channels + (k if cfg.track else 0) + k * c, hdim, 3,
                               padding=1)
         self.track = GripperTrack(c, cfg.grounding_channels, k, cfg.track_hidden, cfg.track_blocks, cfg.text_dim,
-                                  cfg.grid, cfg.hand) if cfg.track else None
+                                  cfg.grid, cfg.hand, cfg.motion) if cfg.track else None
         # the hand states of the K keyframes -> a conditioning offset; zero at first, so adding it changes nothing
         self.hand = nn.Linear(k * HAND_DIMS, cfg.cond_dim) if cfg.hand else None
         if self.hand is not None:
@@ -217,15 +221,16 @@ class VideoModel(nn.Module):
         return [grounding, grounding.flip(1)]
 
     def predict_track(self, first: torch.Tensor, text: torch.Tensor, grounding: torch.Tensor | None,
-                      gripper: torch.Tensor, elapsed: torch.Tensor) -> torch.Tensor:
+                      gripper: torch.Tensor, elapsed: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
         """The next chunk's gripper track (B, K, 2) from the episode's first frame (B, 2, C, h, w), the text
         embedding (B, D), the grounding maps (B, 2, G, h, w) or None, the gripper's current centroid (B, 2, NaN
-        where unseen) and the frames since the first frame (B,)."""
+        where unseen), the frames since the first frame (B,) and, for a model with `motion`, the described motion
+        (B, MOTION_DIMS)."""
         if self.track is None:
             raise ValueError("this video model has no gripper-track regressor (worldmodel.track)")
         b, _, _, h, w = first.shape
         maps = self.grounding_input(grounding, b, h, w, first.device)  # zeros for None, [] without grounding
-        return self.track(first, maps[0] if maps else None, gripper, elapsed, text)
+        return self.track(first, maps[0] if maps else None, gripper, elapsed, text, motion)
 
     def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, z0: torch.Tensor, text: torch.Tensor,
                 cond_sigma: torch.Tensor, grounding: torch.Tensor | None = None,
@@ -322,10 +327,11 @@ def with_grounding(base: VideoModel, channels: int) -> VideoModel:
     return _widened(base, replace(base.cfg, grounding_channels=channels), 2 * c, 2 * channels)
 
 
-def with_track(base: VideoModel, hand: bool = False) -> VideoModel:
+def with_track(base: VideoModel, hand: bool = False, motion: bool = False) -> VideoModel:
     """A copy of `base` with a new gripper-track regressor whose K maps both views read (`track.py`), with `hand`
-    a track that also carries the hand's states; before any training its video prediction is exactly `base`'s."""
+    a track that also carries the hand's states, with `motion` a regressor that also reads the described motion;
+    before any training its video prediction is exactly `base`'s."""
     if base.cfg.track:
         raise ValueError("the model already follows a gripper track")
     c, g = base.cfg.latent_channels, base.cfg.grounding_channels
-    return _widened(base, replace(base.cfg, track=True, hand=hand), 2 * c + 2 * g, base.cfg.keyframes)
+    return _widened(base, replace(base.cfg, track=True, hand=hand, motion=motion), 2 * c + 2 * g, base.cfg.keyframes)

@@ -17,6 +17,11 @@ recorded `observation.state` scaled by `HAND_SCALE`, after the two centroid coor
 not say how high the hand is, and the wrist camera, which moves with the hand, sees exactly that: the regressor
 predicts the hand's next K states from its current one (as deltas), and the video model reads them as one more
 conditioning vector (FiLM) in both views.
+
+With `motion` both trunks also read the motion the episode's description states (`annotate/motion.py`: peak
+speed, travelling height, when the first gripper event happens, the duration). That is the expert's style, which
+varies per episode and which no first frame shows: without it the regressor can only average over how fast and
+how high the hand might go.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from dreamfoca.annotate.motion import MOTION_DIMS, described_motion
 from dreamfoca.data.grounder import gripper_centroids
 
 TRACK_SIGMA = 0.08  # width of a rasterised centroid's Gaussian, in image units (about 2/3 of a latent cell)
@@ -43,6 +49,12 @@ def track_dims(hand: bool) -> int:
 def hand_features(state: np.ndarray) -> torch.Tensor:
     """(..., 4) recorded `observation.state` (metres) -> the track's hand part, float32."""
     return torch.from_numpy(np.asarray(state, dtype=np.float32) * HAND_SCALE)
+
+
+def motion_features(sections: dict[str, str]) -> torch.Tensor:
+    """A description's sections -> the (MOTION_DIMS,) float32 motion features a track regressor with `motion`
+    reads (`annotate.motion.described_motion`)."""
+    return torch.from_numpy(described_motion(sections))
 
 
 def with_hand(centroids: torch.Tensor, state: np.ndarray | None) -> torch.Tensor:
@@ -110,13 +122,15 @@ class HandRegressor(nn.Module):
 
 class GripperTrack(nn.Module):
     """The track regressor: (first frame's latents, grounding maps, current track point, time since the first
-    frame, text embedding) -> (B, K, 2) centroids, or with `hand` (B, K, 6) centroids and hand states."""
+    frame, text embedding, with `motion` the described motion) -> (B, K, 2) centroids, or with `hand` (B, K, 6)
+    centroids and hand states."""
 
     def __init__(self, latent_channels: int, grounding_channels: int, keyframes: int, hidden: int, blocks: int,
-                 text_dim: int, grid: int, hand: bool = False):
+                 text_dim: int, grid: int, hand: bool = False, motion: bool = False):
         super().__init__()
-        self.keyframes, self.grid = keyframes, grid
-        inputs, cond = 2 * latent_channels + 2 * grounding_channels + 1, text_dim + TIME_FEATURES
+        self.keyframes, self.grid, self.motion = keyframes, grid, motion
+        inputs = 2 * latent_channels + 2 * grounding_channels + 1
+        cond = text_dim + TIME_FEATURES + (MOTION_DIMS if motion else 0)
         self.stem = nn.Conv2d(inputs, hidden, 3, padding=1)
         self.norms = nn.ModuleList([nn.GroupNorm(8, hidden) for _ in range(blocks)])
         self.films = nn.ModuleList([nn.Linear(cond, 2 * hidden) for _ in range(blocks)])
@@ -126,17 +140,20 @@ class GripperTrack(nn.Module):
         self.hand = HandRegressor(inputs, hidden, blocks, cond, keyframes) if hand else None
 
     def forward(self, first: torch.Tensor, grounding: torch.Tensor | None, gripper: torch.Tensor,
-                elapsed: torch.Tensor, text: torch.Tensor) -> torch.Tensor:
+                elapsed: torch.Tensor, text: torch.Tensor, motion: torch.Tensor | None = None) -> torch.Tensor:
         """first (B, 2, C, h, w) the episode's first frame, grounding (B, 2, G, h, w) or None, gripper (B, 2) the
         current centroid with NaN for unseen (B, 6 with the hand state after it), elapsed (B,) frames since the
-        first frame, text (B, D)."""
+        first frame, text (B, D), motion (B, MOTION_DIMS) for a regressor that reads it, else None."""
+        if self.motion != (motion is not None):
+            raise ValueError("this track regressor reads the described motion (annotate.motion); pass it"
+                             if self.motion else "this track regressor reads no described motion; pass None")
         b, _, _, h, w = first.shape
         parts = [first.reshape(b, -1, h, w)]
         if grounding is not None:
             parts.append(grounding.reshape(b, -1, h, w))
         parts.append(track_maps(gripper[:, None, :2], self.grid))
         inp = torch.cat(parts, dim=1)
-        cond = torch.cat([text, time_features(elapsed)], dim=-1)
+        cond = torch.cat([text, time_features(elapsed), *([] if motion is None else [motion])], dim=-1)
         x = _film_trunk(self.stem, self.norms, self.films, self.convs, inp, cond)
         weights = self.logits(x).reshape(b, self.keyframes, h * w).softmax(dim=-1).reshape(b, self.keyframes, h, w)
         centres = (torch.arange(self.grid, dtype=x.dtype, device=x.device) + 0.5) / self.grid  # the grid is square

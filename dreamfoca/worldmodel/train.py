@@ -20,20 +20,23 @@ from dreamfoca.worldmodel.track import TRACK_JITTER, track_dims, track_loss
 class LatentEpisode:
     """Standardised V features of one episode: (T, 2, C, h, w) for (agentview, wrist), its prompt, the
     instruction grounding maps of its first frame (2, G, h, w), or None for a model without grounding, and the
-    agentview gripper's centroid in every frame (T, 2, NaN where unseen), or None for a model without a track."""
+    agentview gripper's centroid in every frame (T, 2, NaN where unseen), or None for a model without a track, and
+    the motion its description states (MOTION_DIMS,), or None for a model whose track regressor reads none."""
 
     latents: torch.Tensor
     prompt: str
     grounding: torch.Tensor | None = None
     gripper: torch.Tensor | None = None
+    motion: torch.Tensor | None = None
 
 
 class VideoBatch(NamedTuple):
     """A training batch: first frames z0 (B, 2, C, h, w) with conditioning noise `sigma` (B,), residual targets
     (B, 2, K, C, h, w), prompts (None: dropped), grounding maps (B, 2, G, h, w) or None; for a model with a track,
     the gripper's centroid in z0's frame (B, 2) and in the K target keyframes (B, K, 2), the episode's first frame
-    (B, 2, C, h, w, without noise) and z0's frames since it (B,), else None. `flow` (B,) marks the samples the
-    video model's flow loss reads (None: all); the others only teach the track regressor."""
+    (B, 2, C, h, w, without noise) and z0's frames since it (B,), else None; the episodes' described motion
+    (B, MOTION_DIMS) for a track regressor that reads it, else None. `flow` (B,) marks the samples the video
+    model's flow loss reads (None: all); the others only teach the track regressor."""
 
     z0: torch.Tensor
     residual: torch.Tensor
@@ -45,6 +48,7 @@ class VideoBatch(NamedTuple):
     first: torch.Tensor | None = None
     elapsed: torch.Tensor | None = None
     flow: torch.Tensor | None = None
+    motion: torch.Tensor | None = None
 
     def select(self, keep: torch.Tensor) -> VideoBatch:
         """The samples `keep` (B,) marks, every field alike."""
@@ -80,6 +84,9 @@ def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng
     if cfg.track and any(ep.gripper is None for ep in pool):
         raise ValueError("the video model follows a gripper track but some episodes have no gripper centroids; "
                          "build them with data.gripper_tracks")
+    if cfg.motion and any(ep.motion is None for ep in pool):
+        raise ValueError("the track regressor reads the described motion but some episodes have none; build them "
+                         "with data.demo_episodes / suite_episodes(..., motion=True)")
     chosen = [episodes[e] for e in rng.integers(0, len(episodes), batch - n_extra)]
     if n_extra:
         chosen += [extra[e] for e in rng.integers(0, len(extra), n_extra)]
@@ -110,7 +117,8 @@ def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng
         return batch_out
     flow = torch.arange(len(chosen)) < n_flow if track_extra else None
     return batch_out._replace(gripper=torch.stack(now), track=torch.stack(future), first=torch.stack(firsts),
-                              elapsed=torch.tensor(elapsed, dtype=torch.float32), flow=flow)
+                              elapsed=torch.tensor(elapsed, dtype=torch.float32), flow=flow,
+                              motion=torch.stack([ep.motion for ep in chosen]) if cfg.motion else None)
 
 
 def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor:
@@ -175,7 +183,7 @@ def track_objective(model: VideoModel, b: VideoBatch, text: torch.Tensor | None 
     prompts' embedding, if already made."""
     text = encode_prompts(model, b.prompts) if text is None else text
     keep = torch.tensor([p is not None for p in b.prompts], device=b.z0.device)
-    pred = model.predict_track(b.first, text, b.grounding, b.gripper, b.elapsed)
+    pred = model.predict_track(b.first, text, b.grounding, b.gripper, b.elapsed, b.motion)
     return track_loss(pred, b.track, keep)
 
 
@@ -226,7 +234,7 @@ def validation_loss(model: VideoModel, episodes: list[LatentEpisode], batches: i
 @torch.no_grad()
 def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: int, sampling: Sampling,
             seed: int = 0, grounding: torch.Tensor | None = None, gripper: torch.Tensor | None = None,
-            given_track: torch.Tensor | None = None) -> torch.Tensor:
+            given_track: torch.Tensor | None = None, motion: torch.Tensor | None = None) -> torch.Tensor:
     """Chain chunks until `keyframes` future keyframes exist: (B, 2, 1 + keyframes, C, h, w) incl. the first.
 
     `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. `gripper` (B, 2): the
@@ -235,12 +243,16 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     each chunk's track is predicted from the first frame and where the previous one ended, unless `given_track`
     (B, >= keyframes, 2) gives every future keyframe's centroid (a recorded track: how faithfully the model draws
     the gripper where it is told, apart from where the regressor would put it; held at its last point past its
-    end). Every chunk is drawn as `sampling` says (`VideoModel.sample`). Computed on the model's device,
-    returned on z0's; the noise comes from a CPU generator, the same on every device."""
+    end). `motion` (B, MOTION_DIMS): the described motion (`annotate.motion`), for a model whose track regressor
+    reads it (ignored by any other). Every chunk is drawn as `sampling` says (`VideoModel.sample`). Computed on
+    the model's device, returned on z0's; the noise comes from a CPU generator, the same on every device."""
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
     if model.cfg.track and gripper is None and given_track is None:
         raise ValueError("this video model follows a gripper track; pass rollout(..., gripper=track_points(...))")
+    if model.cfg.motion and motion is None and given_track is None:
+        raise ValueError("this video model's track regressor reads the described motion; pass rollout(..., "
+                         "motion=described_motion(sections))")
     dims = track_dims(model.cfg.hand)
     given = gripper if given_track is None else given_track
     if model.cfg.track and given.shape[-1] != dims:
@@ -256,6 +268,7 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     grounding = None if grounding is None else grounding.to(device)
     text = model.text_embedding(prompts, len(prompts)) if model.cfg.track else None
     point = gripper.to(device) if model.cfg.track and given_track is None else None
+    motion = motion.to(device) if model.cfg.motion and motion is not None else None  # others read none
     frames = [z0[:, :, None]]
     current, have = z0, 0
     while have < keyframes:
@@ -265,7 +278,7 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
             track = given_track[:, held].to(device)
         elif model.cfg.track:
             elapsed = torch.full((z0.shape[0],), float(have * model.cfg.stride), device=device)
-            track = model.predict_track(z0, text, grounding, point, elapsed)
+            track = model.predict_track(z0, text, grounding, point, elapsed, motion)
             point = track[:, -1]
         chunk = model.sample(current, prompts, sampling, generator=gen, grounding=grounding, track=track)
         frames.append(chunk)
