@@ -92,7 +92,9 @@ def main() -> None:
         result[f"guidance_{g}"] = {"frames_per_s": round(frames / (gen_s + dec_s), 1),
                                    "latent_frames_per_s": round(frames / gen_s, 1), "decode_s": round(dec_s, 2)}
     episodes = [LatentEpisode(torch.randn(50, 2, cfg.latent_channels, cfg.grid, cfg.grid), "put the red cube",
-                              None if maps is None else maps[0], torch.rand(50, 2) if cfg.track else None)
+                              None if maps is None else maps[0],
+                              torch.rand(50, track_dims(cfg.hand)) if cfg.track else None,
+                              None if motion is None else motion[0])
                 for _ in range(8)]
     rng = np.random.default_rng(0)
     model.train()
