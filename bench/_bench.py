@@ -12,6 +12,9 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
+# the expert's fresh style seed for a held-out episode: its seed + this (another run of the expert; + 1000 d for
+# the d-th of several)
+ORACLE_STYLE_OFFSET = 7_000_000
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 os.environ.setdefault("MUJOCO_GL", "egl")

@@ -46,7 +46,6 @@ from dreamfoca.worldmodel.model import with_grounding, with_track
 from dreamfoca.worldmodel.train import train_video_model
 
 ARMS = ("demos", "demos_and_play", "play")
-STYLE_OFFSET = 7_000_000  # the expert's fresh style seeds start at the held-out episode's seed + this
 
 
 def expert_mean_height_error(episodes, keyframes: int, stride: int, draws: int, image_size: int,
@@ -62,9 +61,9 @@ def expert_mean_height_error(episodes, keyframes: int, stride: int, draws: int, 
         heights = []
         for d in range(draws):
             obs, _ = env.reset(seed=ep.seed)
-            expert = ScriptedExpert(env, ep.seed + STYLE_OFFSET + 1000 * d)
+            expert = ScriptedExpert(env, ep.seed + _bench.ORACLE_STYLE_OFFSET + 1000 * d)
             z = [obs["agent_pos"][2]]
-            while len(z) <= k * stride and not expert.done:
+            while len(z) <= k * stride:
                 action = expert.act()
                 if expert.done:
                     break

@@ -117,7 +117,6 @@ def reconstruction_ceiling(vision, episodes, keyframes: int, stride: int) -> dic
     return _scores(pairs(), keyframes)
 
 
-ORACLE_STYLE_OFFSET = 7_000_000  # style seed = the held-out episode's seed + this: another run of the expert
 
 
 def oracle_ceiling(episodes, keyframes: int, stride: int, image_size: int, max_steps: int) -> dict:
@@ -128,7 +127,7 @@ def oracle_ceiling(episodes, keyframes: int, stride: int, image_size: int, max_s
             real = _keyframes(ep, keyframes, stride)
             if real is not None:
                 k = len(real) - 1
-                frames, _ = oracle_video(ep.task_name, ep.seed, ep.instruction, ep.seed + ORACLE_STYLE_OFFSET,
+                frames, _ = oracle_video(ep.task_name, ep.seed, ep.instruction, ep.seed + _bench.ORACLE_STYLE_OFFSET,
                                          image_size, max_steps, stride, k)
                 held = np.minimum(np.arange(k + 1), len(frames[CAMERAS[0]]) - 1)
                 yield torch.stack([to_tensor(frames[c][held]) for c in CAMERAS], dim=1), real

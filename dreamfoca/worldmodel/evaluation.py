@@ -124,9 +124,9 @@ def _regressed_tracks(model: VideoModel, episodes: list[LatentEpisode], keyframe
         text = model.text_embedding([ep.prompt], 1)
         grounding = None if ep.grounding is None else ep.grounding[None]
         point, chunks = ep.gripper[:1], []
+        motion = ep.motion[None] if model.cfg.motion else None
         while len(chunks) * k_chunk < k:
             elapsed = torch.full((1,), float(len(chunks) * k_chunk * stride))
-            motion = ep.motion[None] if model.cfg.motion else None
             chunks.append(model.predict_track(ep.latents[:1], text, grounding, point, elapsed, motion)[0])
             point = chunks[-1][-1:]
         yield torch.cat(chunks)[:k], ep.gripper[stride * np.arange(1, k + 1)]
