@@ -76,6 +76,9 @@ worldmodel:            # the video model, in V's latent space
   track_hand: null     # true (with track): the track also carries the hand's position and finger gap per keyframe
                        # (observation.state); the regressor predicts them and both views read them, so the wrist
                        # view, which moves with the hand, is told its height; null: the agentview centroids alone
+  track_hand_delta: null # true (with track_hand): the video model reads the hand's states as changes from where
+                       # each chunk starts, and that start (the wrist view moves by how far the hand moves); null:
+                       # the K future states as they are
   track_motion: null   # true (with track): the track regressor also reads the motion the episode's description states
                        # (peak speed, travelling height, the first gripper event's time, the duration;
                        # annotate/motion.py), the expert's style that no first frame shows; null: the prompt's words

@@ -252,6 +252,46 @@ def test_a_hand_track_tells_the_wrist_view_the_hands_height():
                 gripper=named[0].gripper[:1, :2])
 
 
+def test_a_delta_hand_track_tells_the_wrist_view_how_far_the_hand_moves():
+    """Two episodes whose first frames, prompt, agentview path and future hand heights are alike, one starting
+    above those heights and one below: the wrist view (channel 1: the height's change since the first frame) moves
+    down in one and up in the other. Only the hand's start tells the first chunks apart, so a model that reads the
+    future states alone draws their average, and one that reads them as changes from the start draws each."""
+    starts = {"from above": 0.20, "from below": 0.12}
+    episodes = []
+    for z_start in starts.values():
+        zs = [z_start, 0.16, 0.16, 0.16, 0.16]
+        ep = hand_episode(zs, "move it")
+        ep.latents[:, 1, 1] = (torch.tensor(zs) - z_start)[:, None, None] * HAND_SCALE * 5  # +-1 after the first
+        episodes.append(ep)
+    torch.testing.assert_close(episodes[0].latents[0], episodes[1].latents[0])
+    torch.testing.assert_close(episodes[0].gripper[1:], episodes[1].gripper[1:])
+    drawn = {}
+    for delta in (True, False):
+        torch.manual_seed(0)
+        base = VideoModel(replace(TINY, track_hidden=16, track_blocks=1))
+        model = with_track(base, hand=True, hand_delta=delta)
+        assert model.cfg.hand_delta == delta
+        if delta:  # before training it predicts what the base does, and the start is a required input
+            x, z0, points = torch.randn(2, 2, 2, 4, 8, 8), torch.randn(2, 2, 4, 8, 8), torch.rand(2, 2, 6)
+            tau, sigma, text = torch.rand(2), torch.zeros(2), torch.randn(2, 16)
+            torch.testing.assert_close(model(x, tau, z0, text, sigma, None, points, points[:, 0]),
+                                       base(x, tau, z0, text, sigma))
+            with pytest.raises(ValueError, match="pass start="):
+                model(x, tau, z0, text, sigma, None, points)
+            with pytest.raises(ValueError, match="pass rollout"):
+                rollout(model, z0[:1], ["move it"], keyframes=2, sampling=Sampling.euler(2),
+                        given_track=episodes[0].gripper[None, 1:])
+        train_video_model(model, episodes, steps=600, batch=16, lr=3e-3, seed=0, desc="hand delta")
+        drawn[delta] = [float(rollout(model, ep.latents[:1], ["move it"], keyframes=2, sampling=Sampling.euler(10),
+                                      seed=1, gripper=ep.gripper[:1], given_track=ep.gripper[None, 1:])
+                              [0, 1, 1, 1].mean()) for ep in episodes]  # the wrist view's channel 1, keyframe 1
+    assert drawn[True][0] < -0.8 and drawn[True][1] > 0.8, drawn  # recorded: -1 and +1
+    assert abs(drawn[False][0] - drawn[False][1]) < 0.4, drawn  # the same input: about the same drawing
+    with pytest.raises(ValueError, match="hand_delta needs hand"):
+        replace(TINY, track=True, hand_delta=True)
+
+
 def described(peak_speed_cms: float) -> dict[str, str]:
     """The two sections a described motion is read from, as the grounded annotator words them."""
     return {"Action Sequence": f"Over 0.5 s the end-effector travels 12 cm: at 0.3 s it closes the fingers on the "

@@ -162,6 +162,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.track": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_play": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_hand": lambda v: None if v in (None, True, False) else "must be true, false or null",
+    "worldmodel.track_hand_delta": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_motion": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.finetune_play_share": lambda v: None if v is None or (_number(v) and 0 < v < 1)
     else "must be in (0, 1), or null for the demos only",
@@ -223,6 +224,9 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
         bad.append(("worldmodel.track", "true when worldmodel.track_guidance is set (it weighs the gripper track)"))
     if cfg.worldmodel.track_hand and not cfg.worldmodel.track:
         bad.append(("worldmodel.track", "true when worldmodel.track_hand is (the hand extends the gripper track)"))
+    if cfg.worldmodel.track_hand_delta and not cfg.worldmodel.track_hand:
+        bad.append(("worldmodel.track_hand", "true when worldmodel.track_hand_delta is (it says how the hand states "
+                                             "are read)"))
     if cfg.worldmodel.track_motion and not cfg.worldmodel.track:
         bad.append(("worldmodel.track", "true when worldmodel.track_motion is (the track regressor reads the motion)"))
     return bad

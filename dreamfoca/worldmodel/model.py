@@ -36,8 +36,10 @@ class VideoModelConfig(FromConfig):
     constants, or set when a base is adapted: lora_rank > 0 adds LoRA adapters on every conv (attention layers
     stay frozen), grounding_channels > 0 reads per-view instruction grounding maps as extra input channels, track
     adds the gripper-track regressor (track_hidden wide, track_blocks deep) and reads its K maps, hand (with track)
-    extends the track by the hand's state per keyframe (`track.py`), which both views read through FiLM, motion
-(with track) has the regressor also read the motion the episode's description states (`annotate/motion.py`)."""
+    extends the track by the hand's state per keyframe (`track.py`), which both views read through FiLM, hand_delta
+(with hand) has them read those states as changes from the chunk's start state, followed by that state (the wrist
+view moves by how far the hand moves, which the future states alone do not say), motion (with track) has the
+regressor also read the motion the episode's description states (`annotate/motion.py`)."""
 
     YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
                                       "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
@@ -57,6 +59,7 @@ class VideoModelConfig(FromConfig):
     grounding_channels: int = 0
     track: bool = False
     hand: bool = False
+    hand_delta: bool = False
     motion: bool = False
     track_hidden: int = 64
     track_blocks: int = 4
@@ -67,6 +70,8 @@ class VideoModelConfig(FromConfig):
                              f"worldmodel.hidden={self.hidden}")
         if self.hand and not self.track:
             raise ValueError("a hand track extends the gripper track: hand needs track")
+        if self.hand_delta and not self.hand:
+            raise ValueError("hand_delta is how the hand track's states are read: hand_delta needs hand")
         if self.motion and not self.track:
             raise ValueError("the described motion is read by the track regressor: motion needs track")
 
@@ -177,8 +182,9 @@ class VideoModel(nn.Module):
                               padding=1)
         self.track = GripperTrack(c, cfg.grounding_channels, k, cfg.track_hidden, cfg.track_blocks, cfg.text_dim,
                                   cfg.grid, cfg.hand, cfg.motion) if cfg.track else None
-        # the hand states of the K keyframes -> a conditioning offset; zero at first, so adding it changes nothing
-        self.hand = nn.Linear(k * HAND_DIMS, cfg.cond_dim) if cfg.hand else None
+        # the hand states of the K keyframes (with hand_delta: their changes and the start state) -> a conditioning
+        # offset; zero at first, so adding it changes nothing
+        self.hand = nn.Linear((k + cfg.hand_delta) * HAND_DIMS, cfg.cond_dim) if cfg.hand else None
         if self.hand is not None:
             nn.init.zeros_(self.hand.weight)
             nn.init.zeros_(self.hand.bias)
@@ -234,11 +240,12 @@ class VideoModel(nn.Module):
 
     def forward(self, x_tau: torch.Tensor, tau: torch.Tensor, z0: torch.Tensor, text: torch.Tensor,
                 cond_sigma: torch.Tensor, grounding: torch.Tensor | None = None,
-                track: torch.Tensor | None = None) -> torch.Tensor:
+                track: torch.Tensor | None = None, start: torch.Tensor | None = None) -> torch.Tensor:
         """x_tau (B, 2, K, C, h, w), tau (B,), z0 (B, 2, C, h, w), text (B, D), cond_sigma (B,),
         grounding (B, 2, G, h, w) or None (ignored by a model without grounding channels), track (B, K, 2)
         agentview gripper centroids or None (read only with cfg.track; NaN or None: no map; with cfg.hand (B, K, 6),
-        the hand states after them) -> residual."""
+        the hand states after them), start (B, 6): the track point the chunk starts from, which cfg.hand_delta
+        reads with the track -> residual."""
         b, views, k, c, h, w = x_tau.shape
         other = z0.flip(1)
         maps = self.grounding_input(grounding, b, h, w, x_tau.device)
@@ -250,7 +257,7 @@ class VideoModel(nn.Module):
         base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
         cond = self.cond(base)
         if self.hand is not None and track is not None:
-            cond = cond + self.hand(track[..., 2:].reshape(b, -1))
+            cond = cond + self.hand(self.hand_input(track, start).reshape(b, -1))
         cond = cond.repeat_interleave(views, dim=0)
         cond = cond + self.view_emb(torch.arange(views, device=x_tau.device).repeat(b))
         hid = self.stem(inp)
@@ -258,19 +265,31 @@ class VideoModel(nn.Module):
             hid = block(hid, cond)
         return self.head(hid).reshape(b, views, k, c, h, w)
 
+    def hand_input(self, track: torch.Tensor, start: torch.Tensor | None) -> torch.Tensor:
+        """What the hand FiLM reads of a (B, K, 6) hand track: its K hand states, or with cfg.hand_delta their
+        changes from the (B, 6) `start` point's, then that state ((B, K + 1, 4))."""
+        hand = track[..., 2:]
+        if not self.cfg.hand_delta:
+            return hand
+        if start is None:
+            raise ValueError("this video model reads the hand track's changes from the chunk's start; pass start=")
+        now = start[:, None, 2:]
+        return torch.cat([hand - now, now], dim=1)
+
     @torch.no_grad()
     def sample(self, z0: torch.Tensor, prompts: list[str], sampling: Sampling,
                generator: torch.Generator | None = None, grounding: torch.Tensor | None = None,
-               track: torch.Tensor | None = None) -> torch.Tensor:
+               track: torch.Tensor | None = None, start: torch.Tensor | None = None) -> torch.Tensor:
         """Integration of the flow from noise to a residual chunk in `sampling.steps` steps; returns absolute
         latents (B, 2, K, C, h, w). `sampling.noise` (eta in [0, 1]) makes each step stochastic: the next point is
         tau' x-hat + (1 - tau') n, where n mixes fresh noise (share eta) with the noise the current point implies
         (the rest, sqrt(1 - eta^2)); 0 is the Euler step itself. Fresh noise lets each step correct where the
         previous x-hat averaged over outcomes. `sampling.guidance` weighs the instruction (text and grounding
         against none); `track` (B, K, 2) conditions both of its branches alike (it is where the gripper is, not the
-        text). `sampling.track_guidance` weighs the track the same way, against a third branch without it: the
-        prediction is uncond + guidance (cond - uncond) + (track_guidance - 1)(cond - no track); None or 1 costs
-        nothing and leaves the track an ordinary input. Runs on z0's device; the noise comes from the CPU
+        text), and `start` (B, 6) is the track point it starts from (`forward`). `sampling.track_guidance` weighs
+        the track the same way, against a third branch without it: the prediction is uncond + guidance (cond -
+        uncond) + (track_guidance - 1)(cond - no track); None or 1 costs nothing and leaves the track an ordinary
+        input. Runs on z0's device; the noise comes from the CPU
         `generator`, the same on every device."""
         b, device = z0.shape[0], z0.device
         cfg = self.cfg
@@ -283,10 +302,10 @@ class VideoModel(nn.Module):
         taus = torch.linspace(0.0, 1.0, steps + 1, device=device)
         for i in range(steps):
             tau = taus[i].expand(b)
-            cond = self(x, tau, z0, text, sigma, grounding, track)
+            cond = self(x, tau, z0, text, sigma, grounding, track, start)
             pred = cond
             if guidance != 1.0:
-                uncond = self(x, tau, z0, null, sigma, None, track)
+                uncond = self(x, tau, z0, null, sigma, None, track, start)
                 pred = uncond + guidance * (cond - uncond)
             if track_guidance is not None and track_guidance != 1.0 and track is not None:
                 pred = pred + (track_guidance - 1.0) * (cond - self(x, tau, z0, text, sigma, grounding, None))
@@ -327,11 +346,13 @@ def with_grounding(base: VideoModel, channels: int) -> VideoModel:
     return _widened(base, replace(base.cfg, grounding_channels=channels), 2 * c, 2 * channels)
 
 
-def with_track(base: VideoModel, hand: bool = False, motion: bool = False) -> VideoModel:
+def with_track(base: VideoModel, hand: bool = False, motion: bool = False, hand_delta: bool = False) -> VideoModel:
     """A copy of `base` with a new gripper-track regressor whose K maps both views read (`track.py`), with `hand`
-    a track that also carries the hand's states, with `motion` a regressor that also reads the described motion;
-    before any training its video prediction is exactly `base`'s."""
+    a track that also carries the hand's states (with `hand_delta` read as changes from the chunk's start), with
+    `motion` a regressor that also reads the described motion; before any training its video prediction is
+    exactly `base`'s."""
     if base.cfg.track:
         raise ValueError("the model already follows a gripper track")
     c, g = base.cfg.latent_channels, base.cfg.grounding_channels
-    return _widened(base, replace(base.cfg, track=True, hand=hand, motion=motion), 2 * c + 2 * g, base.cfg.keyframes)
+    return _widened(base, replace(base.cfg, track=True, hand=hand, hand_delta=hand_delta, motion=motion),
+                    2 * c + 2 * g, base.cfg.keyframes)

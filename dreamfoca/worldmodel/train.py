@@ -146,7 +146,8 @@ def flow_loss(model: VideoModel, b: VideoBatch, gen: torch.Generator | None = No
               text: torch.Tensor | None = None) -> torch.Tensor:
     """The clean-sample flow-matching loss of a batch; with `motion_weight` > 0, weighted toward the moving
     cells (`motion_weights`, normalised so the weights average to 1). A model with a track reads the batch's
-    real track, jittered by TRACK_JITTER (teacher forcing). `text`: the prompts' embedding, if already made."""
+    real track, jittered by TRACK_JITTER (teacher forcing), from the real point its chunk starts at. `text`: the
+    prompts' embedding, if already made."""
     n = b.z0.shape[0]
     tau = torch.rand(n, generator=gen).to(b.z0.device)  # drawn on the CPU (the checkpointed generator)
     eps = torch.randn(b.residual.shape, generator=gen).to(b.z0.device)
@@ -156,7 +157,8 @@ def flow_loss(model: VideoModel, b: VideoBatch, gen: torch.Generator | None = No
     if model.cfg.track:
         track = b.track + TRACK_JITTER * torch.randn(b.track.shape, generator=gen).to(b.track.device)
     text = encode_prompts(model, b.prompts) if text is None else text
-    pred = model(x_tau, tau, b.z0, text, b.sigma, b.grounding, track).float()  # float32 under autocast too
+    start = b.gripper if model.cfg.track else None
+    pred = model(x_tau, tau, b.z0, text, b.sigma, b.grounding, track, start).float()  # float32 under autocast too
     if not motion_weight:
         return torch.nn.functional.mse_loss(pred, b.residual)
     w = motion_weights(b.residual, motion_weight)
@@ -243,13 +245,17 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     each chunk's track is predicted from the first frame and where the previous one ended, unless `given_track`
     (B, >= keyframes, 2) gives every future keyframe's centroid (a recorded track: how faithfully the model draws
     the gripper where it is told, apart from where the regressor would put it; held at its last point past its
-    end). `motion` (B, MOTION_DIMS): the described motion (`annotate.motion`), for a model whose track regressor
+    end; a model with `hand_delta` then also needs `gripper`, the point the first chunk starts from). `motion`
+    (B, MOTION_DIMS): the described motion (`annotate.motion`), for a model whose track regressor
     reads it (ignored by any other). Every chunk is drawn as `sampling` says (`VideoModel.sample`). Computed on
     the model's device, returned on z0's; the noise comes from a CPU generator, the same on every device."""
     if model.cfg.grounding_channels and grounding is None:
         raise ValueError("this video model reads grounding maps; pass rollout(..., grounding=instruction_maps(...))")
     if model.cfg.track and gripper is None and given_track is None:
         raise ValueError("this video model follows a gripper track; pass rollout(..., gripper=track_points(...))")
+    if model.cfg.hand_delta and gripper is None:
+        raise ValueError("this video model reads the hand's changes from where each chunk starts; pass rollout(..., "
+                         "gripper=track_points(frames, states)) with given_track too")
     if model.cfg.motion and motion is None and given_track is None:
         raise ValueError("this video model's track regressor reads the described motion; pass rollout(..., "
                          "motion=described_motion(sections))")
@@ -271,6 +277,7 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     motion = motion.to(device) if model.cfg.motion and motion is not None else None  # others read none
     frames = [z0[:, :, None]]
     current, have = z0, 0
+    start = gripper.to(device) if model.cfg.track and gripper is not None else None  # where the chunk starts
     while have < keyframes:
         track = None
         if given_track is not None:
@@ -280,7 +287,8 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
             elapsed = torch.full((z0.shape[0],), float(have * model.cfg.stride), device=device)
             track = model.predict_track(z0, text, grounding, point, elapsed, motion)
             point = track[:, -1]
-        chunk = model.sample(current, prompts, sampling, generator=gen, grounding=grounding, track=track)
+        chunk = model.sample(current, prompts, sampling, generator=gen, grounding=grounding, track=track, start=start)
+        start = None if track is None else track[:, -1]
         frames.append(chunk)
         have += chunk.shape[2]
         current = chunk[:, :, -1]
