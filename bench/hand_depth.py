@@ -44,12 +44,13 @@ from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.vision.encoder import to_uint8
 from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.model import Sampling
-from dreamfoca.worldmodel.track import track_points
+from dreamfoca.worldmodel.track import motion_features, track_points
 from dreamfoca.worldmodel.train import rollout
 
 
 def demo_episodes(demos: Demos, regime: int, per_task: int, image_size: int, max_steps: int) -> list:
-    """The regime's first `per_task` demos of each task, re-recorded from their seeds, as (episode, prompt)."""
+    """The regime's first `per_task` demos of each task, re-recorded from their seeds, as (episode, prompt,
+    sections)."""
     annotator, out, count = GroundedAnnotator(), [], {}
     for i in demos.regime(regime):
         row = demos.rows[i]
@@ -58,7 +59,7 @@ def demo_episodes(demos: Demos, regime: int, per_task: int, image_size: int, max
         count[row["task_name"]] = count.get(row["task_name"], 0) + 1
         ep = record_episode(TabletopEnv(row["task_name"], image_size=image_size, max_steps=max_steps), row["seed"])
         sections = annotator.annotate(TARGET_TASKS[row["task_name"]], row["seed"], ep.state, ep.action)
-        out.append((ep, conditioning_prompt(ep.instruction, sections)))
+        out.append((ep, conditioning_prompt(ep.instruction, sections), sections))
     return out
 
 
@@ -101,8 +102,8 @@ def main() -> None:
         """A rollout's latents (views, 1 + K, C, h, w), decoded to uint8 and encoded again."""
         return torch.stack([vision.encode_uint8(to_uint8(vision.decode(lat[v]))) for v in range(len(CAMERAS))], 1)
 
-    sets = {"heldout": [(ep, prompt) for ep, prompt, _ in heldout_episodes(
-                list(TARGET_TASKS), c.idm.heldout_per_task, w.heldout_seed_start, c.sim.image_size, c.sim.max_steps)],
+    sets = {"heldout": heldout_episodes(list(TARGET_TASKS), c.idm.heldout_per_task, w.heldout_seed_start,
+                                        c.sim.image_size, c.sim.max_steps),
             "training_demos": demo_episodes(Demos(dirs["demos"]), c.regime, args.per_task, c.sim.image_size,
                                             c.sim.max_steps)}
     result: dict = {"profile": args.profile, "regime": args.regime, "overrides": args.overrides,
@@ -112,7 +113,7 @@ def main() -> None:
     for name, episodes in sets.items():
         rows: dict[str, tuple[list, list, list]] = {}
         chunk: list[tuple[float, float]] = []
-        for i, (ep, prompt) in enumerate(episodes):
+        for i, (ep, prompt, sections) in enumerate(episodes):
             k = min(c.synth.max_keyframes, (len(ep) - 1) // stride)
             idx = np.arange(k + 1) * stride
             true = ep.state[idx, 2]
@@ -120,6 +121,7 @@ def main() -> None:
             real = encode(frames)
             maps = episode_maps(ep, ep.instruction, real.shape[-1])[None]
             hand = model.cfg.hand  # a hand track starts from, and records, the hand's state too
+            motion = motion_features(sections)[None] if model.cfg.motion else None  # the episode's described style
             grip0 = track_points(frames[CAMERAS[0]][:1], ep.state[idx[:1]] if hand else None)
             recorded = track_points(frames[CAMERAS[0]][1:], ep.state[idx[1:]] if hand else None)[None]
             variants = {"frames_real": real}
@@ -128,7 +130,7 @@ def main() -> None:
                                                             for cam, f in frames.items()})
             for key, given in (("rollout", None), ("rollout_recorded_track", recorded)):
                 lat = rollout(model, real[:1], [prompt], keyframes=k, sampling=sampling, seed=seed + i,
-                              grounding=maps, gripper=grip0, given_track=given)[0]
+                              grounding=maps, gripper=grip0, given_track=given, motion=motion)[0]
                 variants[key] = generated(lat)
             for key, kf in variants.items():
                 z = read(kf)

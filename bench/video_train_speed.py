@@ -3,7 +3,9 @@
     python bench/video_train_speed.py [--rounds 8] [--steps 4] [--threads 2] [--out F] [key=value ...]
 
 The model is the fine-tuned one of the config (V's latent shape, grounding maps, and with `worldmodel.track`
-the gripper-track regressor with its track-only play samples when `worldmodel.track_play`), trained by the
+the gripper-track regressor with its track-only play samples when `worldmodel.track_play`, the hand's states in
+the track with `worldmodel.track_hand` (read as changes with `track_hand_delta`) and the described motion with
+`worldmodel.track_motion`), trained by the
 training loop's own objective and step (`video_objective` under `fit`'s autocast, gradient clipping, AdamW) on
 random latents (step time does not depend on their values). Each round steps every precision `--steps` steps
 from the same weights, so machine noise hits them alike; the figure is the median over rounds of each round's
@@ -24,20 +26,24 @@ import _bench
 import numpy as np
 import torch
 
+from dreamfoca.annotate.motion import MOTION_DIMS
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.training import Optimisation, autocast, gradient_step, make_optimizer
 from dreamfoca.worldmodel.grounding import CHANNELS
 from dreamfoca.worldmodel.model import VideoModel, VideoModelConfig
+from dreamfoca.worldmodel.track import track_dims
 from dreamfoca.worldmodel.train import LatentEpisode, make_batch, video_objective
 
 
 def episodes(cfg: VideoModelConfig, n: int, length: int = 60) -> list[LatentEpisode]:
+    """`n` random episodes with what `cfg`'s model reads: grounding maps, a track of its width, a motion."""
     g = torch.Generator().manual_seed(0)
     c, grid = cfg.latent_channels, cfg.grid
     return [LatentEpisode(torch.randn(length, 2, c, grid, grid, generator=g), f"put the cube {i % 5} on the plate",
                           torch.rand(2, cfg.grounding_channels, grid, grid, generator=g)
                           if cfg.grounding_channels else None,
-                          torch.rand(length, 2, generator=g) if cfg.track else None) for i in range(n)]
+                          torch.rand(length, track_dims(cfg.hand), generator=g) if cfg.track else None,
+                          torch.rand(MOTION_DIMS, generator=g) if cfg.motion else None) for i in range(n)]
 
 
 class Stepper:
@@ -76,7 +82,9 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     cfg, _ = _bench.bench_config(args.overrides, profile=args.profile)
     w = cfg.worldmodel
-    vcfg = VideoModelConfig.from_cfg(cfg, grounding_channels=CHANNELS if w.grounding else 0, track=bool(w.track))
+    vcfg = VideoModelConfig.from_cfg(cfg, grounding_channels=CHANNELS if w.grounding else 0, track=bool(w.track),
+                                     hand=bool(w.track_hand), hand_delta=bool(w.track_hand_delta),
+                                     motion=bool(w.track_motion))
     torch.manual_seed(0)
     model = VideoModel(vcfg)
     data = episodes(vcfg, 10)
@@ -100,6 +108,7 @@ def main() -> None:
               "rounds": args.rounds, "steps_per_round": args.steps,
               "trained_steps_each": 2 + args.rounds * args.steps,
               "model": {"grounding": bool(w.grounding), "track": bool(w.track), "track_play": bool(w.track_play),
+                        "hand": vcfg.hand, "hand_delta": vcfg.hand_delta, "motion": vcfg.motion,
                         "hidden": vcfg.hidden, "blocks": vcfg.blocks, "keyframes": vcfg.keyframes},
               "median_step_seconds": {k: round(v, 4) for k, v in med.items()},
               "bf16_over_float32": round(statistics.median(b / f for b, f in zip(times["bf16"], times["float32"],
