@@ -82,6 +82,10 @@ worldmodel:            # the video model, in V's latent space
   track_motion: null   # true (with track): the track regressor also reads the motion the episode's description states
                        # (peak speed, travelling height, the first gripper event's time, the duration;
                        # annotate/motion.py), the expert's style that no first frame shows; null: the prompt's words
+  track_motion_dropout: null # (with track_motion) probability that a training sample's described task timing (first
+                       # gripper event, duration) is unknown, so the regressor can be told the style alone: a prompt
+                       # variation's rollout and the swap test's other instruction keep the source demo's speed and
+                       # height, not its task's timing; null: every motion whole
   track_play: null     # true: the track regressor also learns from the base's play episodes in the regime's scenes
                        # (as many per minibatch as demos; the video model still learns from the demos alone)
   finetune_steps: 3000

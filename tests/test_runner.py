@@ -46,6 +46,9 @@ def test_unknown_key_names_the_closest_keys(capsys):
     ("worldmodel.track_hand=true", "worldmodel.track=None must be true when worldmodel.track_hand is"),
     ("worldmodel.track_motion=true", "worldmodel.track=None must be true when worldmodel.track_motion is"),
     ("worldmodel.track_hand_delta=true", "worldmodel.track_hand=None must be true when worldmodel.track_hand_delta is"),
+    ("worldmodel.track_motion_dropout=0.3",
+     "worldmodel.track_motion=None must be true when worldmodel.track_motion_dropout"),
+    ("worldmodel.track_motion_dropout=1", "worldmodel.track_motion_dropout=1 must be in (0, 1), or null for none"),
 ])
 def test_bad_values_fail_at_load_before_anything_is_written(tmp_path, capsys, arg, message):
     """Each bad value is a one-line error (exit 2) from the config alone: not even the dry run's plan runs."""

@@ -292,9 +292,10 @@ def test_a_delta_hand_track_tells_the_wrist_view_how_far_the_hand_moves():
         replace(TINY, track=True, hand_delta=True)
 
 
-def described(peak_speed_cms: float) -> dict[str, str]:
+def described(peak_speed_cms: float, first_event_s: float = 0.3) -> dict[str, str]:
     """The two sections a described motion is read from, as the grounded annotator words them."""
-    return {"Action Sequence": f"Over 0.5 s the end-effector travels 12 cm: at 0.3 s it closes the fingers on the "
+    return {"Action Sequence": f"Over 0.5 s the end-effector travels 12 cm: at {first_event_s} s it closes the "
+                               f"fingers on the "
                                f"red cube; it finishes 8 cm above the table. The motion is smooth and steady (peak "
                                f"speed {peak_speed_cms:.0f} cm/s, RMS jerk 9 m/s^3).",
             "Environment Interaction": "The robot lifts carried cubes above the other objects before moving "
@@ -326,3 +327,43 @@ def test_the_described_motion_tells_the_track_regressor_the_hands_pace():
                 keyframes=2, sampling=Sampling.euler(2), gripper=episodes[0].gripper[:1])
     with pytest.raises(ValueError, match="motion needs track"):
         replace(TINY, motion=True)
+
+
+def test_a_regressor_trained_with_motion_dropout_can_be_told_the_style_alone():
+    """Two episodes alike in first frame, prompt, path and described style whose first gripper events come at
+    different times: their descriptions' timing decides the hand's height. Trained with the timing dropped from a
+    share of its samples, the regressor predicts each one's heights from the whole motion and, told the style alone
+    (a prompt variation's rollout, `style_only`), a height between the two; a regressor trained on whole motions
+    refuses an unknown feature."""
+    timings = {0.2: [0.20, 0.14, 0.08, 0.08, 0.08], 0.8: [0.20, 0.20, 0.20, 0.14, 0.08]}
+    episodes = []
+    for first_event, zs in timings.items():
+        ep = hand_episode(zs, "move it")
+        ep.motion = motion_features(described(40.0, first_event))
+        episodes.append(ep)
+    style = motion_features(described(40.0, 0.2), style=True)
+    assert torch.isnan(style[2:]).all() and torch.equal(style[:2], episodes[0].motion[:2])
+    torch.manual_seed(0)
+    model = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=2)), hand=True, motion=True,
+                       motion_dropout=0.3)
+    batch = make_batch(episodes, model, 400, np.random.default_rng(0))
+    dropped = torch.isnan(batch.motion).any(dim=1)
+    assert 0.22 < float(dropped.float().mean()) < 0.38 and not torch.isnan(batch.motion[:, :2]).any()
+    train_video_model(model, episodes, steps=1000, batch=16, lr=3e-3, seed=0, desc="dropout", track_only=True)
+    assert track_hand_height_error(model, episodes, keyframes=4) < 0.5  # cm, told the whole motion
+
+    def height(motion: torch.Tensor) -> float:
+        """The predicted hand height (track units) at the first chunk's second keyframe."""
+        with torch.no_grad():
+            pred = model.predict_track(episodes[0].latents[:1], model.text_embedding(["move it"], 1), None,
+                                       episodes[0].gripper[:1], torch.zeros(1), motion[None])
+        return float(pred[0, 1, 4])
+
+    early, late, told_style = height(episodes[0].motion), height(episodes[1].motion), height(style)
+    assert early < told_style < late, (early, told_style, late)  # recorded 0.70 and 1.00
+    whole = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=1)), hand=True, motion=True)
+    with pytest.raises(ValueError, match="cannot read an unknown"):
+        whole.predict_track(episodes[0].latents[:1], torch.zeros(1, 16), None, episodes[0].gripper[:1],
+                            torch.zeros(1), style[None])
+    with pytest.raises(ValueError, match="it needs motion"):
+        replace(TINY, track=True, motion_dropout=0.3)

@@ -545,18 +545,20 @@ def test_a_hand_track_fine_tunes_synthesizes_and_reports_its_height_error(smoke_
     stage records the regressor's held-out hand-height error, and synthesize starts each rollout's track from its
     source demo's first state. With worldmodel.track_motion=true the regressor reads the described motion: the
     demos' from their annotations, the held-out episodes' and the synthesis jobs' from their sections; with
-    worldmodel.track_hand_delta=true the video model reads the hand states as changes from each chunk's start."""
+    worldmodel.track_hand_delta=true the video model reads the hand states as changes from each chunk's start, and
+    with worldmodel.track_motion_dropout the variations' rollouts are told their source demo's style alone."""
     from dreamfoca.artifacts import Demos
     from dreamfoca.worldmodel.data import episode_tracks, first_states, state_action_columns
 
     outputs = smoke_synth
     args = ["stage=synthesize", "profile=smoke", "worldmodel.track=true", "worldmodel.track_hand=true",
-            "worldmodel.track_motion=true", "worldmodel.track_hand_delta=true"]
+            "worldmodel.track_motion=true", "worldmodel.track_hand_delta=true", "worldmodel.track_motion_dropout=0.3"]
     assert main([*args, f"outputs={outputs}"]) == 0
     ft = stage_dir(args, "finetune_video", outputs)
     assert ft != stage_dir(args[:4], "finetune_video", outputs) != stage_dir(args[:3], "finetune_video", outputs)
     tuned, _ = load_video_model(ft / "video.pt")
     assert tuned.cfg.track and tuned.cfg.hand and tuned.hand is not None and tuned.cfg.motion and tuned.cfg.hand_delta
+    assert tuned.cfg.motion_dropout == 0.3
     metrics = json.loads((ft / "metrics.json").read_text())
     assert 0.0 <= metrics["heldout_track_hand_height_error_cm"] < 30.0
     dataset = Demos(stage_dir(args, "demos", outputs)).dataset

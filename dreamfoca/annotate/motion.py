@@ -16,6 +16,9 @@ import numpy as np
 
 MOTION_NAMES = ("peak_speed_cms", "travel_height_cm", "first_event_s", "duration_s")
 MOTION_DIMS = len(MOTION_NAMES)
+# the numbers that follow from where the described task's objects are, not from the expert's style: a rollout
+# of another instruction from the same first frame (a prompt variation) keeps the style and not these
+TASK_TIMING = ("first_event_s", "duration_s")
 # each number over a typical value of it, so that the features are about 1
 MOTION_SCALE = np.array([20.0, 20.0, 2.0, 5.0], dtype=np.float32)
 
@@ -45,3 +48,11 @@ def described_motion(sections: dict[str, str]) -> np.ndarray:
                              f"worldmodel.track_motion=null")
     values.setdefault("first_event_s", values["duration_s"])
     return _features(values)
+
+
+def style_only(features: np.ndarray) -> np.ndarray:
+    """Described-motion features (..., MOTION_DIMS) with the task's timing (`TASK_TIMING`) unknown (NaN): what a
+    description of one task says about a rollout of another instruction from the same first frame."""
+    out = np.array(features, dtype=np.float32, copy=True)
+    out[..., [MOTION_NAMES.index(n) for n in TASK_TIMING]] = np.nan
+    return out

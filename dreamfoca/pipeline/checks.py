@@ -164,6 +164,8 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.track_hand": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_hand_delta": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_motion": lambda v: None if v in (None, True, False) else "must be true, false or null",
+    "worldmodel.track_motion_dropout": lambda v: None if v is None or (_number(v) and 0 < v < 1)
+    else "must be in (0, 1), or null for none",
     "worldmodel.finetune_play_share": lambda v: None if v is None or (_number(v) and 0 < v < 1)
     else "must be in (0, 1), or null for the demos only",
     "synthesize.source": one_of("worldmodel", "oracle"),
@@ -229,6 +231,9 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
                                              "are read)"))
     if cfg.worldmodel.track_motion and not cfg.worldmodel.track:
         bad.append(("worldmodel.track", "true when worldmodel.track_motion is (the track regressor reads the motion)"))
+    if cfg.worldmodel.track_motion_dropout is not None and not cfg.worldmodel.track_motion:
+        bad.append(("worldmodel.track_motion", "true when worldmodel.track_motion_dropout is set (it drops part of "
+                                               "the described motion)"))
     return bad
 
 

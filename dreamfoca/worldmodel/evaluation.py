@@ -196,11 +196,14 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
         real0 = torch.stack([to_tensor(ep.images[c][:1]) for c in CAMERAS], dim=1)
         z0 = torch.stack([vision.encode(real0[:, v]) for v in range(2)], dim=1)
         gripper = track_points(ep.images[CAMERAS[0]][:1], ep.state[:1] if model.cfg.hand else None)
-        motion = motion_features(sections)[None] if model.cfg.motion else None  # the same style either way
         videos = {}
         for name, instruction in (("own", ep.instruction), ("alt", alt)):
             text = prompt if name == "own" else conditioning_prompt(alt, sections)
             maps = episode_maps(ep, instruction, z0.shape[-1])[None]
+            # the same style either way; the described timing is the own task's (unknown to the alternative where
+            # the regressor can be told so)
+            motion = motion_features(sections, style=name == "alt" and model.cfg.motion_dropout > 0)[None] \
+                if model.cfg.motion else None
             lat = rollout(model, z0, [text], keyframes=horizon, sampling=sampling, seed=seed + i, grounding=maps,
                           gripper=gripper, motion=motion)[0]
             videos[name] = to_uint8(decode_rollout(vision, lat[0], real0[0, 0], composite))

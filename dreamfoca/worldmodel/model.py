@@ -39,7 +39,9 @@ class VideoModelConfig(FromConfig):
     extends the track by the hand's state per keyframe (`track.py`), which both views read through FiLM, hand_delta
 (with hand) has them read those states as changes from the chunk's start state, followed by that state (the wrist
 view moves by how far the hand moves, which the future states alone do not say), motion (with track) has the
-regressor also read the motion the episode's description states (`annotate/motion.py`)."""
+regressor also read the motion the episode's description states (`annotate/motion.py`), motion_dropout > 0 (with
+motion) is the probability that a training sample's task timing is unknown (`annotate.motion.style_only`), and has
+the regressor also read which features are known (so a rollout can tell it the style alone)."""
 
     YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
                                       "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
@@ -61,6 +63,7 @@ regressor also read the motion the episode's description states (`annotate/motio
     hand: bool = False
     hand_delta: bool = False
     motion: bool = False
+    motion_dropout: float = 0.0
     track_hidden: int = 64
     track_blocks: int = 4
 
@@ -74,6 +77,8 @@ regressor also read the motion the episode's description states (`annotate/motio
             raise ValueError("hand_delta is how the hand track's states are read: hand_delta needs hand")
         if self.motion and not self.track:
             raise ValueError("the described motion is read by the track regressor: motion needs track")
+        if self.motion_dropout and not self.motion:
+            raise ValueError("motion_dropout drops described-motion features: it needs motion")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -181,7 +186,7 @@ class VideoModel(nn.Module):
         self.stem = nn.Conv2d(2 * c + 2 * cfg.grounding_channels + (k if cfg.track else 0) + k * c, hdim, 3,
                               padding=1)
         self.track = GripperTrack(c, cfg.grounding_channels, k, cfg.track_hidden, cfg.track_blocks, cfg.text_dim,
-                                  cfg.grid, cfg.hand, cfg.motion) if cfg.track else None
+                                  cfg.grid, cfg.hand, cfg.motion, cfg.motion_dropout > 0) if cfg.track else None
         # the hand states of the K keyframes (with hand_delta: their changes and the start state) -> a conditioning
         # offset; zero at first, so adding it changes nothing
         self.hand = nn.Linear((k + cfg.hand_delta) * HAND_DIMS, cfg.cond_dim) if cfg.hand else None
@@ -346,13 +351,15 @@ def with_grounding(base: VideoModel, channels: int) -> VideoModel:
     return _widened(base, replace(base.cfg, grounding_channels=channels), 2 * c, 2 * channels)
 
 
-def with_track(base: VideoModel, hand: bool = False, motion: bool = False, hand_delta: bool = False) -> VideoModel:
+def with_track(base: VideoModel, hand: bool = False, motion: bool = False, hand_delta: bool = False,
+               motion_dropout: float = 0.0) -> VideoModel:
     """A copy of `base` with a new gripper-track regressor whose K maps both views read (`track.py`), with `hand`
     a track that also carries the hand's states (with `hand_delta` read as changes from the chunk's start), with
-    `motion` a regressor that also reads the described motion; before any training its video prediction is
-    exactly `base`'s."""
+    `motion` a regressor that also reads the described motion (trained with the task's timing unknown with
+    probability `motion_dropout`); before any training its video prediction is exactly `base`'s."""
     if base.cfg.track:
         raise ValueError("the model already follows a gripper track")
     c, g = base.cfg.latent_channels, base.cfg.grounding_channels
-    return _widened(base, replace(base.cfg, track=True, hand=hand, hand_delta=hand_delta, motion=motion),
+    return _widened(base, replace(base.cfg, track=True, hand=hand, hand_delta=hand_delta, motion=motion,
+                                      motion_dropout=motion_dropout),
                     2 * c + 2 * g, base.cfg.keyframes)

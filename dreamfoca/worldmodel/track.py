@@ -21,7 +21,9 @@ conditioning vector (FiLM) in both views.
 With `motion` both trunks also read the motion the episode's description states (`annotate/motion.py`: peak
 speed, travelling height, when the first gripper event happens, the duration). That is the expert's style, which
 varies per episode and which no first frame shows: without it the regressor can only average over how fast and
-how high the hand might go.
+how high the hand might go. With `motion_dropout` a training sample's task timing is unknown (NaN) with that
+probability, and the regressor also reads which features are known, so it can be told the style alone
+(`annotate.motion.style_only`): a prompt variation's rollout keeps its source demo's style, not that task's timing.
 """
 
 from __future__ import annotations
@@ -30,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from dreamfoca.annotate.motion import MOTION_DIMS, described_motion
+from dreamfoca.annotate.motion import MOTION_DIMS, described_motion, style_only
 from dreamfoca.data.grounder import gripper_centroids
 
 TRACK_SIGMA = 0.08  # width of a rasterised centroid's Gaussian, in image units (about 2/3 of a latent cell)
@@ -51,10 +53,12 @@ def hand_features(state: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.asarray(state, dtype=np.float32) * HAND_SCALE)
 
 
-def motion_features(sections: dict[str, str]) -> torch.Tensor:
+def motion_features(sections: dict[str, str], style: bool = False) -> torch.Tensor:
     """A description's sections -> the (MOTION_DIMS,) float32 motion features a track regressor with `motion`
-    reads (`annotate.motion.described_motion`)."""
-    return torch.from_numpy(described_motion(sections))
+    reads (`annotate.motion.described_motion`); with `style` the task's timing unknown (NaN, `style_only`), for
+    a rollout of another instruction than the described one."""
+    features = described_motion(sections)
+    return torch.from_numpy(style_only(features) if style else features)
 
 
 def with_hand(centroids: torch.Tensor, state: np.ndarray | None) -> torch.Tensor:
@@ -123,14 +127,14 @@ class HandRegressor(nn.Module):
 class GripperTrack(nn.Module):
     """The track regressor: (first frame's latents, grounding maps, current track point, time since the first
     frame, text embedding, with `motion` the described motion) -> (B, K, 2) centroids, or with `hand` (B, K, 6)
-    centroids and hand states."""
+    centroids and hand states. With `partial` it also reads which motion features are known (NaN: unknown)."""
 
     def __init__(self, latent_channels: int, grounding_channels: int, keyframes: int, hidden: int, blocks: int,
-                 text_dim: int, grid: int, hand: bool = False, motion: bool = False):
+                 text_dim: int, grid: int, hand: bool = False, motion: bool = False, partial: bool = False):
         super().__init__()
-        self.keyframes, self.grid, self.motion = keyframes, grid, motion
+        self.keyframes, self.grid, self.motion, self.partial = keyframes, grid, motion, partial
         inputs = 2 * latent_channels + 2 * grounding_channels + 1
-        cond = text_dim + TIME_FEATURES + (MOTION_DIMS if motion else 0)
+        cond = text_dim + TIME_FEATURES + (MOTION_DIMS * (1 + partial) if motion else 0)
         self.stem = nn.Conv2d(inputs, hidden, 3, padding=1)
         self.norms = nn.ModuleList([nn.GroupNorm(8, hidden) for _ in range(blocks)])
         self.films = nn.ModuleList([nn.Linear(cond, 2 * hidden) for _ in range(blocks)])
@@ -147,6 +151,12 @@ class GripperTrack(nn.Module):
         if self.motion != (motion is not None):
             raise ValueError("this track regressor reads the described motion (annotate.motion); pass it"
                              if self.motion else "this track regressor reads no described motion; pass None")
+        if motion is not None:
+            known = ~torch.isnan(motion)
+            if not self.partial and not known.all():
+                raise ValueError("this track regressor was trained on whole described motions and cannot read an "
+                                 "unknown (NaN) feature; train it with worldmodel.track_motion_dropout")
+            motion = torch.cat([torch.nan_to_num(motion), known.to(motion.dtype)], dim=-1) if self.partial else motion
         b, _, _, h, w = first.shape
         parts = [first.reshape(b, -1, h, w)]
         if grounding is not None:

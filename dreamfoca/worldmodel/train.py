@@ -10,6 +10,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
+from dreamfoca.annotate.motion import style_only
 from dreamfoca.tracking import Track
 from dreamfoca.training import RESUME_EVERY, Optimisation, fit
 from dreamfoca.worldmodel.model import Sampling, VideoModel
@@ -116,9 +117,12 @@ def make_batch(episodes: list[LatentEpisode], model: VideoModel, batch: int, rng
     if not cfg.track:
         return batch_out
     flow = torch.arange(len(chosen)) < n_flow if track_extra else None
+    motion = torch.stack([ep.motion for ep in chosen]) if cfg.motion else None
+    if motion is not None and cfg.motion_dropout:  # the task's timing unknown with that probability (track.py)
+        drop = torch.from_numpy(rng.random(len(chosen)) < cfg.motion_dropout)
+        motion = torch.where(drop[:, None], torch.from_numpy(style_only(motion.numpy())), motion)
     return batch_out._replace(gripper=torch.stack(now), track=torch.stack(future), first=torch.stack(firsts),
-                              elapsed=torch.tensor(elapsed, dtype=torch.float32), flow=flow,
-                              motion=torch.stack([ep.motion for ep in chosen]) if cfg.motion else None)
+                              elapsed=torch.tensor(elapsed, dtype=torch.float32), flow=flow, motion=motion)
 
 
 def encode_prompts(model: VideoModel, prompts: list[str | None]) -> torch.Tensor:
