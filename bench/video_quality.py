@@ -117,8 +117,6 @@ def reconstruction_ceiling(vision, episodes, keyframes: int, stride: int) -> dic
     return _scores(pairs(), keyframes)
 
 
-
-
 def oracle_ceiling(episodes, keyframes: int, stride: int, image_size: int, max_steps: int) -> dict:
     """The scores of oracle videos (the episode's initial state, the expert with a fresh style) against the
     recorded keyframes; a video that ends first holds its last frame."""

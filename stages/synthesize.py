@@ -166,8 +166,8 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: d
 
     def motion(batch: list[dict]) -> torch.Tensor | None:
         """The source demos' described motion; of a variation the style alone, where the model can be told so."""
-        partial = model.cfg.motion_dropout > 0
-        return torch.stack([motion_features(rows[j["source_episode"]]["sections"], style=partial and j["is_variation"])
+        return torch.stack([motion_features(rows[j["source_episode"]]["sections"],
+                                            style=model.cfg.partial_motion and j["is_variation"])
                             for j in batch]) if model.cfg.motion else None
 
     bar = tqdm(total=len(missing), desc="synthesize")

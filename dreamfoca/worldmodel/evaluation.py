@@ -202,7 +202,7 @@ def swap_test(model: VideoModel, vision: FrozenVision, episodes, critic: Critic,
             maps = episode_maps(ep, instruction, z0.shape[-1])[None]
             # the same style either way; the described timing is the own task's (unknown to the alternative where
             # the regressor can be told so)
-            motion = motion_features(sections, style=name == "alt" and model.cfg.motion_dropout > 0)[None] \
+            motion = motion_features(sections, style=name == "alt" and model.cfg.partial_motion)[None] \
                 if model.cfg.motion else None
             lat = rollout(model, z0, [text], keyframes=horizon, sampling=sampling, seed=seed + i, grounding=maps,
                           gripper=gripper, motion=motion)[0]

@@ -80,6 +80,13 @@ the regressor also read which features are known (so a rollout can tell it the s
         if self.motion_dropout and not self.motion:
             raise ValueError("motion_dropout drops described-motion features: it needs motion")
 
+    @property
+    def partial_motion(self) -> bool:
+        """Whether the track regressor can be told part of the described motion (trained with motion_dropout): it
+        then also reads which features are known, and other instructions than the described one get the style
+        alone."""
+        return self.motion_dropout > 0
+
 
 @dataclass(frozen=True, kw_only=True)
 class Sampling(FromConfig):
@@ -186,7 +193,7 @@ class VideoModel(nn.Module):
         self.stem = nn.Conv2d(2 * c + 2 * cfg.grounding_channels + (k if cfg.track else 0) + k * c, hdim, 3,
                               padding=1)
         self.track = GripperTrack(c, cfg.grounding_channels, k, cfg.track_hidden, cfg.track_blocks, cfg.text_dim,
-                                  cfg.grid, cfg.hand, cfg.motion, cfg.motion_dropout > 0) if cfg.track else None
+                                  cfg.grid, cfg.hand, cfg.motion, cfg.partial_motion) if cfg.track else None
         # the hand states of the K keyframes (with hand_delta: their changes and the start state) -> a conditioning
         # offset; zero at first, so adding it changes nothing
         self.hand = nn.Linear((k + cfg.hand_delta) * HAND_DIMS, cfg.cond_dim) if cfg.hand else None

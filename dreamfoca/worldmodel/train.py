@@ -277,11 +277,11 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     z0 = z0.to(device)
     grounding = None if grounding is None else grounding.to(device)
     text = model.text_embedding(prompts, len(prompts)) if model.cfg.track else None
-    point = gripper.to(device) if model.cfg.track and given_track is None else None
     motion = motion.to(device) if model.cfg.motion and motion is not None else None  # others read none
     frames = [z0[:, :, None]]
     current, have = z0, 0
-    start = gripper.to(device) if model.cfg.track and gripper is not None else None  # where the chunk starts
+    # the track point the chunk starts from: what the hand-delta FiLM reads and where the regressor's track goes on
+    start = gripper.to(device) if model.cfg.track and gripper is not None else None
     while have < keyframes:
         track = None
         if given_track is not None:
@@ -289,8 +289,7 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
             track = given_track[:, held].to(device)
         elif model.cfg.track:
             elapsed = torch.full((z0.shape[0],), float(have * model.cfg.stride), device=device)
-            track = model.predict_track(z0, text, grounding, point, elapsed, motion)
-            point = track[:, -1]
+            track = model.predict_track(z0, text, grounding, start, elapsed, motion)
         chunk = model.sample(current, prompts, sampling, generator=gen, grounding=grounding, track=track, start=start)
         start = None if track is None else track[:, -1]
         frames.append(chunk)
