@@ -159,6 +159,9 @@ foca:
 phase1:                # FOCA pre-training on synthetic videos only (no actions, no L_fm)
   losses: imp          # implicit-only (DESIGN: "implicit-only pretrained FOCA policy"); imp+exp adds explicit
   steps: 2000
+  anchor: null         # from the base VLA: after every update each base parameter moves lr_t x anchor of the way
+                       # back to its base value (decoupled L2-SP), so phase 1 drifts about 1 / anchor at most;
+                       # FOCA's new tokens and heads are free. null: no pull (needs policy.init=pretrained)
 
 phase2:                # from phase1, train on the regime's real demos
   losses: fm+imp

@@ -59,7 +59,10 @@ class Optimisation:
     None: by steps alone). log_every: steps between log lines. autocast: None (float32) or `bf16`: the objective
     runs under bfloat16 autocast (convolutions and matrix products in bfloat16, faster for the video model on CPUs
     with AVX-512 BF16; `bench/video_train_speed.py`), while the parameters, their gradients and
-    the optimiser state stay float32."""
+    the optimiser state stay float32. anchor: None, or a decoupled pull of `fit`'s anchored parameters toward
+    their values when training began (L2-SP with AdamW's decoupling): after every update each moves
+    lr_t · anchor of the way back, so a parameter the loss pushes at a steady Adam step of lr_t settles about
+    1 / anchor from where it started."""
 
     steps: int
     lr: float
@@ -72,12 +75,15 @@ class Optimisation:
     checkpoint_seconds: float | None = RESUME_SECONDS
     log_every: int = 100
     autocast: str | None = None
+    anchor: float | None = None
 
     def __post_init__(self) -> None:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule {self.schedule!r} is not one of {SCHEDULES}")
         if self.autocast is not None and self.autocast not in PRECISIONS:
             raise ValueError(f"autocast {self.autocast!r} is not one of {sorted(PRECISIONS)} or null (float32)")
+        if self.anchor is not None and self.anchor <= 0:
+            raise ValueError(f"anchor {self.anchor!r} must be positive, or None for no pull")
 
 
 def warmup_cosine(steps: int, warmup: float) -> Callable[[int], float]:
@@ -111,6 +117,20 @@ def make_schedule(optimizer: torch.optim.Optimizer, opt: Optimisation) -> torch.
     return torch.optim.lr_scheduler.LambdaLR(optimizer, warmup_cosine(opt.steps, opt.warmup))
 
 
+class Anchor:
+    """Parameters and a copy of their values now, to pull them back toward (`Optimisation.anchor`)."""
+
+    def __init__(self, params: list[nn.Parameter], strength: float):
+        self.params, self.strength = params, strength
+        self.start = [p.detach().clone() for p in params]
+
+    @torch.no_grad()
+    def pull(self, lr: float) -> None:
+        """θ ← θ + min(1, lr · strength) · (θ_start − θ)."""
+        if self.params:
+            torch._foreach_lerp_(self.params, self.start, min(1.0, lr * self.strength))
+
+
 def gradient_step(loss: torch.Tensor, params: list[nn.Parameter], optimizer: torch.optim.Optimizer,
                   clip: float | None = 1.0) -> None:
     """Backward, clip the global gradient norm, update."""
@@ -130,17 +150,20 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
         rng: np.random.Generator, params: list[nn.Parameter] | None = None, state_path: Path | None = None,
         desc: str = "train", log: Callable[[str], None] | None = None, track: Track | None = None,
         hint: str = "lower the learning rate", distributed: bool = False,
-        device: str | torch.device | None = "cpu") -> dict[str, list[float]]:
+        device: str | torch.device | None = "cpu", anchored: list[nn.Parameter] | None = None
+        ) -> dict[str, list[float]]:
     """Train `params` (default: every trainable parameter of `model`) in place for `opt.steps` steps of
     `objective(sample(rng))` on `device`; returns each logged value per step. The caller seeds torch and builds
     `rng`, so a trainer keeps its own seeding; resume restores both. `hint` ends the divergence error (what to
-    change)."""
+    change). With `opt.anchor`, `anchored` (default: `params`) are pulled toward their values at this call, taken
+    before any resume state loads, so a resumed run pulls toward the same start."""
     rank, size = world()
     device = resolve(device)
     model.to(device)  # in place: `params` stay the same Parameter objects
     params = [p for p in model.parameters() if p.requires_grad] if params is None else params
     optimizer = make_optimizer(params, opt)
     sched = make_schedule(optimizer, opt)
+    anchor = Anchor(params if anchored is None else anchored, opt.anchor) if opt.anchor else None
     history: dict[str, list[float]] = {}
     start_step = 0
     if state_path is not None and state_path.exists():
@@ -168,6 +191,8 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
             raise TrainingDiverged(f"{desc}: loss became {loss.item()} at step {step}; {kept}. "
                                    f"{hint[:1].upper() + hint[1:]} or check the dataset for NaN values")
         gradient_step(loss, params, optimizer, opt.clip)
+        if anchor is not None:
+            anchor.pull(sched.get_last_lr()[0])
         sched.step()
         for k, v in values.items():
             history.setdefault(k, []).append(float(v.detach()))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from dreamfoca.artifacts import Demos, PolicyArtifact, Pretrain, Suite, Synthetic
-from dreamfoca.pipeline.config import training_seed
+from dreamfoca.pipeline.config import ConfigError, training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.policy.configuration import FM, FocaConfig, LossSpecError, PolicyConfig, Terms
 from dreamfoca.policy.model import VLA
@@ -37,13 +37,13 @@ def _inputs(ctx: StageContext) -> tuple[Pretrain, PolicyInputs]:
 
 
 def _train(ctx: StageContext, model: VLA, data, terms: Terms, steps: int, extra: dict, lr: float | None = None,
-           seed: int | None = None) -> None:
+           seed: int | None = None, anchor: float | None = None) -> None:
     """lr / seed default to the adaptation ones (policy.lr, train_seed) that every compared method shares."""
     c = ctx.cfg
     train_and_save(ctx.out_dir, ctx.rule.name, model, data, terms, FocaConfig.from_cfg(c) if terms.foca else None,
                    steps, c.policy.lr if lr is None else lr, c.policy.batch,
                    training_seed(c) if seed is None else seed, c.policy.checkpoint_every, extra, ctx.logger,
-                   ctx.tracker.writer("policy"), device=ctx.device)
+                   ctx.tracker.writer("policy"), device=ctx.device, anchor=anchor)
 
 
 def run_pretrain_policy(ctx: StageContext) -> None:
@@ -89,8 +89,10 @@ def run_phase1(ctx: StageContext) -> None:
     stats_from = inputs.demos(Demos(ctx.inputs["demos"]), c.regime, FM) if c.policy.init == "scratch" else None
     torch.manual_seed(training_seed(c))
     model = initial_model(PolicyConfig.for_terms(c, terms), base_policy(ctx.inputs, c.policy.init), stats_from)
+    anchor = c.phase1.anchor
     _train(ctx, model, data, terms, c.phase1.steps,
-           {"stage": "phase1", "regime": c.regime, "init": c.policy.init, "vision_hash": pre.vision_hash})
+           {"stage": "phase1", "regime": c.regime, "init": c.policy.init, "vision_hash": pre.vision_hash,
+            **({"anchor": anchor} if anchor else {})}, anchor=anchor)
 
 
 def run_phase2(ctx: StageContext) -> None:
@@ -130,13 +132,19 @@ register(Rule(
     keys=(*POLICY_KEYS, *FOCA_KEYS, "regime", "policy.steps", "policy.init", "foca.losses",
           "train_seed"),
     runtime_keys=RUNTIME, outputs=OUTPUTS, distributed=True))
+def _check_phase1(cfg) -> None:
+    if cfg.phase1.anchor is not None and cfg.policy.init != "pretrained":
+        raise ConfigError(f"phase1.anchor={cfg.phase1.anchor} pulls toward the base VLA's weights, but "
+                          f"policy.init={cfg.policy.init} starts from random init; set phase1.anchor=null")
+
+
 register(Rule(
     name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="4",
     dynamic_needs=adaptation_needs("pretrain", "synthesize", scratch_extra=("demos",)),
     doc="FOCA phase 1: implicit (+ explicit) future losses on synthetic videos only, no action loss",
-    keys=(*POLICY_KEYS, *FOCA_KEYS, "regime", "phase1.steps", "phase1.losses", "policy.init",
+    keys=(*POLICY_KEYS, *FOCA_KEYS, "regime", "phase1.steps", "phase1.losses", "phase1.anchor", "policy.init",
           "train_seed"),
-    runtime_keys=RUNTIME, outputs=OUTPUTS, distributed=True))
+    runtime_keys=RUNTIME, outputs=OUTPUTS, distributed=True, check=_check_phase1))
 
 
 def _phase2_needs(cfg) -> tuple[str, ...]:

@@ -127,6 +127,57 @@ def test_phase1_refuses_an_action_loss(smoke_synth, capsys):
     assert "no actions" in capsys.readouterr().err
 
 
+def test_an_anchored_phase1_stays_near_the_base_and_refuses_random_init(smoke_synth, capsys):
+    """phase1.anchor pulls the base VLA's parameters back (FOCA's new ones are free): the anchored phase 1 ends
+    nearer the base than the free one, records its anchor, and from random init is refused before anything runs."""
+    from dreamfoca.policy.checkpoint import load_policy
+
+    def drift(args: list[str]) -> tuple[float, dict]:
+        assert main(args) == 0
+        model, extra = load_policy(stage_dir(args, "phase1", smoke_synth) / "policy.pt")
+        base, _ = load_policy(stage_dir(args, "pretrain_policy", smoke_synth) / "policy.pt")
+        ref = base.state_dict()
+        sq = sum(((v - ref[k]) ** 2).sum().item() for k, v in model.state_dict().items() if k in ref)
+        return sq ** 0.5, extra
+
+    common = ["stage=phase1", "profile=smoke", f"outputs={smoke_synth}"]
+    free, free_extra = drift(common)
+    held, extra = drift([*common, "phase1.anchor=500"])
+    assert extra["anchor"] == 500 and "anchor" not in free_extra
+    assert 0 < held < 0.5 * free, (held, free)
+    assert main([*common, "policy.init=scratch", "phase1.anchor=500"]) == 2
+    assert "set phase1.anchor=null" in capsys.readouterr().err
+
+
+def test_anchor_bounds_the_drift_a_steady_push_causes_and_resumes_toward_the_same_start(tmp_path):
+    """A loss with a constant gradient moves a parameter one Adam step (lr_t) per update; the anchor's pull of
+    lr_t · anchor · drift stops it near 1 / anchor, where without the anchor it walks ~ sum(lr_t). A run resumed
+    from its state pulls toward the original start, so it ends like the uninterrupted one."""
+    class Interrupt(Exception):
+        pass
+
+    def run(anchor: float | None, state: Path | None = None, stop: int | None = None) -> float:
+        w = torch.nn.Parameter(torch.zeros(1))
+        net = torch.nn.Module()
+        net.w = w  # every run rebuilds the same start, as a policy stage rebuilds the base VLA
+
+        def track(s: int, _values: dict) -> None:
+            if s == stop:
+                raise Interrupt
+        opt = Optimisation(steps=400, lr=1e-2, schedule="warmup_cosine", warmup=0.05, clip=None, fused=False,
+                           weight_decay=0.0, checkpoint_every=50, anchor=anchor)
+        loss = lambda _batch: (-w.sum(), {"loss": -w.sum()})  # noqa: E731
+        fit(net, loss, lambda r: None, opt, np.random.default_rng(0), state_path=state, track=track)
+        return float(w)
+
+    free, held = run(None), run(20.0)
+    assert free > 1.5  # about sum(lr_t) = 0.01 x 400 x ~0.5
+    assert 0.8 / 20 < held < 1.0 / 20, held
+    with pytest.raises(Interrupt):
+        run(20.0, tmp_path / "s.pt", stop=120)
+    assert run(20.0, tmp_path / "s.pt") == pytest.approx(held, abs=1e-6)
+
+
 def test_explicit_loss_without_boxes_is_a_clear_error(smoke_demos, tmp_path):
     """A dataset without observation.roi.*: explicit -> error naming the fix; implicit falls back (logged)."""
     from dreamfoca.data.lerobot_io import write_dataset

@@ -179,7 +179,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "foca.losses": _losses, "foca.n_exp": NONNEG, "foca.exp_width": POS, "foca.exp_init": one_of("adaptive", "random"),
     "foca.exp_weight": NONNEG, "foca.imp_weight": NONNEG, "foca.temperature": positive, "foca.gamma": open_unit,
     "foca.k_max": POS, "foca.future_frames": one_of(1, 3), "foca.roi_grid": POS,
-    "phase1.losses": _losses, "phase1.steps": POS, "phase2.losses": _losses,
+    "phase1.losses": _losses, "phase1.steps": POS, "phase1.anchor": positive_or_null, "phase2.losses": _losses,
     "phase2.synthetic_fraction": lambda v: None if _number(v) and 0 <= v < 1 else "must be in [0, 1)",
     "evaluate.policy": one_of("pretrain_policy", "baseline", "foca", "phase1", "phase2", "igm"),
     "evaluate.suite": one_of("target", "play", "novel"), "evaluate.horizon_factor": positive, "evaluate.videos": NONNEG,

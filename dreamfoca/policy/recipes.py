@@ -83,10 +83,12 @@ class PolicyInputs:
 
 def train_and_save(out_dir: Path, name: str, model: VLA, data: PolicyData | Mixture, terms: Terms,
                    foca: FocaConfig | None, steps: int, lr: float, batch: int, seed: int, checkpoint_every: int,
-                   extra: dict, logger: logging.Logger, track: Track | None, device: str = "cpu") -> None:
-    """Train (resumable from `train_state.pt`) on `device`, then write policy.pt, loss.png and metrics.json."""
+                   extra: dict, logger: logging.Logger, track: Track | None, device: str = "cpu",
+                   anchor: float | None = None) -> None:
+    """Train (resumable from `train_state.pt`) on `device`, then write policy.pt, loss.png and metrics.json;
+    `anchor`: the pull toward the starting weights (`policy_optimisation`)."""
     rank, size = world()
-    opt = policy_optimisation(steps, lr, checkpoint_every)
+    opt = policy_optimisation(steps, lr, checkpoint_every, anchor=anchor)
     state_path = out_dir / "train_state.pt"
     total = sum(p.numel() for p in model.parameters())
     start = time.time()

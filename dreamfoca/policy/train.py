@@ -22,10 +22,11 @@ from dreamfoca.training import Optimisation, fit
 
 
 def policy_optimisation(steps: int, lr: float, checkpoint_every: int | None = None,
-                        log_every: int = 100) -> Optimisation:
-    """Every policy stage's update rule: fused AdamW, 5 % linear warm-up then cosine decay, gradient norm 1."""
+                        log_every: int = 100, anchor: float | None = None) -> Optimisation:
+    """Every policy stage's update rule: fused AdamW, 5 % linear warm-up then cosine decay, gradient norm 1; `anchor`
+    pulls the base VLA's parameters back toward their starting values (`Optimisation.anchor`)."""
     return Optimisation(steps=steps, lr=lr, schedule="warmup_cosine", warmup=0.05, clip=1.0, fused=True,
-                        checkpoint_every=checkpoint_every, log_every=log_every)
+                        checkpoint_every=checkpoint_every, log_every=log_every, anchor=anchor)
 
 
 def train_policy(model: VLA, data: PolicyData | Mixture, opt: Optimisation, batch: int, seed: int,
@@ -33,12 +34,15 @@ def train_policy(model: VLA, data: PolicyData | Mixture, opt: Optimisation, batc
                  log: Callable[[str], None] = print, desc: str = "policy",
                  track: Track | None = None, device: str = "cpu") -> dict[str, list[float]]:
     """Train every parameter of `model` in place; returns per-step loss curves (per term and `total`). Each rank
-    seeds its own minibatch stream from (seed, rank). `foca` (weights, future sampling) goes with a FOCA term."""
+    seeds its own minibatch stream from (seed, rank). `foca` (weights, future sampling) goes with a FOCA term.
+    With `opt.anchor`, every parameter but FOCA's new tokens and heads is pulled toward its value now."""
     rank, _ = world()
     torch.manual_seed(seed * 1000 + rank)
     rng = np.random.default_rng([seed, rank])
     chunk, terms = model.cfg.chunk, Terms(terms)
     future = foca if terms.foca else None
+    new = set(model.foca_parameter_names())
+    anchored = [p for n, p in model.named_parameters() if n not in new and p.requires_grad]
     return fit(model, PolicyObjective(model, terms, foca), lambda r: data.sample(batch, r, chunk, future), opt,
                rng, state_path=state_path, desc=desc, log=log, track=track, distributed=True,
-               hint="lower the learning rate (policy.lr)", device=device)
+               hint="lower the learning rate (policy.lr)", device=device, anchored=anchored)
