@@ -1,8 +1,8 @@
 """A config variant against the current config, cell by cell: closed-loop success of each method's ablation cell
 with and without the variant's overrides, and their paired difference on the same trials (plus the variant
-against the reference baseline). `--common` overrides apply to both sides. The bootstrap interval counts trial
-noise only, so each difference also reports the sd of its per-seed values and the training seeds a 3-point
-difference would need (`dreamfoca.eval.paired.seeds_needed`).
+against the current config's `--against` methods, the baseline by default). `--common` overrides apply to both
+sides. The bootstrap interval counts trial noise only, so each difference also reports the sd of its per-seed
+values and the training seeds a 3-point difference would need (`dreamfoca.eval.paired.seeds_needed`).
 
 It reads cells that are built and builds nothing: run the variant's cells first, e.g.
 `runner.py stage=ablate profile=quick regime=10 ablate.methods=[foca_dg,igm] worldmodel.motion_weight=3`.
@@ -54,6 +54,9 @@ def main() -> None:
     ap.add_argument("--common", action="append", default=[], metavar="KEY=VALUE",
                     help="an override of both the current config and the variant (repeatable), e.g. the suite "
                          "that both pretrain on")
+    ap.add_argument("--against", default="baseline",
+                    help="comma-separated methods of the current config each variant cell is also paired with, e.g. "
+                         "baseline,foca_imp")
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("variant", nargs="+", help="the variant's key=value overrides")
     args = ap.parse_args()
@@ -70,13 +73,15 @@ def main() -> None:
         return {str(s): str(p.relative_to(args.outputs)) + ("" if (p / "done.json").exists() else " (not built)")
                 for s, p in d.items()}
 
-    baseline = dirs("baseline", {})
     result: dict = {"profile": args.profile, "regime": args.regime, "seeds": seeds, "common": common,
-                    "variant": variant,
-                    "baseline": {"evaluate_dirs": rel(baseline)}, "methods": {}}
-    base_trials = _trials(baseline)
-    if base_trials is not None:
-        result["baseline"]["success"] = round(100 * sum(base_trials.values()) / len(base_trials), 1)
+                    "variant": variant, "methods": {}}
+    against: dict[str, Trials | None] = {}
+    for b in args.against.split(","):
+        d = dirs(b, {})
+        against[b] = _trials(d)
+        result[b] = {"evaluate_dirs": rel(d)}
+        if against[b] is not None:
+            result[b]["success"] = round(100 * sum(against[b].values()) / len(against[b]), 1)
     for m in args.methods.split(","):
         ref, var = dirs(m, {}), dirs(m, variant)
         ref_t, var_t = _trials(ref), _trials(var)
@@ -84,7 +89,8 @@ def main() -> None:
             "evaluate_dirs": {"current": rel(ref), "variant": rel(var)},
             "success": {name: round(100 * sum(t.values()) / len(t), 1)
                         for name, t in (("current", ref_t), ("variant", var_t)) if t is not None},
-            "variant_minus_current": _paired(var_t, ref_t), "variant_minus_baseline": _paired(var_t, base_trials),
+            "variant_minus_current": _paired(var_t, ref_t),
+            **{f"variant_minus_{b}": _paired(var_t, t) for b, t in against.items()},
         }
     write_json_atomic(args.out, result)
     print(json.dumps(result, indent=1))
