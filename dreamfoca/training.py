@@ -59,10 +59,10 @@ class Optimisation:
     None: by steps alone). log_every: steps between log lines. autocast: None (float32) or `bf16`: the objective
     runs under bfloat16 autocast (convolutions and matrix products in bfloat16, faster for the video model on CPUs
     with AVX-512 BF16; `bench/video_train_speed.py`), while the parameters, their gradients and
-    the optimiser state stay float32. anchor: None, or a decoupled pull of `fit`'s anchored parameters toward
+    the optimiser state stay float32. pull: None, or a decoupled pull of `fit`'s anchored parameters toward
     their values when training began (L2-SP with AdamW's decoupling): after every update each moves
-    lr_t · anchor of the way back, so a parameter the loss pushes at a steady Adam step of lr_t settles about
-    1 / anchor from where it started."""
+    lr_t · pull of the way back, so a parameter the loss pushes at a steady Adam step of lr_t settles about
+    1 / pull from where it started."""
 
     steps: int
     lr: float
@@ -75,15 +75,15 @@ class Optimisation:
     checkpoint_seconds: float | None = RESUME_SECONDS
     log_every: int = 100
     autocast: str | None = None
-    anchor: float | None = None
+    pull: float | None = None
 
     def __post_init__(self) -> None:
         if self.schedule not in SCHEDULES:
             raise ValueError(f"schedule {self.schedule!r} is not one of {SCHEDULES}")
         if self.autocast is not None and self.autocast not in PRECISIONS:
             raise ValueError(f"autocast {self.autocast!r} is not one of {sorted(PRECISIONS)} or null (float32)")
-        if self.anchor is not None and self.anchor <= 0:
-            raise ValueError(f"anchor {self.anchor!r} must be positive, or None for no pull")
+        if self.pull is not None and self.pull <= 0:
+            raise ValueError(f"pull {self.pull!r} must be positive, or None for none")
 
 
 def warmup_cosine(steps: int, warmup: float) -> Callable[[int], float]:
@@ -118,7 +118,7 @@ def make_schedule(optimizer: torch.optim.Optimizer, opt: Optimisation) -> torch.
 
 
 class Anchor:
-    """Parameters and a copy of their values now, to pull them back toward (`Optimisation.anchor`)."""
+    """Parameters and a copy of their values now, to pull them back toward (`Optimisation.pull`)."""
 
     def __init__(self, params: list[nn.Parameter], strength: float):
         self.params, self.strength = params, strength
@@ -155,7 +155,7 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
     """Train `params` (default: every trainable parameter of `model`) in place for `opt.steps` steps of
     `objective(sample(rng))` on `device`; returns each logged value per step. The caller seeds torch and builds
     `rng`, so a trainer keeps its own seeding; resume restores both. `hint` ends the divergence error (what to
-    change). With `opt.anchor`, `anchored` (default: `params`) are pulled toward their values at this call, taken
+    change). With `opt.pull`, `anchored` (default: `params`) are pulled toward their values at this call, taken
     before any resume state loads, so a resumed run pulls toward the same start."""
     rank, size = world()
     device = resolve(device)
@@ -163,7 +163,7 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
     params = [p for p in model.parameters() if p.requires_grad] if params is None else params
     optimizer = make_optimizer(params, opt)
     sched = make_schedule(optimizer, opt)
-    anchor = Anchor(params if anchored is None else anchored, opt.anchor) if opt.anchor else None
+    anchor = Anchor(params if anchored is None else anchored, opt.pull) if opt.pull else None
     history: dict[str, list[float]] = {}
     start_step = 0
     if state_path is not None and state_path.exists():

@@ -165,7 +165,7 @@ def test_anchor_bounds_the_drift_a_steady_push_causes_and_resumes_toward_the_sam
             if s == stop:
                 raise Interrupt
         opt = Optimisation(steps=400, lr=1e-2, schedule="warmup_cosine", warmup=0.05, clip=None, fused=False,
-                           weight_decay=0.0, checkpoint_every=50, anchor=anchor)
+                           weight_decay=0.0, checkpoint_every=50, pull=anchor)
         loss = lambda _batch: (-w.sum(), {"loss": -w.sum()})  # noqa: E731
         fit(net, loss, lambda r: None, opt, np.random.default_rng(0), state_path=state, track=track)
         return float(w)

@@ -24,9 +24,9 @@ from dreamfoca.training import Optimisation, fit
 def policy_optimisation(steps: int, lr: float, checkpoint_every: int | None = None,
                         log_every: int = 100, anchor: float | None = None) -> Optimisation:
     """Every policy stage's update rule: fused AdamW, 5 % linear warm-up then cosine decay, gradient norm 1; `anchor`
-    pulls the base VLA's parameters back toward their starting values (`Optimisation.anchor`)."""
+    pulls the base VLA's parameters back toward their starting values (`Optimisation.pull`)."""
     return Optimisation(steps=steps, lr=lr, schedule="warmup_cosine", warmup=0.05, clip=1.0, fused=True,
-                        checkpoint_every=checkpoint_every, log_every=log_every, anchor=anchor)
+                        checkpoint_every=checkpoint_every, log_every=log_every, pull=anchor)
 
 
 def train_policy(model: VLA, data: PolicyData | Mixture, opt: Optimisation, batch: int, seed: int,
@@ -35,7 +35,7 @@ def train_policy(model: VLA, data: PolicyData | Mixture, opt: Optimisation, batc
                  track: Track | None = None, device: str = "cpu") -> dict[str, list[float]]:
     """Train every parameter of `model` in place; returns per-step loss curves (per term and `total`). Each rank
     seeds its own minibatch stream from (seed, rank). `foca` (weights, future sampling) goes with a FOCA term.
-    With `opt.anchor`, every parameter but FOCA's new tokens and heads is pulled toward its value now."""
+    With `opt.pull`, every parameter but FOCA's new tokens and heads is pulled toward its value now."""
     rank, _ = world()
     torch.manual_seed(seed * 1000 + rank)
     rng = np.random.default_rng([seed, rank])
