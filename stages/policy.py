@@ -132,7 +132,10 @@ register(Rule(
     keys=(*POLICY_KEYS, *FOCA_KEYS, "regime", "policy.steps", "policy.init", "foca.losses",
           "train_seed"),
     runtime_keys=RUNTIME, outputs=OUTPUTS, distributed=True))
+
+
 def _check_phase1(cfg) -> None:
+    """phase1.anchor pulls toward the base VLA, so it needs one (`policy.init=pretrained`)."""
     if cfg.phase1.anchor is not None and cfg.policy.init != "pretrained":
         raise ConfigError(f"phase1.anchor={cfg.phase1.anchor} pulls toward the base VLA's weights, but "
                           f"policy.init={cfg.policy.init} starts from random init; set phase1.anchor=null")
