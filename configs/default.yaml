@@ -117,6 +117,12 @@ synth:
   novel_tasks: null        # null (none) | all | a family (novel_goal, ...) | names from sim.tasks.NOVEL_TASKS:
                            # instructions demonstrated nowhere, rolled out on the first frames of every regime
                            # demo in their scene; `ablate` then also evaluates every cell on them
+  extra_starts: null       # per task, this many demos from outside the regime lend the plan their first frame, its
+                           # setting and initial state only (never their actions or later frames: a scene seen, not
+                           # demonstrated), each rolled out like a regime demo with that regime demo's described
+                           # motion and length; null: the regime's own first frames only
+  variation_guidance: null # the video model's guidance weight for the variation rollouts (another instruction than
+                           # the first frame's demo followed, so the text has more to override); null: as the others
   max_keyframes: 32        # cap on a rollout's length, in keyframes
   batch: 32                # rollouts generated together (speed only)
   previews: 8              # mp4 previews and contact-sheet rows
@@ -162,6 +168,9 @@ phase1:                # FOCA pre-training on synthetic videos only (no actions,
   anchor: null         # from the base VLA: after every update each base parameter moves lr_t x anchor of the way
                        # back to its base value (decoupled L2-SP), so phase 1 drifts about 1 / anchor at most;
                        # FOCA's new tokens and heads are free. null: no pull (needs policy.init=pretrained)
+  replay_filter: null  # true: phase 1 trains only on the kept videos whose IDM pseudo-actions (igm.labels), replayed
+                       # open loop in the simulator from the source demo's initial state, achieve their instruction
+                       # (the replay-consistency test as a filter, as igm.replay_filter); null: on every kept video
 
 phase2:                # from phase1, train on the regime's real demos
   losses: fm+imp

@@ -1,12 +1,13 @@
 """Stage `synthesize`: action-free rollout videos from the fine-tuned video model, filtered by the critic.
 
 Sources are the regime's real demos: each real first frame with its own prompt and with every prompt
-variation whose source task it belongs to, N rollouts each. `synthesize.source=oracle` makes the same plan's
-videos with the simulator instead (`worldmodel.oracle`: the demo's initial state, the scripted expert, a fresh
-style), the ceiling of a perfect world model; both sources are scored, boxed and written identically.
-Every rollout is cached atomically as it is made (an interrupted run resumes without duplicates); the
-LeRobot dataset of the kept videos is built at the end in `dataset.partial` and renamed. Synthetic episodes
-carry `observation.roi.*` from the colour grounder.
+variation whose source task it belongs to, N rollouts each; `synth.extra_starts` adds the first frames of
+further demos outside the regime (their frame and initial state only, never their actions).
+`synthesize.source=oracle` makes the same plan's videos with the simulator instead (`worldmodel.oracle`:
+the demo's initial state, the scripted expert, a fresh style), the ceiling of a perfect world model; both
+sources are scored, boxed and written identically. Every rollout is cached atomically as it is made (an
+interrupted run resumes without duplicates); the LeRobot dataset of the kept videos is built at the end in
+`dataset.partial` and renamed. Synthetic episodes carry `observation.roi.*` from the colour grounder.
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ from __future__ import annotations
 import io
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +30,8 @@ from dreamfoca.data import grounder
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.data.preview import frame_grid, write_preview_mp4
 from dreamfoca.data.recording import Episode
+from dreamfoca.data.regimes import extra_starts, regime_size
+from dreamfoca.pipeline.config import ConfigError
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.instructions import parse_instruction
@@ -43,13 +47,17 @@ from dreamfoca.worldmodel.track import motion_features, track_points
 from dreamfoca.worldmodel.train import rollout
 
 
-def plan_jobs(rows: dict[int, dict], regime: list[int], variations: list[dict], n: int, seed: int) -> list[dict]:
+def plan_jobs(rows: dict[int, dict], regime: list[int], variations: list[dict], n: int, seed: int,
+              extra: dict[int, int] | None = None) -> list[dict]:
     """Deterministic list of rollouts: (source episode, instruction, prompt, sample index, seed). Each regime demo
     is rolled out with its own instruction, then with every variation of its task, in the given order (a
-    variation marked `novel` names the novel task it is)."""
+    variation marked `novel` names the novel task it is); then each extra start (`extra_starts`: episode ->
+    the regime demo it borrows its described motion and length from, its `template_episode`) alike."""
     jobs = []
-    for ep in regime:
+    extra = extra or {}
+    for ep in [*regime, *extra]:
         row = rows[ep]
+        borrowed = {"template_episode": extra[ep]} if ep in extra else {}
         prompts = [(row["task"], synthesis_prompt(row), None)]
         prompts += [(v["instruction"], synthesis_prompt(row, v["instruction"]), v.get("novel"))
                     for v in variations if v["source"] == row["task_name"]]
@@ -58,8 +66,14 @@ def plan_jobs(rows: dict[int, dict], regime: list[int], variations: list[dict], 
                 job_seed = seed * 1_000_003 + ep * 1009 + p_idx * 101 + k
                 jobs.append({"id": f"ep{ep:05d}_p{p_idx}_s{k}", "source_episode": ep, "source_task": row["task_name"],
                              "instruction": instruction, "prompt": prompt, "sample": k, "seed": job_seed,
-                             "is_variation": p_idx > 0, **({"novel_task": novel} if novel else {})})
+                             "is_variation": p_idx > 0, **({"novel_task": novel} if novel else {}), **borrowed})
     return jobs
+
+
+def described(job: dict) -> int:
+    """The regime demo whose described motion and length a job follows: its source, or an extra start's
+    template."""
+    return job.get("template_episode", job["source_episode"])
 
 
 def _save_npz(path, **arrays) -> None:
@@ -91,7 +105,12 @@ def run(ctx: StageContext) -> None:
     # novel tasks come after the annotated variations, so adding them leaves every other job's id and seed as is
     novel = novel_variations(novel_tasks(c.synth.novel_tasks))
     variations = [*(ann.variations if c.synth.use_variations else []), *novel]
-    jobs = plan_jobs(ann.rows, regime, variations, c.synth.rollouts_per_episode, c.seed)
+    try:
+        extra = extra_starts({r["episode_index"]: r["task_name"] for r in demos.rows}, regime,
+                             c.synth.extra_starts or 0)
+    except ValueError as e:
+        raise ConfigError(str(e)) from e
+    jobs = plan_jobs(ann.rows, regime, variations, c.synth.rollouts_per_episode, c.seed, extra)
     cache = ctx.out_dir / "rollouts"
     cache.mkdir(exist_ok=True)
     todo = [j for j in jobs if not (cache / f"{j['id']}.npz").exists()]
@@ -132,13 +151,15 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: d
     vision, stride, sampling = pre.vision, w.stride, Sampling.from_cfg(ctx.cfg)
 
     def horizon(j: dict) -> int:
-        length = len(latents[j["source_episode"]])
+        length = len(latents[described(j)])
         return max(1, min(s.max_keyframes, math.ceil((length - 1) / stride)))
 
-    groups: dict[tuple[int, bool], list[dict]] = {}
-    for j in jobs:  # novel jobs batch apart, so adding them leaves the other videos alone
-        groups.setdefault((horizon(j), "novel_task" in j), []).append(j)
-    batches = [(k, group[i:i + s.batch]) for (k, _), group in sorted(groups.items())
+    apart = s.variation_guidance is not None  # variations batch apart when they have their own guidance weight
+    groups: dict[tuple[int, bool, bool, bool], list[dict]] = {}
+    for j in jobs:  # novel jobs and extra starts batch apart, so adding them leaves the other videos alone
+        key = (horizon(j), "novel_task" in j, "template_episode" in j, apart and j["is_variation"])
+        groups.setdefault(key, []).append(j)
+    batches = [(k, group[i:i + s.batch]) for (k, *_), group in sorted(groups.items())
                for i in range(0, len(group), s.batch)]
     missing = {j["id"] for j in jobs if not (cache / f"{j['id']}.npz").exists()}
     batches = [(k, b) for k, b in batches if any(j["id"] in missing for j in b)]
@@ -165,15 +186,17 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: d
                             np.stack([states[j["source_episode"]] for j in batch]) if model.cfg.hand else None)
 
     def motion(batch: list[dict]) -> torch.Tensor | None:
-        """The source demos' described motion; of a variation the style alone, where the model can be told so."""
-        return torch.stack([motion_features(rows[j["source_episode"]]["sections"],
+        """The source demos' described motion (an extra start's template's); of a variation the style alone, where
+        the model can be told so."""
+        return torch.stack([motion_features(rows[described(j)]["sections"],
                                             style=model.cfg.partial_motion and j["is_variation"])
                             for j in batch]) if model.cfg.motion else None
 
     bar = tqdm(total=len(missing), desc="synthesize")
     for k, batch in batches:
         z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
-        lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, sampling=sampling, seed=batch[0]["seed"],
+        how = replace(sampling, guidance=s.variation_guidance) if apart and batch[0]["is_variation"] else sampling
+        lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, sampling=how, seed=batch[0]["seed"],
                       grounding=grounding(batch), gripper=gripper(batch), motion=motion(batch))
         for j, lj in zip(batch, lat, strict=True):
             if j["id"] in missing:
@@ -232,7 +255,7 @@ def _write_dataset(ctx: StageContext, kept: list[dict], cache: Path, fps: int) -
     fields = ("source_episode", "source_task", "instruction", "prompt", "source", "video_model_hash", "seed", "critic",
               "is_variation")
     write_jsonl_atomic(ctx.out_dir / "episodes.jsonl",
-                       [{"episode_index": i, **{k: r[k] for k in (*fields, "novel_task") if k in r}}
+                       [{"episode_index": i, **{k: r[k] for k in (*fields, "novel_task", "template_episode") if k in r}}
                         for i, r in enumerate(kept)])
 
 
@@ -274,6 +297,9 @@ def _write_stats(ctx: StageContext, records: list[dict], kept: list[dict], model
         "mean_consistency": mean("consistency"), "variation_rollouts": sum(r["is_variation"] for r in records),
         "fps": fps, "source": ctx.cfg.synthesize.source, "video_model_hash": model_hash,
         "critic_step_limit": critic_limit,
+        **({"extra_starts": {"rollouts": sum("template_episode" in r for r in records),
+                             "kept": sum("template_episode" in r for r in kept)}}
+           if any("template_episode" in r for r in records) else {}),
         **({"novel": {t: {"rollouts": sum(r.get("novel_task") == t for r in records),
                           "kept": sum(r.get("novel_task") == t for r in kept)} for t in novel}} if novel else {}),
     })
@@ -286,11 +312,20 @@ def _needs(cfg) -> tuple[str, ...]:
 
 
 # how the video model is sampled and its frames decoded: the simulator's videos read none of it
-SAMPLING_KEYS = (*Sampling.keys(), "worldmodel.composite")
+SAMPLING_KEYS = (*Sampling.keys(), "worldmodel.composite", "synth.variation_guidance")
 
 
 def _sampling_keys(cfg) -> tuple[str, ...]:
     return () if cfg.synthesize.source == "oracle" else SAMPLING_KEYS
+
+
+def _check_plan(cfg) -> None:
+    """synth.extra_starts must fit in the demos outside the regime (`demos.episodes_per_task` per task)."""
+    k, per_task = cfg.synth.extra_starts, cfg.demos.episodes_per_task
+    spare = per_task - regime_size(cfg.regime, per_task)
+    if k is not None and not 0 < k <= spare:
+        raise ConfigError(f"synth.extra_starts={k}: regime {cfg.regime} leaves {spare} of the "
+                          f"{per_task} demos per task outside it; set 1..{spare}, or null for none")
 
 
 register(Rule(
@@ -299,8 +334,8 @@ register(Rule(
     doc="action-free synthetic rollouts (the video model's, or the simulator's for synthesize.source=oracle) from "
         "real first frames and prompts, critic-filtered, as a LeRobot dataset",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "synthesize.source", "synth.rollouts_per_episode",
-          "synth.use_variations", "synth.novel_tasks", "synth.max_keyframes", "worldmodel.stride",
+          "synth.use_variations", "synth.novel_tasks", "synth.extra_starts", "synth.max_keyframes", "worldmodel.stride",
           "critic.threshold"),
-    runtime_keys=("synth.batch", "synth.previews"),
+    runtime_keys=("synth.batch", "synth.previews"), check=_check_plan,
     outputs=("dataset", "episodes.jsonl", "all_rollouts.jsonl", "synth_stats.json", "contact_sheet.png", "previews"),
 ))

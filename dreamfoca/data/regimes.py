@@ -26,3 +26,24 @@ def regime_subsets(episodes_by_task: dict[str, list[int]], regimes: list[int], s
         for r in regimes:
             out[str(r)] += [indices[i] for i in order[:regime_size(r, len(indices))]]
     return {r: sorted(v) for r, v in out.items()}
+
+
+def extra_starts(tasks: dict[int, str], regime: list[int], per_task: int) -> dict[int, int]:
+    """`per_task` further episodes of each regime task from outside the regime (lowest indices first) -> the
+    regime demo of the same task they borrow their described motion and length from (round robin). A synthesis
+    plan reads only their first frame, its setting and initial state: a scene photographed, never demonstrated.
+    `tasks`: episode index -> task name, over the whole demo superset."""
+    if per_task <= 0:
+        return {}
+    chosen: set[int] = set(regime)
+    templates: dict[str, list[int]] = {}
+    for ep in regime:
+        templates.setdefault(tasks[ep], []).append(ep)
+    out: dict[int, int] = {}
+    for task, own in templates.items():
+        spare = sorted(ep for ep, t in tasks.items() if t == task and ep not in chosen)
+        if len(spare) < per_task:
+            raise ValueError(f"synth.extra_starts={per_task}, but {task} has only {len(spare)} demos outside the "
+                             f"regime; lower synth.extra_starts or raise demos.episodes_per_task")
+        out.update({ep: own[i % len(own)] for i, ep in enumerate(spare[:per_task])})
+    return out
