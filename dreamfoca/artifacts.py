@@ -146,6 +146,11 @@ class Synthetic(Artifact):
         """Per kept video: source episode and task, instruction, prompt, seed, critic scores."""
         return read_jsonl(self.root / "episodes.jsonl")
 
+    def replay_rows(self, demo_seeds: dict[int, int]) -> dict[int, dict]:
+        """Per kept video (by index): its row with the simulator seed of its source demo's first frame (`demo_seed`,
+        from `Demos.seeds`), where a replay of its labels starts."""
+        return {k: {**r, "demo_seed": demo_seeds[r["source_episode"]]} for k, r in enumerate(self.rows)}
+
     def require_kept(self) -> Synthetic:
         """Self, or a clear error when the critic kept no video."""
         if self.stats["kept"] == 0:

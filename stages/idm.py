@@ -27,10 +27,9 @@ from dreamfoca.idm.label import (
     LabellingError,
     dataset_videos,
     episode_replay_jobs,
+    idm_labeller,
     label_error,
-    label_video,
     pseudo_episodes,
-    video_seed,
 )
 from dreamfoca.idm.model import IDMConfig, InverseDynamics
 from dreamfoca.idm.train import action_error, follow_gain, idm_optimisation, train_idm
@@ -127,9 +126,7 @@ def _label_sources(ctx: StageContext, pre: Pretrain, stride: int):
         raise LabellingError(f"the synthetic videos run at {syn.stats['fps']} fps, not {CONTROL_HZ} / "
                              f"worldmodel.stride={stride}; rerun synthesize")
     videos = dataset_videos(syn.dataset, pre.vision, pre.vision_hash, ctx.feature_cache, None, 1)
-    seeds = demos.seeds
-    rows = {k: {**r, "demo_seed": seeds[r["source_episode"]]} for k, r in enumerate(syn.rows)}
-    return rows, videos, syn.stats["kept"]
+    return syn.replay_rows(demos.seeds), videos, syn.stats["kept"]
 
 
 def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
@@ -142,10 +139,7 @@ def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
     stride = c.worldmodel.stride
     rows, videos, count = _label_sources(ctx, pre, stride)
     log: list[LabelledVideo] = []
-
-    def label(k: int, keyframes: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        return label_video(idm, keyframes, stride, c.igm.labels, seed=video_seed(training_seed(c), k))
-
+    label = idm_labeller(idm, stride, c.igm.labels, training_seed(c))
     episodes = pseudo_episodes(videos, rows, stride, label, bool(c.igm.replay_filter), log)
     n = write_dataset(episodes, ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
                       overwrite=True, total=count, desc="pseudo-labelled dataset")

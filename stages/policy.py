@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import torch
 
-from dreamfoca.artifacts import Demos, PolicyArtifact, Pretrain, Suite, Synthetic
+from dreamfoca.artifacts import Demos, IDMArtifact, PolicyArtifact, Pretrain, Suite, Synthetic
+from dreamfoca.eval.replay import replay_summary
+from dreamfoca.idm.label import LabellingError, dataset_videos, idm_labeller, replay_log
 from dreamfoca.pipeline.config import ConfigError, training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.policy.configuration import FM, FocaConfig, LossSpecError, PolicyConfig, Terms
@@ -84,7 +86,9 @@ def run_phase1(ctx: StageContext) -> None:
         raise LossSpecError(f"phase1.losses={c.phase1.losses!r}: synthetic videos have no actions; "
                             f"use imp or imp+exp")
     pre, inputs = _inputs(ctx)
-    data = inputs.videos(Synthetic(ctx.inputs["synthesize"]), terms)
+    syn = Synthetic(ctx.inputs["synthesize"]).require_kept()
+    picked, replayed = _replayed(ctx, pre, syn) if c.phase1.replay_filter else (None, {})
+    data = inputs.videos(syn, terms, episodes=picked)
     # from scratch, proprio statistics come from the real demos phase 2 will train on (videos carry no state)
     stats_from = inputs.demos(Demos(ctx.inputs["demos"]), c.regime, FM) if c.policy.init == "scratch" else None
     torch.manual_seed(training_seed(c))
@@ -92,7 +96,25 @@ def run_phase1(ctx: StageContext) -> None:
     anchor = c.phase1.anchor
     _train(ctx, model, data, terms, c.phase1.steps,
            {"stage": "phase1", "regime": c.regime, "init": c.policy.init, "vision_hash": pre.vision_hash,
-            **({"anchor": anchor} if anchor else {})}, anchor=anchor)
+            **({"anchor": anchor} if anchor else {}), **replayed}, anchor=anchor)
+
+
+def _replayed(ctx: StageContext, pre: Pretrain, syn: Synthetic) -> tuple[list[int], dict]:
+    """phase1.replay_filter: the kept videos whose IDM labels (igm.labels), replayed open loop from their source
+    demo's initial state, achieve their instruction, and what the replays did."""
+    c = ctx.cfg
+    idm, _ = IDMArtifact(ctx.inputs["idm"]).load(pre.vision_hash)
+    stride = c.worldmodel.stride
+    videos = dataset_videos(syn.dataset, pre.vision, pre.vision_hash, ctx.feature_cache, None, 1)
+    log = replay_log(videos, syn.replay_rows(Demos(ctx.inputs["demos"]).seeds), stride,
+                     idm_labeller(idm, stride, c.igm.labels, training_seed(c)))
+    picked = [v.index for v in log if v.achieved]
+    if not picked:
+        raise LabellingError(f"none of the {len(log)} kept videos replays to its instruction, so "
+                             "phase1.replay_filter=true leaves nothing to train on; set phase1.replay_filter=null")
+    return picked, {"replay_filter": True, "labels": c.igm.labels, "labelled_videos": len(log),
+                    "replayed_videos": len(picked),
+                    "replay_consistency": replay_summary((v.instruction, v.replay) for v in log)}
 
 
 def run_phase2(ctx: StageContext) -> None:
@@ -141,12 +163,21 @@ def _check_phase1(cfg) -> None:
                           f"policy.init={cfg.policy.init} starts from random init; set phase1.anchor=null")
 
 
+_PHASE1_NEEDS = adaptation_needs("pretrain", "synthesize", scratch_extra=("demos",))
+
+
+def _phase1_needs(cfg) -> tuple[str, ...]:
+    """The replay filter labels the videos with the regime's IDM and replays them from the demos' states."""
+    return tuple(dict.fromkeys((*_PHASE1_NEEDS(cfg), *(("idm", "demos") if cfg.phase1.replay_filter else ()))))
+
+
 register(Rule(
     name="phase1", run=run_phase1, needs=("pretrain", "synthesize", "pretrain_policy"), version="4",
-    dynamic_needs=adaptation_needs("pretrain", "synthesize", scratch_extra=("demos",)),
+    dynamic_needs=_phase1_needs,
+    dynamic_keys=lambda cfg: ("igm.labels", "worldmodel.stride") if cfg.phase1.replay_filter else (),
     doc="FOCA phase 1: implicit (+ explicit) future losses on synthetic videos only, no action loss",
-    keys=(*POLICY_KEYS, *FOCA_KEYS, "regime", "phase1.steps", "phase1.losses", "phase1.anchor", "policy.init",
-          "train_seed"),
+    keys=(*POLICY_KEYS, *FOCA_KEYS, "regime", "phase1.steps", "phase1.losses", "phase1.anchor", "phase1.replay_filter",
+          "policy.init", "train_seed"),
     runtime_keys=RUNTIME, outputs=OUTPUTS, distributed=True, check=_check_phase1))
 
 

@@ -395,7 +395,7 @@ def test_replay_filter_keeps_exactly_the_videos_whose_labels_replay(smoke_synth)
     from dreamfoca.data.frames import load_video_frames
     from dreamfoca.data.lerobot_io import IMAGE_KEY, open_dataset
     from dreamfoca.eval.replay import replay_summary
-    from dreamfoca.idm.label import dataset_videos, pseudo_episodes
+    from dreamfoca.idm.label import dataset_videos, pseudo_episodes, replay_log
     from dreamfoca.sim.env import CAMERAS
 
     args = ["stage=igm", "profile=smoke", f"outputs={smoke_synth}"]
@@ -436,6 +436,10 @@ def test_replay_filter_keeps_exactly_the_videos_whose_labels_replay(smoke_synth)
     everything, every_log = runs[False]
     assert [e.meta["source_episode"] for e in everything] == picked and all(v.kept for v in every_log)
     assert [v.achieved for v in every_log] == [v.achieved for v in log]
+    videos = dataset_videos(demos.dataset, pre.vision, pre.vision_hash, smoke_synth / "_cache" / "features", picked,
+                            stride)
+    assert [(v.index, v.achieved) for v in replay_log(videos, rows, stride, label)] == \
+        [(v.index, v.achieved) for v in log]  # the same replays, with nothing written
 
 
 def test_igm_replay_filter_that_keeps_nothing_is_a_one_line_error(smoke_synth, capfd):
@@ -454,6 +458,23 @@ def test_igm_replay_filter_that_keeps_nothing_is_a_one_line_error(smoke_synth, c
                        "so igm.replay_filter=true leaves nothing to train on; set igm.replay_filter=null")
     out = stage_dir(filtered, "igm", smoke_synth)
     assert out != stage_dir(plain, "igm", smoke_synth) and not (out / "done.json").exists()
+
+
+def test_phase1_replay_filter_that_keeps_nothing_is_a_one_line_error(smoke_synth, capfd):
+    """The same premise for FOCA's phase 1: the filter labels every kept video with the regime's IDM (planned as
+    a need only with the filter), and with no replay achieving its instruction it stops with a one-line error."""
+    from dreamfoca.artifacts import Synthetic
+
+    smoke = ["profile=smoke", "synthesize.source=oracle", f"outputs={smoke_synth}"]
+    filtered = ["stage=phase1", *smoke, "phase1.replay_filter=true"]
+    kept = Synthetic(stage_dir(filtered, "synthesize", smoke_synth))
+    capfd.readouterr()
+    assert main(filtered) == 2
+    err = capfd.readouterr().err.strip().splitlines()
+    assert err[-1] == (f"error: none of the {kept.stats['kept']} kept videos replays to its instruction, so "
+                       "phase1.replay_filter=true leaves nothing to train on; set phase1.replay_filter=null")
+    out = stage_dir(filtered, "phase1", smoke_synth)
+    assert out != stage_dir(["stage=phase1", *smoke], "phase1", smoke_synth) and not (out / "done.json").exists()
 
 
 def test_idm_blur_trains_on_a_blurred_copy_of_the_same_frames(smoke_synth):

@@ -198,3 +198,21 @@ def pseudo_episodes(videos: Iterable[Video], rows: dict[int, dict], stride: int,
         yield Episode(task_name=r["source_task"], instruction=r["instruction"], seed=r["seed"], success=True,
                       images={cam: frames[cam][hold] for cam in CAMERAS}, state=states, action=actions,
                       roi={cam: roi[cam][hold] for cam in CAMERAS}, meta={"source_episode": k})
+
+
+def idm_labeller(model: InverseDynamics, stride: int, labels: str, train_seed: int
+                 ) -> Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]]:
+    """`label(index, keyframes) -> (actions, states)` for `pseudo_episodes`: `label_video` with each video's own
+    noise seed (`video_seed`), as `igm` labels its videos."""
+    def label(k: int, keyframes: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        return label_video(model, keyframes, stride, labels, seed=video_seed(train_seed, k))
+    return label
+
+
+def replay_log(videos: Iterable[Video], rows: dict[int, dict], stride: int,
+               label: Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]]) -> list[LabelledVideo]:
+    """What the open-loop replay of each video's labels did (`pseudo_episodes`), writing nothing."""
+    log: list[LabelledVideo] = []
+    for _ in pseudo_episodes(videos, rows, stride, label, True, log):
+        pass
+    return log

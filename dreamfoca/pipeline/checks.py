@@ -188,6 +188,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "idm.lr": positive, "idm.heldout_per_task": POS, "idm.blur": positive_or_null,
     "igm.synthetic_fraction": fraction, "igm.pseudo_source": one_of("synthetic", "real"), "igm.labels": one_of(*LABELS),
     "igm.replay_filter": lambda v: None if v in (None, True, False) else "must be true, false or null",
+    "phase1.replay_filter": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "seeds": POS,
     "ablate.regimes": lambda v: None if v == [] else _regimes(v),
     "ablate.executor": one_of("local", "ray"), "ablate.cpus_per_cell": POS, "ablate.gpus_per_cell": NONNEG,

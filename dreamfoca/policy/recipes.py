@@ -72,9 +72,10 @@ class PolicyInputs:
         return self.dataset(demos.dataset, episodes=demos.regime(regime), need_actions=True,
                             need_roi=terms.explicit)
 
-    def videos(self, synthetic: Synthetic, terms: Terms) -> PolicyData:
-        """The synthesize stage's kept videos (no actions, no state)."""
-        return self.dataset(synthetic.require_kept().dataset, need_actions=False, need_roi=terms.explicit)
+    def videos(self, synthetic: Synthetic, terms: Terms, episodes: list[int] | None = None) -> PolicyData:
+        """The synthesize stage's kept videos (no actions, no state): all, or those `episodes`."""
+        return self.dataset(synthetic.require_kept().dataset, episodes=episodes, need_actions=False,
+                            need_roi=terms.explicit)
 
     def cotrain(self, real: PolicyData, videos: PolicyData, fraction: float) -> PolicyData | Mixture:
         """Minibatches with `fraction` of their rows from the videos (FOCA terms only: they carry no actions)."""
