@@ -96,6 +96,7 @@ def main() -> None:
         raise SystemExit(f"not built yet: {', '.join(missing)}; run the ablation (or those stages) first")
     pre = Pretrain(dirs["pretrain"])
     demos = Demos(dirs["demos"])
+    regime = set(demos.regime(args.regime))
     idms = {"": IDMArtifact(dirs["idm"]).load(pre.vision_hash)[0]}
     if args.idm:
         idms[" ".join(args.idm)] = IDMArtifact(dirs["idm_other"]).load(pre.vision_hash)[0]
@@ -134,6 +135,12 @@ def main() -> None:
             for name, (stage, syn) in synthetic.items():
                 summaries[name] = {"synthesize_dir": str(dirs[stage].relative_to(args.outputs)),
                                    "kept": syn.stats["kept"], "rollouts": syn.stats["rollouts"], **summaries[name]}
+                extra = [r["source_episode"] not in regime for r in syn.rows]
+                if any(extra):  # a plan with synth.extra_starts: the regime's first frames and the others apart
+                    summaries[name]["by_start"] = {
+                        part: replay_summary((j.instruction, r) for j, r, e in
+                                             zip(per[name], replays[key][name], extra, strict=True) if e == want)
+                        for part, want in (("regime", False), ("extra_starts", True))}
             if key == modes[0]:
                 result["sources"] = summaries
                 result["sources"]["heldout_expert_actions"] = replay_consistency(

@@ -36,6 +36,19 @@ def _trials(evaluate_dirs: dict[int, Path]) -> Trials | None:
     return {k: v for seed, d in evaluate_dirs.items() for k, v in Evaluation(d).seeded_trials(seed).items()}
 
 
+def _success(t: Trials) -> dict:
+    """Success over every trial, per seed, and the sample std (ddof = 1) of the per-seed values, in points."""
+    per: dict[int, list[int]] = {}
+    for (seed, *_), v in t.items():
+        per.setdefault(seed, []).append(v)
+    seeds = [100 * sum(v) / len(v) for v in per.values()]
+    sd = math.sqrt(sum((x - sum(seeds) / len(seeds)) ** 2 for x in seeds) / (len(seeds) - 1)) if len(seeds) > 1 \
+        else None
+    return {"mean": round(100 * sum(t.values()) / len(t), 1),
+            "per_seed": {str(s): round(x, 1) for s, x in zip(per, seeds, strict=True)},
+            "sd_over_seeds": None if sd is None else round(sd, 1)}
+
+
 def _paired(a: Trials | None, b: Trials | None) -> dict | None:
     if a is None or b is None:
         return None
@@ -89,6 +102,8 @@ def main() -> None:
             "evaluate_dirs": {"current": rel(ref), "variant": rel(var)},
             "success": {name: round(100 * sum(t.values()) / len(t), 1)
                         for name, t in (("current", ref_t), ("variant", var_t)) if t is not None},
+            "success_by_seed": {name: _success(t) for name, t in (("current", ref_t), ("variant", var_t))
+                                if t is not None},
             "variant_minus_current": _paired(var_t, ref_t),
             **{f"variant_minus_{b}": _paired(var_t, t) for b, t in against.items()},
         }
