@@ -47,12 +47,12 @@ def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path
     """The kept videos of a synthesize stage, labelled as `igm` labels them."""
     if not syn.rows:
         return []
-    seeds = demos.seeds
+    rows = syn.replay_rows(demos.seeds)
     jobs = []
     for k, lat, _, _ in dataset_videos(syn.dataset, pre.vision, pre.vision_hash, cache, None, 1):
-        r = syn.rows[k]
+        r = rows[k]
         actions, _ = label_video(idm, lat, stride, labels, seed=video_seed(seed, k))
-        jobs.append(ReplayJob(r["source_task"], seeds[r["source_episode"]], r["instruction"], actions))
+        jobs.append(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
     return jobs
 
 

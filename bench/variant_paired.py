@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import statistics
 from pathlib import Path
 
 import _bench
@@ -42,11 +43,9 @@ def _success(t: Trials) -> dict:
     for (seed, *_), v in t.items():
         per.setdefault(seed, []).append(v)
     seeds = [100 * sum(v) / len(v) for v in per.values()]
-    sd = math.sqrt(sum((x - sum(seeds) / len(seeds)) ** 2 for x in seeds) / (len(seeds) - 1)) if len(seeds) > 1 \
-        else None
     return {"mean": round(100 * sum(t.values()) / len(t), 1),
             "per_seed": {str(s): round(x, 1) for s, x in zip(per, seeds, strict=True)},
-            "sd_over_seeds": None if sd is None else round(sd, 1)}
+            "sd_over_seeds": round(statistics.stdev(seeds), 1) if len(seeds) > 1 else None}
 
 
 def _paired(a: Trials | None, b: Trials | None) -> dict | None:

@@ -38,6 +38,10 @@ def positive_or_null(v: Any) -> str | None:
     return None if v is None or positive(v) is None else "must be positive, or null"
 
 
+def flag_or_null(v: Any) -> str | None:
+    return None if v in (None, True, False) else "must be true, false or null"
+
+
 def fraction(v: Any) -> str | None:
     return None if _number(v) and 0 <= v <= 1 else "must be between 0 and 1"
 
@@ -187,8 +191,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "idm.horizon": POS, "idm.objective": one_of("regression", "flow"), "idm.steps": POS, "idm.batch": POS,
     "idm.lr": positive, "idm.heldout_per_task": POS, "idm.blur": positive_or_null,
     "igm.synthetic_fraction": fraction, "igm.pseudo_source": one_of("synthetic", "real"), "igm.labels": one_of(*LABELS),
-    "igm.replay_filter": lambda v: None if v in (None, True, False) else "must be true, false or null",
-    "phase1.replay_filter": lambda v: None if v in (None, True, False) else "must be true, false or null",
+    "igm.replay_filter": flag_or_null, "phase1.replay_filter": flag_or_null,
     "seeds": POS,
     "ablate.regimes": lambda v: None if v == [] else _regimes(v),
     "ablate.executor": one_of("local", "ray"), "ablate.cpus_per_cell": POS, "ablate.gpus_per_cell": NONNEG,
