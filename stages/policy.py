@@ -106,7 +106,7 @@ def _replayed(ctx: StageContext, pre: Pretrain, syn: Synthetic) -> tuple[list[in
     idm, _ = IDMArtifact(ctx.inputs["idm"]).load(pre.vision_hash)
     stride = c.worldmodel.stride
     videos = dataset_videos(syn.dataset, pre.vision, pre.vision_hash, ctx.feature_cache, None, 1)
-    log = replay_log(videos, syn.replay_rows(Demos(ctx.inputs["demos"]).seeds), stride,
+    log = replay_log(videos, syn.replay_rows(Demos(ctx.inputs["demos"]).seeds),
                      idm_labeller(idm, stride, c.igm.labels, training_seed(c)))
     picked = [v.index for v in log if v.achieved]
     if not picked:

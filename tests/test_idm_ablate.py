@@ -438,7 +438,7 @@ def test_replay_filter_keeps_exactly_the_videos_whose_labels_replay(smoke_synth)
     assert [v.achieved for v in every_log] == [v.achieved for v in log]
     videos = dataset_videos(demos.dataset, pre.vision, pre.vision_hash, smoke_synth / "_cache" / "features", picked,
                             stride)
-    assert [(v.index, v.achieved) for v in replay_log(videos, rows, stride, label)] == \
+    assert [(v.index, v.achieved) for v in replay_log(videos, rows, label)] == \
         [(v.index, v.achieved) for v in log]  # the same replays, with nothing written
 
 

@@ -11,8 +11,8 @@ error of the video's path, where summed chunk labels drift by their accumulated 
 comes from the chunks either way; `labels="grasp"` is the state path with the first close after an open
 moved to the lowest hand height read within the IDM's horizon after it (`close_at_bottom`): the chunks
 label the close while the hand is still descending, and a hand that closes there grasps above the cube.
-`pseudo_episodes` turns labelled videos into training episodes, replaying each one's labels in the simulator
-(`dreamfoca.eval.replay`) on the way.
+`labelled_videos` replays each video's labels in the simulator (`dreamfoca.eval.replay`); `pseudo_episodes` turns
+the kept ones into training episodes.
 """
 
 from __future__ import annotations
@@ -178,22 +178,34 @@ class LabelledVideo:
         return self.replay.achieved
 
 
-def pseudo_episodes(videos: Iterable[Video], rows: dict[int, dict], stride: int,
-                    label: Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]], replay_filter: bool,
-                    log: list[LabelledVideo]) -> Iterator[Episode]:
-    """Label each video (`label(index, keyframes) -> (actions, states)` at control rate), replay its labels open
-    loop from its source demo's initial state (row: source_task, demo_seed, instruction, seed) and yield it as an
-    episode, each keyframe held over `stride` control steps: every video, or with `replay_filter` only those
-    whose replay achieves their instruction. Every video, kept or not, is appended to `log`."""
-    for k, lat, frames, roi in videos:
+def labelled_videos(videos: Iterable[Video], rows: dict[int, dict],
+                    label: Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]], replay_filter: bool
+                    ) -> Iterator[tuple[LabelledVideo, Video, np.ndarray, np.ndarray]]:
+    """Label each video (`label(index, keyframes) -> (actions, states)` at control rate) and replay its labels
+    open loop from its source demo's initial state (row: source_task, demo_seed, instruction): yield
+    (what became of it, the video, actions, states), `kept` meaning its replay achieved its instruction or
+    there is no `replay_filter`."""
+    for video in videos:
+        k, lat = video[0], video[1]
         actions, states = label(k, lat)
         r = rows[k]
         done = replay(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
+        speed = float(np.linalg.norm(actions[:, :3], axis=1).mean())
         kept = done.achieved or not replay_filter
-        log.append(LabelledVideo(k, r["instruction"], done, float(np.linalg.norm(actions[:, :3], axis=1).mean()),
-                                 kept))
-        if not kept:
+        yield LabelledVideo(k, r["instruction"], done, speed, kept), video, actions, states
+
+
+def pseudo_episodes(videos: Iterable[Video], rows: dict[int, dict], stride: int,
+                    label: Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]], replay_filter: bool,
+                    log: list[LabelledVideo]) -> Iterator[Episode]:
+    """The kept `labelled_videos` as training episodes (row also: seed), each keyframe held over `stride` control
+    steps: every video, or with `replay_filter` only those whose replay achieves their instruction. Every video,
+    kept or not, is appended to `log`."""
+    for done, (k, lat, frames, roi), actions, states in labelled_videos(videos, rows, label, replay_filter):
+        log.append(done)
+        if not done.kept:
             continue
+        r = rows[k]
         hold = np.minimum(np.arange(len(actions)) // stride, len(lat) - 1)
         yield Episode(task_name=r["source_task"], instruction=r["instruction"], seed=r["seed"], success=True,
                       images={cam: frames[cam][hold] for cam in CAMERAS}, state=states, action=actions,
@@ -209,10 +221,8 @@ def idm_labeller(model: InverseDynamics, stride: int, labels: str, train_seed: i
     return label
 
 
-def replay_log(videos: Iterable[Video], rows: dict[int, dict], stride: int,
+def replay_log(videos: Iterable[Video], rows: dict[int, dict],
                label: Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]]) -> list[LabelledVideo]:
-    """What the open-loop replay of each video's labels did (`pseudo_episodes`), writing nothing."""
-    log: list[LabelledVideo] = []
-    for _ in pseudo_episodes(videos, rows, stride, label, True, log):
-        pass
-    return log
+    """What the open-loop replay of each video's labels did (`labelled_videos`), writing nothing; `kept` marks
+    the videos whose replay achieved their instruction."""
+    return [done for done, *_ in labelled_videos(videos, rows, label, True)]
