@@ -35,7 +35,7 @@ from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.replay import Replay, ReplayJob, replay, replay_consistency, replay_summary
 from dreamfoca.idm import LABELS
-from dreamfoca.idm.label import dataset_videos, episode_replay_jobs, label_video, video_seed
+from dreamfoca.idm.label import dataset_videos, episode_replay_jobs, idm_labeller
 from dreamfoca.pipeline.cli import stage_dir
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.sim.env import CAMERAS
@@ -48,10 +48,11 @@ def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path
     if not syn.rows:
         return []
     rows = syn.replay_rows(demos.seeds)
+    label = idm_labeller(idm, stride, labels, seed)
     jobs = []
     for k, lat, _, _ in dataset_videos(syn.dataset, pre.vision, pre.vision_hash, cache, None, 1):
         r = rows[k]
-        actions, _ = label_video(idm, lat, stride, labels, seed=video_seed(seed, k))
+        actions, _ = label(k, lat)
         jobs.append(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
     return jobs
 
