@@ -52,11 +52,13 @@ METHODS: dict[str, tuple[str, dict]] = {
 # paired comparisons in report.md (A against B), where the grid has both: every method against the baseline, then
 # the decomposition (+ world-model videos in phase 1 or co-trained over implicit alone, the same with oracle videos
 # (what a perfect world model would add), + oracle videos over the world model's),
-# the two recipes against each other, and IGM against its oracle, its labels of real videos and its replay filter
+# the two recipes against each other, DreamGen's pseudo-labels against implicit alone and FOCA(D.G.) against them
+# (the same videos, used two ways), and IGM against its oracle, its labels of real videos and its replay filter
 PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp"),
          ("foca_cotrain", "foca_imp"), ("foca_dg_oracle", "foca_imp"), ("foca_cotrain_oracle", "foca_imp"),
          ("foca_dg", "foca_dg_oracle"), ("foca_cotrain_oracle", "foca_cotrain"),
-         ("foca_cotrain", "foca_dg"), ("igm", "igm_oracle"), ("igm", "igm_real"), ("igm_replay", "igm")]
+         ("foca_cotrain", "foca_dg"), ("igm", "foca_imp"), ("foca_dg", "igm"), ("igm", "igm_oracle"),
+         ("igm", "igm_real"), ("igm_replay", "igm")]
 NOVEL_TITLE = ("# Novel tasks: instructions demonstrated nowhere (synth.novel_tasks), known to a method only through "
                "the synthetic videos of them")
 # methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)

@@ -241,12 +241,14 @@ def test_smoke_ablation_report_traces_every_number_to_a_cell(smoke_synth):
         assert f"| {label} |" in report
     for c in cells:
         assert c["evaluate_dir"] in report
-    # every method against the baseline on the same trials, and FOCA(D.G.) against FOCA(Imp)
+    # every method against the baseline on the same trials, FOCA(D.G.) and IGM against FOCA(Imp), FOCA(D.G.)
+    # against IGM
     paired = [ln for ln in report.split("## Paired differences")[1].split("\n## ")[0].splitlines()
               if ln.startswith("| ") and "verdict" not in ln]
     assert [ln.split(" | ")[:2] for ln in paired] == [
         ["| IGM (DreamGen)", "baseline"], ["| FOCA(Imp)", "baseline"], ["| FOCA(D.G.)", "baseline"],
-        ["| FOCA(full)", "baseline"], ["| FOCA(D.G.)", "FOCA(Imp)"]]
+        ["| FOCA(full)", "baseline"], ["| FOCA(D.G.)", "FOCA(Imp)"], ["| IGM (DreamGen)", "FOCA(Imp)"],
+        ["| FOCA(D.G.)", "IGM (DreamGen)"]]
     assert all(any(v in ln for v in ("better", "worse", "not separated")) and "| 50 |" in ln for ln in paired)
     # compute: each cell lists the stages it planned with the seconds of their build (one attempt each here, so
     # done.json's); the total counts
@@ -351,9 +353,10 @@ def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
     report = (ab / "report.md").read_text()
     paired = [ln for ln in report.split("## Paired differences")[1].split("\n## ")[0].splitlines()
               if ln.startswith("| ") and "verdict" not in ln]
-    # every method against the baseline; D.G. vs its oracle, co-train's oracle vs co-train, co-train vs D.G., IGM vs its
-    # oracle and vs its real-video labels (the pairs with FOCA(Imp) need a method this grid lacks)
-    assert len(paired) == 7 + 5
+    # every method against the baseline; D.G. vs its oracle, co-train's oracle vs co-train, co-train vs D.G., D.G. vs
+    # IGM, IGM vs its oracle and vs its real-video labels (the pairs with FOCA(Imp) need a method this grid lacks)
+    assert len(paired) == 7 + 6
+    assert any(ln.startswith("| FOCA(D.G.) | IGM (DreamGen) |") for ln in paired)
     assert all(ln.count("[") == 1 and any(v in ln for v in ("better", "worse", "not separated")) for ln in paired)
     assert any(ln.startswith("| FOCA(D.G.) | FOCA(D.G.) oracle videos |") for ln in paired)
 
