@@ -79,6 +79,9 @@ worldmodel:            # the video model, in V's latent space
   track_hand_delta: null # true (with track_hand): the video model reads the hand's states as changes from where
                        # each chunk starts, and that start (the wrist view moves by how far the hand moves); null:
                        # the K future states as they are
+  track_wrist_prior: null # true (with track_hand_delta): the wrist view also reads the chunk's start frame reprojected
+                       # to each keyframe's hand position (worldmodel/reprojection.py: where the table is seen from
+                       # there); null: the hand's states alone
   track_motion: null   # true (with track): the track regressor also reads the motion the episode's description states
                        # (peak speed, travelling height, the first gripper event's time, the duration;
                        # annotate/motion.py), the expert's style that no first frame shows; null: the prompt's words

@@ -64,7 +64,8 @@ def train(ctx: StageContext, base: VideoModel, train_eps: list[LatentEpisode], r
     model = with_grounding(base, CHANNELS) if w.grounding and not base.cfg.grounding_channels else copy.deepcopy(base)
     if w.track:
         model = with_track(model, hand=bool(w.track_hand), motion=bool(w.track_motion),
-                           hand_delta=bool(w.track_hand_delta), motion_dropout=w.track_motion_dropout or 0.0)
+                           hand_delta=bool(w.track_hand_delta), motion_dropout=w.track_motion_dropout or 0.0,
+                           wrist_prior=bool(w.track_wrist_prior))
     if w.variant == "lora":
         model.add_lora(w.lora_rank)
         model.cfg = replace(model.cfg, lora_rank=w.lora_rank)
@@ -149,7 +150,8 @@ register(Rule(
     doc="fine-tune the base video model on the regime's demos (full or LoRA) with held-out video metrics",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "worldmodel.variant", "worldmodel.lora_rank",
           "worldmodel.grounding", "worldmodel.track", "worldmodel.track_hand", "worldmodel.track_motion",
-          "worldmodel.track_hand_delta", "worldmodel.track_motion_dropout", "worldmodel.track_play",
+          "worldmodel.track_hand_delta", "worldmodel.track_wrist_prior", "worldmodel.track_motion_dropout",
+          "worldmodel.track_play",
           "worldmodel.motion_weight",
           "worldmodel.finetune_play_share", "worldmodel.finetune_steps", "worldmodel.finetune_lr", "worldmodel.batch",
           "worldmodel.precision",

@@ -37,13 +37,12 @@ from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.instructions import parse_instruction
 from dreamfoca.sim.tasks import SCENES, TARGET_TASKS, novel_tasks, novel_variations
 from dreamfoca.vision.encoder import to_tensor, to_uint8
+from dreamfoca.worldmodel.conditioning import RolloutInputs, described
 from dreamfoca.worldmodel.critic import Critic
 from dreamfoca.worldmodel.data import encoded_dataset, first_frames, first_states
 from dreamfoca.worldmodel.decoding import decode_rollout
-from dreamfoca.worldmodel.grounding import instruction_maps
 from dreamfoca.worldmodel.model import Sampling
 from dreamfoca.worldmodel.oracle import oracle_video
-from dreamfoca.worldmodel.track import motion_features, track_points
 from dreamfoca.worldmodel.train import rollout
 
 
@@ -68,12 +67,6 @@ def plan_jobs(rows: dict[int, dict], regime: list[int], variations: list[dict], 
                              "instruction": instruction, "prompt": prompt, "sample": k, "seed": job_seed,
                              "is_variation": p_idx > 0, **({"novel_task": novel} if novel else {}), **borrowed})
     return jobs
-
-
-def described(job: dict) -> int:
-    """The regime demo whose described motion and length a job follows: its source, or an extra start's
-    template."""
-    return job.get("template_episode", job["source_episode"])
 
 
 def _save_npz(path, **arrays) -> None:
@@ -170,34 +163,14 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: d
     def first(j: dict, cam: str) -> torch.Tensor | None:
         return to_tensor(firsts[j["source_episode"]][cam][None])[0] if w.composite is not None else None
 
-    def grounding(batch: list[dict]) -> torch.Tensor | None:
-        if not model.cfg.grounding_channels:
-            return None
-        return torch.stack([instruction_maps(firsts[j["source_episode"]], j["instruction"],
-                                             SCENES[TARGET_TASKS[j["source_task"]].scene], model.cfg.grid)
-                            for j in batch])
-
     states = first_states(demos.dataset, sorted({j["source_episode"] for j in todo})) if model.cfg.hand else {}
-
-    def gripper(batch: list[dict]) -> torch.Tensor | None:
-        if not model.cfg.track:
-            return None
-        return track_points(np.stack([firsts[j["source_episode"]][CAMERAS[0]] for j in batch]),
-                            np.stack([states[j["source_episode"]] for j in batch]) if model.cfg.hand else None)
-
-    def motion(batch: list[dict]) -> torch.Tensor | None:
-        """The source demos' described motion (an extra start's template's); of a variation the style alone, where
-        the model can be told so."""
-        return torch.stack([motion_features(rows[described(j)]["sections"],
-                                            style=model.cfg.partial_motion and j["is_variation"])
-                            for j in batch]) if model.cfg.motion else None
-
+    inputs = RolloutInputs(model, firsts, states, rows)
     bar = tqdm(total=len(missing), desc="synthesize")
     for k, batch in batches:
         z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
         how = replace(sampling, guidance=s.variation_guidance) if apart and batch[0]["is_variation"] else sampling
         lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, sampling=how, seed=batch[0]["seed"],
-                      grounding=grounding(batch), gripper=gripper(batch), motion=motion(batch))
+                      grounding=inputs.grounding(batch), gripper=inputs.gripper(batch), motion=inputs.motion(batch))
         for j, lj in zip(batch, lat, strict=True):
             if j["id"] in missing:
                 frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))

@@ -91,6 +91,48 @@ def test_state_labels_command_the_hand_path_the_idm_reads_between_keyframes():
     assert not np.allclose(actions[:, :3], chunk[:, :3])
 
 
+def test_planned_labels_move_the_hand_along_the_plan_and_keep_the_videos_gripper():
+    """A plan 2 cm lower per keyframe than the read path: its labels command that path, the gripper stays the
+    video's state labelling, and a plan of another length than the video is a clear error."""
+    from dreamfoca.idm.label import planned_labels
+    from dreamfoca.sim.env import MAX_DELTA
+
+    idm = HandPathIDM(idm_cfg(horizon=4))
+    idm.follow_gain.fill_(0.8)
+    keyframes = torch.zeros(4, 2, 32, 8, 8)
+    state, _ = label_video(idm, keyframes, stride=2, labels="state")
+    j = np.arange(4, dtype=np.float32)
+    plan = np.stack([0.01 * j, -0.03 * j ** 2, 0.1 - 0.02 * j, np.zeros(4, np.float32)], axis=1)
+    actions = planned_labels(idm, keyframes, plan, stride=2)
+    assert actions.shape == state.shape == (7, 4)
+    np.testing.assert_allclose(actions[:, :2], state[:, :2], atol=1e-6)  # x and y as read
+    np.testing.assert_allclose(actions[:6, 2], -0.02 / (2 * MAX_DELTA * 0.8), rtol=1e-5)  # -0.5 per step
+    assert np.array_equal(actions[6], actions[5]) and np.array_equal(actions[:, 3], state[:, 3])
+    with pytest.raises(LabellingError, match="a plan of 3 keyframes for a video of 4"):
+        planned_labels(idm, keyframes, plan[:3], stride=2)
+
+
+def test_a_recorded_hand_path_replays_as_planned_labels_and_a_flattened_one_does_not():
+    """The expert's recorded hand states at every second step as the plan, with the IDM's gripper swapped for the
+    recorded one: the replay achieves the instruction; the same plan held at its first height does not."""
+    from dreamfoca.data.recording import record_episode
+    from dreamfoca.eval.replay import ReplayJob, replay
+    from dreamfoca.idm.label import path_actions
+    from dreamfoca.sim.env import TabletopEnv
+
+    ep = record_episode(TabletopEnv("object_red_plate", max_steps=200), seed=5)
+    gain = 0.94
+    path = torch.from_numpy(ep.state[::2, :3].copy())
+    actions = np.zeros((2 * (len(path) - 1), 4), np.float32)
+    actions[:, :3] = path_actions(path, 2, gain).numpy()
+    actions[:, 3] = ep.action[: len(actions), 3]
+    assert replay(ReplayJob("object_red_plate", 5, ep.instruction, actions)).achieved
+    flat = path.clone()
+    flat[:, 2] = path[0, 2]
+    actions[:, :3] = path_actions(flat, 2, gain).numpy()
+    assert not replay(ReplayJob("object_red_plate", 5, ep.instruction, actions)).achieved
+
+
 class DescentIDM(WindowIndexIDM):
     """Reads the hand descending 2 cm per keyframe until keyframe 4, then rising; its chunks open the gripper
     (-1) in the windows before keyframe 2 and close it (+1) from there: a close labelled mid-descent."""

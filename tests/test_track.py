@@ -367,3 +367,81 @@ def test_a_regressor_trained_with_motion_dropout_can_be_told_the_style_alone():
                             torch.zeros(1), style[None])
     with pytest.raises(ValueError, match="it needs motion"):
         replace(TINY, track=True, motion_dropout=0.3)
+
+
+def test_a_rollout_draws_the_regressors_plan_and_its_hand_path_starts_at_the_first_state():
+    """`planned_track` chains the regressor chunk by chunk (each from where the last one ended, at its time), a
+    rollout told that plan draws exactly what it draws untold, and a job's planned hand path (metres) starts at its
+    first recorded state; a model without a hand track plans no hand path."""
+    from dreamfoca.worldmodel.conditioning import RolloutInputs
+    from dreamfoca.worldmodel.train import planned_track
+
+    torch.manual_seed(0)
+    model = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=2)), hand=True, hand_delta=True).eval()
+    z0, text = torch.randn(1, 2, 4, 8, 8), model.text_embedding(["move it"], 1)
+    frame = np.zeros((64, 64, 3), np.uint8)  # no gripper to be seen: the track starts without a centroid
+    state = np.array([0.1, 0.0, 0.2, 0.04], np.float32)
+    inputs = RolloutInputs(model, {0: {"agentview": frame, "wrist": frame}}, {0: state}, {})
+    job = {"source_episode": 0, "source_task": "object_red_plate", "instruction": "put the red cube on the plate",
+           "prompt": "move it", "is_variation": False}
+    start = inputs.gripper([job])
+    assert start.shape == (1, 6) and torch.isnan(start[0, 0])
+    plan = planned_track(model, z0, text, None, start, keyframes=3)
+    assert plan.shape == (1, 4, 6)  # two whole chunks of K = 2
+    first = model.predict_track(z0, text, None, start, torch.zeros(1))
+    second = model.predict_track(z0, text, None, first[:, -1], torch.full((1,), 2.0))  # 2 keyframes of stride 1
+    torch.testing.assert_close(plan, torch.cat([first, second], dim=1))
+    told = rollout(model, z0, ["move it"], keyframes=3, sampling=Sampling.euler(4), seed=1, gripper=start,
+                   given_track=plan)
+    untold = rollout(model, z0, ["move it"], keyframes=3, sampling=Sampling.euler(4), seed=1, gripper=start)
+    torch.testing.assert_close(told, untold)
+    hand = inputs.planned_hand(job, z0[0], keyframes=3)
+    assert hand.shape == (4, 4)
+    np.testing.assert_allclose(hand[0], state, rtol=1e-6)
+    np.testing.assert_allclose(hand[1:], plan[0, :3, 2:].numpy() / HAND_SCALE, rtol=1e-5, atol=1e-7)
+    plain = RolloutInputs(with_track(VideoModel(TINY)), inputs.firsts, {}, {})
+    with pytest.raises(ValueError, match="plans no hand path"):
+        plain.planned_hand(job, z0[0], keyframes=3)
+
+
+def test_the_wrist_prior_shows_the_wrist_view_from_where_the_hand_goes():
+    """Episodes whose wrist view is a random smooth field on the table, the hand moving down and aside at its own
+    pace: each keyframe's wrist view is the first one reprojected to where the hand is. A model whose wrist view
+    reads that reprojection (`wrist_prior`) starts as its base, reads nothing without a track, and learns those
+    views better in the same steps than one told the hand's states alone."""
+    from dreamfoca.worldmodel.reprojection import reproject
+    from dreamfoca.worldmodel.train import validation_loss
+
+    gen = torch.Generator().manual_seed(0)
+    episodes = []
+    for _ in range(16):
+        field = torch.nn.functional.avg_pool2d(torch.randn(1, 4, 10, 10, generator=gen), 3, stride=1)[0] * 3
+        step = torch.rand(3, generator=gen) * torch.tensor([0.02, 0.02, 0.03]) - torch.tensor([0.01, 0.01, 0.04])
+        ep = hand_episode([0.2] * 5, "move it")
+        hands = torch.tensor([0.0, 0.05, 0.2]) + torch.arange(5.0)[:, None] * step
+        ep.gripper[:, 2:5] = hands * HAND_SCALE
+        ep.latents[:, 1] = reproject(field[None], hands[:1], hands[None])[0]
+        episodes.append(ep)
+    torch.manual_seed(0)
+    base = VideoModel(replace(TINY, track_hidden=16, track_blocks=1))
+    model = with_track(base, hand=True, hand_delta=True, wrist_prior=True)
+    x, z0, points = torch.randn(2, 2, 2, 4, 8, 8), torch.randn(2, 2, 4, 8, 8), torch.rand(2, 2, 6)
+    tau, sigma, text = torch.rand(2), torch.zeros(2), torch.randn(2, 16)
+    torch.testing.assert_close(model(x, tau, z0, text, sigma, None, points, points[:, 0]),
+                               base(x, tau, z0, text, sigma))
+    prior = model.wrist_prior(z0, points, points[:, 0])
+    assert prior.shape == (2, 2, 8, 8, 8) and not prior[:, 0].any() and prior[:, 1].abs().sum() > 0
+    assert not model.wrist_prior(z0, None, None).any()  # the branch without the track
+    losses = {}
+    for prior_on in (True, False):
+        torch.manual_seed(0)
+        tracked = with_track(VideoModel(replace(TINY, track_hidden=16, track_blocks=1)), hand=True, hand_delta=True,
+                             wrist_prior=prior_on)
+        train_video_model(tracked, episodes, steps=200, batch=16, lr=3e-3, seed=0, desc="wrist prior")
+        errors = [float(((rollout(tracked, ep.latents[:1], ["move it"], keyframes=2, sampling=Sampling.euler(8),
+                                  seed=1, gripper=ep.gripper[:1], given_track=ep.gripper[None, 1:])[0, 1, 1:]
+                          - ep.latents[1:3, 1]) ** 2).mean()) for ep in episodes]
+        losses[prior_on] = (validation_loss(tracked, episodes), float(np.mean(errors)))
+    assert losses[True][1] < 0.75 * losses[False][1], losses  # the wrist views drawn, mean squared error
+    with pytest.raises(ValueError, match="wrist_prior needs hand_delta"):
+        replace(TINY, track=True, hand=True, wrist_prior=True)

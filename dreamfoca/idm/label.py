@@ -80,8 +80,7 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, la
         counts[c:c + n] += 1
     actions = sums / counts.clamp_min(1)[:, None]
     if labels in ("state", "grasp") and k > 1:
-        per_step = (states[1:, :3] - states[:-1, :3]) / (stride * MAX_DELTA * model.follow_gain)
-        actions[:total - 1, :3] = per_step.repeat_interleave(stride, dim=0).clamp(-1.0, 1.0)
+        actions[:total - 1, :3] = path_actions(states[:, :3], stride, float(model.follow_gain))
     if total > 1:
         actions[-1] = actions[-2]
     held_states = states[np.minimum(np.arange(total) // stride, k - 1)].numpy().astype(np.float32)
@@ -89,6 +88,32 @@ def label_video(model: InverseDynamics, keyframes: torch.Tensor, stride: int, la
     if labels == "grasp":
         close_at_bottom(actions, held_states[:, 2], window=h)
     return actions, held_states
+
+
+def path_actions(path: torch.Tensor, stride: int, follow_gain: float) -> torch.Tensor:
+    """(K, 3) hand positions (m) at consecutive keyframes -> ((K − 1) · stride, 3) hand actions that move the
+    simulated hand along them: each displacement spread over the control steps between its keyframes and divided
+    by what one unit of action moves the hand (`MAX_DELTA` · the measured follow gain), clamped to [−1, 1]."""
+    per_step = (path[1:] - path[:-1]) / (stride * MAX_DELTA * follow_gain)
+    return per_step.repeat_interleave(stride, dim=0).clamp(-1.0, 1.0)
+
+
+def planned_labels(model: InverseDynamics, keyframes: torch.Tensor, planned: np.ndarray, stride: int,
+                   seed: int = 0) -> np.ndarray:
+    """A generated video's labels with its hand path taken from the plan it was told to draw instead of read
+    from its frames: (T, 4) at control rate, T = (K − 1) · stride + 1. keyframes (K, views, C, h, w) the video,
+    planned (K, 4) the hand states its track regressor planned for those keyframes
+    (`worldmodel.conditioning.RolloutInputs.planned_hand`). The gripper is the IDM's `state` labelling of the
+    video, so replayed beside that labelling the two differ only in where the hand goes: what the video's drawing
+    (and the IDM's reading of it) loses of an executable plan."""
+    if len(planned) != len(keyframes):
+        raise LabellingError(f"a plan of {len(planned)} keyframes for a video of {len(keyframes)}: plan the video's "
+                             f"own length")
+    actions, _ = label_video(model, keyframes, stride, "state", seed)
+    if len(planned) > 1:
+        actions[:-1, :3] = path_actions(torch.from_numpy(planned[:, :3]), stride, float(model.follow_gain)).numpy()
+        actions[-1] = actions[-2]
+    return actions
 
 
 def close_at_bottom(actions: np.ndarray, height: np.ndarray, window: int) -> None:

@@ -167,6 +167,7 @@ VALUE_CHECKS: dict[str, Check] = {
     "worldmodel.track_play": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_hand": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_hand_delta": lambda v: None if v in (None, True, False) else "must be true, false or null",
+    "worldmodel.track_wrist_prior": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_motion": lambda v: None if v in (None, True, False) else "must be true, false or null",
     "worldmodel.track_motion_dropout": lambda v: None if v is None or (_number(v) and 0 < v < 1)
     else "must be in (0, 1), or null for none",
@@ -233,6 +234,9 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
     if cfg.worldmodel.track_hand_delta and not cfg.worldmodel.track_hand:
         bad.append(("worldmodel.track_hand", "true when worldmodel.track_hand_delta is (it says how the hand states "
                                              "are read)"))
+    if cfg.worldmodel.track_wrist_prior and not cfg.worldmodel.track_hand_delta:
+        bad.append(("worldmodel.track_hand_delta", "true when worldmodel.track_wrist_prior is (the prior reprojects "
+                                                   "the wrist view from each chunk's start)"))
     if cfg.worldmodel.track_motion and not cfg.worldmodel.track:
         bad.append(("worldmodel.track", "true when worldmodel.track_motion is (the track regressor reads the motion)"))
     if cfg.worldmodel.track_motion_dropout is not None and not cfg.worldmodel.track_motion:

@@ -49,6 +49,13 @@ class SceneObject:
         return {"cube": 0.045, "plate": PLATE_RADIUS, "basket": BASKET_INNER_HALF + 0.03}[self.kind]
 
 
+# the wrist camera, fixed to the hand body (which slides without turning): its position and the point it looks at
+# in the hand's frame, and its vertical field of view (degrees)
+WRIST_CAMERA_POS = np.array([0.07, 0.0, 0.03])
+WRIST_CAMERA_TARGET = np.array([0.0, 0.0, -0.09])
+WRIST_FOVY = 75.0
+
+
 def look_at_xyaxes(pos: np.ndarray, target: np.ndarray, up=(0.0, 0.0, 1.0)) -> str:
     """MJCF `xyaxes` for a camera at `pos` looking at `target` (MuJoCo cameras look along -z)."""
     forward = np.asarray(target, float) - np.asarray(pos, float)
@@ -113,8 +120,8 @@ def build_mjcf(objects: list[SceneObject], image_size: int = 64) -> str:
         raise ValueError(f"unknown scene object kinds {unknown}; valid kinds: {sorted(_BUILDERS)}")
     agent_pos = np.array([0.45, 0.0, 0.55])
     agent_axes = look_at_xyaxes(agent_pos, np.array([-0.04, 0.0, 0.0]))
-    wrist_pos = np.array([0.07, 0.0, 0.03])
-    wrist_axes = look_at_xyaxes(wrist_pos, np.array([0.0, 0.0, -0.09]))
+    wx, wy, wz = WRIST_CAMERA_POS
+    wrist_axes = look_at_xyaxes(WRIST_CAMERA_POS, WRIST_CAMERA_TARGET)
     bodies = "".join(_BUILDERS[o.kind](o) for o in objects)
     tx, ty = TABLE_HALF
     hx, hy, hz = HAND_START
@@ -153,7 +160,7 @@ def build_mjcf(objects: list[SceneObject], image_size: int = 64) -> str:
       <geom name="palm" type="box" size="0.015 0.05 0.01" mass="0.4" rgba="0.35 0.35 0.4 1"/>
       <geom name="wrist_link" type="cylinder" size="0.012 0.04" pos="0 0 0.05" mass="0.05"
             rgba="0.5 0.5 0.55 1" contype="0" conaffinity="0"/>
-      <camera name="wrist" pos="{wrist_pos[0]} {wrist_pos[1]} {wrist_pos[2]}" xyaxes="{wrist_axes}" fovy="75"/>
+      <camera name="wrist" pos="{wx} {wy} {wz}" xyaxes="{wrist_axes}" fovy="{WRIST_FOVY}"/>
       <body name="finger_left" pos="0 0 -0.035" gravcomp="1">
         <joint name="finger_left" type="slide" axis="0 1 0" range="0 {FINGER_MAX_OPEN}" damping="3" armature="0.01"/>
         <geom name="finger_left_geom" type="box" size="0.012 0.005 0.025" pos="0 0.005 0" mass="0.03" class="finger"/>

@@ -21,7 +21,7 @@ from dreamfoca.worldmodel.grounding import episode_maps
 from dreamfoca.worldmodel.metrics import horizon_metrics
 from dreamfoca.worldmodel.model import Sampling, VideoModel
 from dreamfoca.worldmodel.track import HAND_SCALE, first_gripper, motion_features, track_points, with_hand
-from dreamfoca.worldmodel.train import LatentEpisode, rollout
+from dreamfoca.worldmodel.train import LatentEpisode, planned_track, rollout
 
 LOCATED = 0.125  # a generated gripper is where the real one is within one latent cell (1/8 of the image)
 
@@ -113,23 +113,18 @@ def evaluate_heldout(models: dict[str, VideoModel], vision: FrozenVision, episod
 
 
 def _regressed_tracks(model: VideoModel, episodes: list[LatentEpisode], keyframes: int | None):
-    """Per episode long enough, (predicted, real) tracks of its first `keyframes` keyframes (default one chunk),
-    the regressor's chunks chained as `rollout` chains them (each from the first frame and the previous chunk's
-    last point)."""
-    k_chunk, stride = model.cfg.keyframes, model.cfg.stride
+    """Per episode long enough, (predicted, real) tracks of its first `keyframes` keyframes (default one chunk):
+    the regressor's plan as `rollout` follows it (`planned_track`)."""
+    stride = model.cfg.stride
     for ep in episodes:
-        k = min(keyframes or k_chunk, (len(ep.latents) - 1) // stride)
+        k = min(keyframes or model.cfg.keyframes, (len(ep.latents) - 1) // stride)
         if k < 1:
             continue
-        text = model.text_embedding([ep.prompt], 1)
         grounding = None if ep.grounding is None else ep.grounding[None]
-        point, chunks = ep.gripper[:1], []
         motion = ep.motion[None] if model.cfg.motion else None
-        while len(chunks) * k_chunk < k:
-            elapsed = torch.full((1,), float(len(chunks) * k_chunk * stride))
-            chunks.append(model.predict_track(ep.latents[:1], text, grounding, point, elapsed, motion)[0])
-            point = chunks[-1][-1:]
-        yield torch.cat(chunks)[:k], ep.gripper[stride * np.arange(1, k + 1)]
+        plan = planned_track(model, ep.latents[:1], model.text_embedding([ep.prompt], 1), grounding, ep.gripper[:1],
+                             k, motion)
+        yield plan[0, :k], ep.gripper[stride * np.arange(1, k + 1)]
 
 
 @torch.no_grad()

@@ -24,8 +24,9 @@ import torch
 from torch import nn
 
 from dreamfoca.configuration import FromConfig
+from dreamfoca.worldmodel.reprojection import reproject
 from dreamfoca.worldmodel.text import make_text_encoder
-from dreamfoca.worldmodel.track import HAND_DIMS, GripperTrack, track_maps
+from dreamfoca.worldmodel.track import HAND_DIMS, HAND_SCALE, GripperTrack, track_maps
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -41,7 +42,9 @@ class VideoModelConfig(FromConfig):
 view moves by how far the hand moves, which the future states alone do not say), motion (with track) has the
 regressor also read the motion the episode's description states (`annotate/motion.py`), motion_dropout > 0 (with
 motion) is the probability that a training sample's task timing is unknown (`annotate.motion.style_only`), and has
-the regressor also read which features are known (so a rollout can tell it the style alone)."""
+the regressor also read which features are known (so a rollout can tell it the style alone), wrist_prior (with
+hand_delta) has the wrist view also read the chunk's start frame reprojected to each keyframe's hand position
+(`reprojection.py`: how the table looks from where the hand will be)."""
 
     YAML: ClassVar[dict[str, str]] = {"latent_channels": "vision.channels", "keyframes": "worldmodel.keyframes",
                                       "stride": "worldmodel.stride", "hidden": "worldmodel.hidden",
@@ -64,6 +67,7 @@ the regressor also read which features are known (so a rollout can tell it the s
     hand_delta: bool = False
     motion: bool = False
     motion_dropout: float = 0.0
+    wrist_prior: bool = False
     track_hidden: int = 64
     track_blocks: int = 4
 
@@ -79,6 +83,9 @@ the regressor also read which features are known (so a rollout can tell it the s
             raise ValueError("the described motion is read by the track regressor: motion needs track")
         if self.motion_dropout and not self.motion:
             raise ValueError("motion_dropout drops described-motion features: it needs motion")
+        if self.wrist_prior and not self.hand_delta:
+            raise ValueError("the wrist prior reprojects the chunk's start frame from its hand state to the track's: "
+                             "wrist_prior needs hand_delta")
 
     @property
     def partial_motion(self) -> bool:
@@ -190,8 +197,8 @@ class VideoModel(nn.Module):
         self.view_emb = nn.Embedding(2, cfg.cond_dim)
         self.cond = nn.Sequential(nn.Linear(2 * 64 + cfg.text_dim, cfg.cond_dim), nn.SiLU(),
                                   nn.Linear(cfg.cond_dim, cfg.cond_dim))
-        self.stem = nn.Conv2d(2 * c + 2 * cfg.grounding_channels + (k if cfg.track else 0) + k * c, hdim, 3,
-                              padding=1)
+        self.stem = nn.Conv2d(2 * c + 2 * cfg.grounding_channels + (k if cfg.track else 0)
+                              + (k * c if cfg.wrist_prior else 0) + k * c, hdim, 3, padding=1)
         self.track = GripperTrack(c, cfg.grounding_channels, k, cfg.track_hidden, cfg.track_blocks, cfg.text_dim,
                                   cfg.grid, cfg.hand, cfg.motion, cfg.partial_motion) if cfg.track else None
         # the hand states of the K keyframes (with hand_delta: their changes and the start state) -> a conditioning
@@ -264,6 +271,8 @@ class VideoModel(nn.Module):
         if self.cfg.track:
             points = track if track is not None else torch.full((b, k, 2), float("nan"), device=x_tau.device)
             maps.append(track_maps(points[..., :2], self.cfg.grid)[:, None].expand(-1, views, -1, -1, -1))
+        if self.cfg.wrist_prior:
+            maps.append(self.wrist_prior(z0, track, start))
         parts = [z0, other, *maps, x_tau.reshape(b, views, k * c, h, w)]
         inp = torch.cat(parts, dim=2).reshape(b * views, -1, h, w).contiguous(memory_format=torch.channels_last)
         base = torch.cat([timestep_embedding(tau, 64), timestep_embedding(cond_sigma, 64), text], dim=-1)
@@ -276,6 +285,19 @@ class VideoModel(nn.Module):
         for block in self.blocks:
             hid = block(hid, cond)
         return self.head(hid).reshape(b, views, k, c, h, w)
+
+    def wrist_prior(self, z0: torch.Tensor, track: torch.Tensor | None, start: torch.Tensor | None) -> torch.Tensor:
+        """(B, 2, K·C, h, w) the wrist view's channels of z0 (B, 2, C, h, w) reprojected from the `start` point's hand
+        position to each of the (B, K, 6) hand track's (`reprojection.reproject`); zeros for the agentview, and for
+        both views without a track (the branch of track guidance without it)."""
+        b, _, c, h, w = z0.shape
+        k = self.cfg.keyframes
+        out = torch.zeros(b, 2, k * c, h, w, device=z0.device, dtype=z0.dtype)
+        if track is None or start is None:
+            return out
+        moved = reproject(z0[:, 1], start[:, 2:5] / HAND_SCALE, track[..., 2:5] / HAND_SCALE)
+        out[:, 1] = moved.reshape(b, k * c, h, w)
+        return out
 
     def hand_input(self, track: torch.Tensor, start: torch.Tensor | None) -> torch.Tensor:
         """What the hand FiLM reads of a (B, K, 6) hand track: its K hand states, or with cfg.hand_delta their
@@ -359,14 +381,15 @@ def with_grounding(base: VideoModel, channels: int) -> VideoModel:
 
 
 def with_track(base: VideoModel, hand: bool = False, motion: bool = False, hand_delta: bool = False,
-               motion_dropout: float = 0.0) -> VideoModel:
+               motion_dropout: float = 0.0, wrist_prior: bool = False) -> VideoModel:
     """A copy of `base` with a new gripper-track regressor whose K maps both views read (`track.py`), with `hand`
-    a track that also carries the hand's states (with `hand_delta` read as changes from the chunk's start), with
-    `motion` a regressor that also reads the described motion (trained with the task's timing unknown with
-    probability `motion_dropout`); before any training its video prediction is exactly `base`'s."""
+    a track that also carries the hand's states (with `hand_delta` read as changes from the chunk's start, and
+    with `wrist_prior` the wrist view reprojected to them), with `motion` a regressor that also reads the described
+    motion (trained with the task's timing unknown with probability `motion_dropout`); before any training its
+    video prediction is exactly `base`'s."""
     if base.cfg.track:
         raise ValueError("the model already follows a gripper track")
-    c, g = base.cfg.latent_channels, base.cfg.grounding_channels
+    c, g, k = base.cfg.latent_channels, base.cfg.grounding_channels, base.cfg.keyframes
     return _widened(base, replace(base.cfg, track=True, hand=hand, hand_delta=hand_delta, motion=motion,
-                                      motion_dropout=motion_dropout),
-                    2 * c + 2 * g, base.cfg.keyframes)
+                                      motion_dropout=motion_dropout, wrist_prior=wrist_prior),
+                    2 * c + 2 * g, k + (k * c if wrist_prior else 0))

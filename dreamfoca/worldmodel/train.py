@@ -238,6 +238,22 @@ def validation_loss(model: VideoModel, episodes: list[LatentEpisode], batches: i
 
 
 @torch.no_grad()
+def planned_track(model: VideoModel, z0: torch.Tensor, text: torch.Tensor, grounding: torch.Tensor | None,
+                  gripper: torch.Tensor, keyframes: int, motion: torch.Tensor | None = None) -> torch.Tensor:
+    """The track regressor's plan for `keyframes` future keyframes, whole chunks of it: (B, ceil(keyframes / K) · K,
+    dims). Each chunk is predicted from the episode's first frame z0 (B, 2, C, h, w), the text embedding, the
+    grounding maps and the point where the previous chunk ended (the first from `gripper`, `track.track_points` of
+    the first frame), at its time since the first frame. It never reads a generated frame, so it is the path a
+    rollout's video is told to draw, and it can be computed without drawing one."""
+    chunks, point = [], gripper
+    for first in range(0, keyframes, model.cfg.keyframes):
+        elapsed = torch.full((z0.shape[0],), float(first * model.cfg.stride), device=z0.device)
+        chunks.append(model.predict_track(z0, text, grounding, point, elapsed, motion))
+        point = chunks[-1][:, -1]
+    return torch.cat(chunks, dim=1)
+
+
+@torch.no_grad()
 def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: int, sampling: Sampling,
             seed: int = 0, grounding: torch.Tensor | None = None, gripper: torch.Tensor | None = None,
             given_track: torch.Tensor | None = None, motion: torch.Tensor | None = None) -> torch.Tensor:
@@ -246,7 +262,7 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     `grounding` (B, 2, G, h, w): the first frame's instruction maps, used for every chunk. `gripper` (B, 2): the
     first agentview frame's gripper centroid (`track.track_points`, NaN where unseen; (B, 6) with the hand's
     state for a hand track), for a model with a track:
-    each chunk's track is predicted from the first frame and where the previous one ended, unless `given_track`
+    each chunk follows its part of the regressor's plan (`planned_track`), unless `given_track`
     (B, >= keyframes, 2) gives every future keyframe's centroid (a recorded track: how faithfully the model draws
     the gripper where it is told, apart from where the regressor would put it; held at its last point past its
     end; a model with `hand_delta` then also needs `gripper`, the point the first chunk starts from). `motion`
@@ -282,14 +298,13 @@ def rollout(model: VideoModel, z0: torch.Tensor, prompts: list[str], keyframes: 
     current, have = z0, 0
     # the track point the chunk starts from: what the hand-delta FiLM reads and where the regressor's track goes on
     start = gripper.to(device) if model.cfg.track and gripper is not None else None
+    if given_track is None and model.cfg.track:
+        given_track = planned_track(model, z0, text, grounding, start, keyframes, motion)
     while have < keyframes:
         track = None
         if given_track is not None:
             held = np.minimum(np.arange(have, have + model.cfg.keyframes), given_track.shape[1] - 1)
             track = given_track[:, held].to(device)
-        elif model.cfg.track:
-            elapsed = torch.full((z0.shape[0],), float(have * model.cfg.stride), device=device)
-            track = model.predict_track(z0, text, grounding, start, elapsed, motion)
         chunk = model.sample(current, prompts, sampling, generator=gen, grounding=grounding, track=track, start=start)
         start = None if track is None else track[:, -1]
         frames.append(chunk)
