@@ -9,6 +9,8 @@ video model, for two sets of episodes: the IDM's fresh held-out expert episodes,
   `synth.max_keyframes`), real, and Gaussian-blurred by each `--blur` sigma (px, `frames.gaussian_blur`);
 - `rollout` / `rollout_recorded_track`: on the video model's rollout from the real first frame (its track
   regressor's track, or the episode's recorded one), decoded and re-encoded as `synthesize` writes them;
+- `recorded_track_generated_wrist` / `recorded_track_generated_agentview`: that rollout's one view beside the other
+  view's real frames, so each view's share of the misreading shows;
 - `one_chunk`: on one chunk predicted from the real frame `--before` keyframes before the first grasp's bottom,
   along the recorded track.
 
@@ -132,6 +134,10 @@ def main() -> None:
                 lat = rollout(model, real[:1], [prompt], keyframes=k, sampling=sampling, seed=seed + i,
                               grounding=maps, gripper=grip0, given_track=given, motion=motion)[0]
                 variants[key] = generated(lat)
+            drawn = variants["rollout_recorded_track"]
+            for v, cam in enumerate(CAMERAS):  # one generated view beside the other's real frames
+                variants[f"recorded_track_generated_{cam}"] = torch.stack(
+                    [drawn[:, u] if u == v else real[:, u] for u in range(len(CAMERAS))], 1)
             for key, kf in variants.items():
                 z = read(kf)
                 row = rows.setdefault(key, ([], [], []))
