@@ -64,7 +64,8 @@ def main() -> None:
             "recorded_demo_speed": speeds[demos_dir, cell["regime"]],
             "idm_heldout_real": idm["heldout_real"],
             "labels": m["labels"],
-            "idm_heldout_oracle_video_labels": idm["heldout_labels"][m["labels"]]["oracle_video_labels"],
+            # the idm stage measures the labellings that read frames alone; plan labels follow each video's own plan
+            "idm_heldout_oracle_video_labels": idm["heldout_labels"].get(m["labels"], {}).get("oracle_video_labels"),
             "policy_dir": cell["policy_dir"], "idm_dir": str(upstream["idm"].relative_to(args.outputs.resolve())),
         })
     write_json_atomic(args.out, {"cells": str(args.cells), "igm_cells": rows})

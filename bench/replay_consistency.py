@@ -13,15 +13,16 @@ labelled and replayed under each, and each later one is paired with the first, v
 adds a second IDM (the idm stage planned with those overrides too, e.g. `idm.blur=3`; it must be built): it
 labels the same videos under each labelling as well, each paired with the first IDM's same labelling.
 
-With `--plan` (a video model with a hand track), a fourth source, `worldmodel_plan`, replays each kept world-model
-video's labels with the hand path its track regressor planned for it in place of the path the IDM reads from its
-frames (`idm.label.planned_labels`; the gripper stays the IDM's), paired with `worldmodel` video by video: whether
-the plan was executable, apart from how faithfully the video draws it and the IDM reads it.
+Labels `plan` (e.g. `--labels state plan`) replay each video with the hand path it was made from in place of the
+path the IDM reads from its frames (`idm.label.planned_labels`; the gripper stays the IDM's): a world model's
+videos with the plan its hand track drew them from (`synthesize`'s `hand_path`), the oracle's with its expert's
+recorded path, the held-out episodes with theirs. Paired with `state`, video by video, it says whether the plan was
+executable, apart from how faithfully the video draws it and the IDM reads it.
 
 Reads the stages it needs (they must be done); writes nothing into the outputs tree.
 
     python bench/replay_consistency.py --outputs /work/quick_outputs --profile quick --regime 10 \\
-        --out docs/results/replay_consistency_quick_regime10.json [--labels state grasp] [--idm idm.blur=3] [--plan]
+        --out docs/results/replay_consistency_quick_regime10.json [--labels state grasp plan] [--idm idm.blur=3]
 """
 
 from __future__ import annotations
@@ -35,18 +36,16 @@ import torch
 from scipy.stats import binom
 
 import stages  # noqa: F401  (registers the stages' rules)
-from dreamfoca.artifacts import Annotations, Demos, FinetunedVideo, IDMArtifact, Pretrain, Synthetic
+from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Synthetic
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.replay import Replay, ReplayJob, replay, replay_consistency, replay_summary
-from dreamfoca.idm import LABELS
-from dreamfoca.idm.label import dataset_videos, episode_replay_jobs, idm_labeller, planned_labels, video_seed
+from dreamfoca.idm import IGM_LABELS, PLAN
+from dreamfoca.idm.label import dataset_videos, episode_replay_jobs, idm_labeller
 from dreamfoca.pipeline.cli import stage_dir
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.sim.env import CAMERAS
 from dreamfoca.sim.tasks import TARGET_TASKS
-from dreamfoca.worldmodel.conditioning import RolloutInputs
-from dreamfoca.worldmodel.data import encoded_dataset, first_frames, first_states
 
 
 def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path, stride: int, labels: str,
@@ -55,33 +54,11 @@ def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path
     if not syn.rows:
         return []
     rows = syn.replay_rows(demos.seeds)
-    label = idm_labeller(idm, stride, labels, seed)
+    label = idm_labeller(idm, stride, labels, seed, syn.hand_paths() if labels == PLAN else None)
     jobs = []
     for k, lat, _, _ in dataset_videos(syn.dataset, pre.vision, pre.vision_hash, cache, None, 1):
         r = rows[k]
         actions, _ = label(k, lat)
-        jobs.append(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
-    return jobs
-
-
-def plan_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, video: FinetunedVideo, ann: Annotations, cache: Path,
-              stride: int, seed: int) -> list[ReplayJob]:
-    """The kept world-model videos, each labelled with the hand path its track regressor planned for it
-    (`planned_labels`), in the order of `synthetic_jobs`."""
-    model, _ = video.load(pre.vision_hash, stride)
-    model.eval()
-    if not model.cfg.hand:
-        raise SystemExit("error: --plan needs a video model whose track carries the hand (worldmodel.track_hand=true)")
-    rows = syn.replay_rows(demos.seeds)
-    episodes = sorted({r["source_episode"] for r in rows.values()})
-    latents = encoded_dataset(demos.dataset, pre.vision, pre.vision_hash, cache)
-    inputs = RolloutInputs(model, first_frames(demos.dataset, episodes), first_states(demos.dataset, episodes),
-                           ann.rows)
-    jobs = []
-    for k, lat, _, _ in dataset_videos(syn.dataset, pre.vision, pre.vision_hash, cache, None, 1):
-        r = rows[k]
-        planned = inputs.planned_hand(r, latents[r["source_episode"]][0], len(lat) - 1)
-        actions = planned_labels(idm, lat, planned, stride, seed=video_seed(seed, k))
         jobs.append(ReplayJob(r["source_task"], r["demo_seed"], r["instruction"], actions))
     return jobs
 
@@ -101,24 +78,19 @@ def paired_outcomes(first: list[Replay], other: list[Replay]) -> dict:
 def main() -> None:
     ap = _bench.tree_parser(__doc__)
     ap.add_argument("--out", type=Path, required=True)
-    ap.add_argument("--labels", nargs="+", choices=LABELS,
+    ap.add_argument("--labels", nargs="+", choices=IGM_LABELS,
                     help="ways of labelling (igm.labels) to replay the same videos under; the first fills "
                          "`sources`, each other one `compared` with its paired counts against the first "
                          "(default: the config's igm.labels)")
     ap.add_argument("--idm", nargs="+", default=[], metavar="KEY=VALUE",
                     help="overrides of a second IDM (idm.* keys) whose labels of the same videos are paired with "
                          "the first IDM's, labelling by labelling")
-    ap.add_argument("--plan", action="store_true",
-                    help="also replay each kept world-model video with its track regressor's planned hand path "
-                         "(`worldmodel_plan`, paired with `worldmodel`)")
     ap.add_argument("overrides", nargs="*", help="more key=value config overrides, as for runner.py")
     args = ap.parse_args()
     c, pairs = _bench.bench_config(args.overrides, profile=args.profile, regime=args.regime)
     base = [f"{k}={v}" for k, v in pairs.items()]
     igm = ["stage=igm", *base]
     dirs = {s: stage_dir(igm, s, args.outputs) for s in ("pretrain", "demos", "idm", "synthesize")}
-    if args.plan:
-        dirs |= {s: stage_dir(igm, s, args.outputs) for s in ("finetune_video", "annotate")}
     dirs["oracle"] = stage_dir([*igm, "synthesize.source=oracle"], "synthesize", args.outputs)
     if args.idm:
         if any(not a.startswith("idm.") for a in args.idm):
@@ -176,13 +148,6 @@ def main() -> None:
                         part: replay_summary((j.instruction, r) for j, r, e in
                                              zip(per[name], replays[key][name], extra, strict=True) if e == want)
                         for part, want in (("regime", False), ("extra_starts", True))}
-            if key == modes[0] and args.plan and not variant:
-                plan = [replay(j) for j in plan_jobs(synthetic["worldmodel"][1], demos, idm, pre,
-                                                     FinetunedVideo(dirs["finetune_video"]),
-                                                     Annotations(dirs["annotate"]), cache, stride, seed)]
-                summaries["worldmodel_plan"] = {
-                    **replay_summary((j.instruction, r) for j, r in zip(per["worldmodel"], plan, strict=True)),
-                    "paired_against_worldmodel": paired_outcomes(replays[key]["worldmodel"], plan)}
             if key == modes[0]:
                 result["sources"] = summaries
                 result["sources"]["heldout_expert_actions"] = replay_consistency(
@@ -203,10 +168,6 @@ def main() -> None:
             print(f"{key:6s} {name:22s} {r['achieved']:4d} / {r['videos']:4d} = {r['share']}, grasp at "
                   f"{r['grasp_height_cm']['mean']} ± {r['grasp_height_cm']['std']} cm")
         if key == modes[0]:
-            if "worldmodel_plan" in rows:
-                d = rows["worldmodel_plan"]["paired_against_worldmodel"]
-                print(f"{key:6s} {'worldmodel_plan':22s} vs the video's read path: {d['difference']:+d} "
-                      f"({d['first_only']} lost, {d['other_only']} gained), McNemar p = {d['mcnemar_p']}")
             continue
         fields = [(modes[0], "paired_against_first"), (key.split()[-1], "paired_against_first_idm")]
         for against, field in fields[:1] if fields[1][0] == modes[0] else fields:  # the same pairing once

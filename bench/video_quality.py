@@ -125,8 +125,8 @@ def oracle_ceiling(episodes, keyframes: int, stride: int, image_size: int, max_s
             real = _keyframes(ep, keyframes, stride)
             if real is not None:
                 k = len(real) - 1
-                frames, _ = oracle_video(ep.task_name, ep.seed, ep.instruction, ep.seed + _bench.ORACLE_STYLE_OFFSET,
-                                         image_size, max_steps, stride, k)
+                frames, _, _ = oracle_video(ep.task_name, ep.seed, ep.instruction, ep.seed + _bench.ORACLE_STYLE_OFFSET,
+                                            image_size, max_steps, stride, k)
                 held = np.minimum(np.arange(k + 1), len(frames[CAMERAS[0]]) - 1)
                 yield torch.stack([to_tensor(frames[c][held]) for c in CAMERAS], dim=1), real
     return _scores(pairs(), keyframes)

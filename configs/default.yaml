@@ -206,7 +206,9 @@ igm:
                            # from the video's initial state, achieve its instruction; null: on every labelled video
   labels: state            # a video's hand actions: state (the IDM's read hand path, keyframe to keyframe) | chunk
                            # (DreamGen's: the mean of the sliding windows' action chunks); the gripper is chunk's |
-                           # grasp (state, the first close moved to the read path's lowest point within idm.horizon)
+                           # grasp (state, the first close moved to the read path's lowest point within idm.horizon) |
+                           # plan (the hand path the video was made from: a hand track's plan, the oracle expert's or
+                           # with pseudo_source=real the demo's recorded path; the gripper state's)
 
 seeds: 1               # ablate: training seeds seed, seed+1, ... per cell
 ablate:

@@ -12,6 +12,8 @@ from functools import cached_property
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from dreamfoca.atomic import read_jsonl
 from dreamfoca.errors import UserFacingError
 from dreamfoca.vision.encoder import CheckpointError, FrozenVision, load_vision
@@ -150,6 +152,14 @@ class Synthetic(Artifact):
         """Per kept video (by index): its row with the simulator seed of its source demo's first frame (`demo_seed`,
         from `Demos.seeds`), where a replay of its labels starts."""
         return {k: {**r, "demo_seed": demo_seeds[r["source_episode"]]} for k, r in enumerate(self.rows)}
+
+    def hand_paths(self) -> dict[int, np.ndarray]:
+        """Per kept video (by index) the hand path it was made from: (1 + K, 4) the hand's x, y, z and finger gap in
+        metres at each keyframe (`hand_path`); a clear error where the videos carry none."""
+        if any("hand_path" not in r for r in self.rows):
+            raise ArtifactError(f"the videos in {self.root} carry no hand path: only the oracle's videos and those of "
+                                f"a video model whose track carries the hand (worldmodel.track_hand=true) have one")
+        return {k: np.asarray(r["hand_path"], dtype=np.float32) for k, r in enumerate(self.rows)}
 
     def require_kept(self) -> Synthetic:
         """Self, or a clear error when the critic kept no video."""

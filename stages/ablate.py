@@ -22,6 +22,7 @@ from dreamfoca.artifacts import Evaluation
 from dreamfoca.atomic import write_json_atomic, write_text_atomic
 from dreamfoca.data.regimes import regime_size
 from dreamfoca.eval.report import bar_plots, regime_curve, render_report, write_results_csv
+from dreamfoca.pipeline.checks import cross_errors
 from dreamfoca.pipeline.config import ConfigError, closest, training_seed
 from dreamfoca.pipeline.dag import PlannedStage, Rule, StageContext, build_seconds, done_record, plan, register
 from dreamfoca.pipeline.executor import Cell, run_cells
@@ -47,18 +48,21 @@ METHODS: dict[str, tuple[str, dict]] = {
     "igm_real": ("IGM real-video labels", {"evaluate.policy": "igm", "igm.pseudo_source": "real"}),
     # IGM on only the videos whose labels replay to their instruction: what the replay test is worth as a filter
     "igm_replay": ("IGM replay-filtered", {"evaluate.policy": "igm", "igm.replay_filter": True}),
+    # IGM whose hand labels are the path each video was drawn along (a hand track's plan), not the path read off it
+    "igm_plan": ("IGM plan labels", {"evaluate.policy": "igm", "igm.labels": "plan"}),
     "act": ("LeRobot ACT (peer)", {}),
 }
 # paired comparisons in report.md (A against B), where the grid has both: every method against the baseline, then
 # the decomposition (+ world-model videos in phase 1 or co-trained over implicit alone, the same with oracle videos
 # (what a perfect world model would add), + oracle videos over the world model's),
 # the two recipes against each other, DreamGen's pseudo-labels against implicit alone and FOCA(D.G.) against them
-# (the same videos, used two ways), and IGM against its oracle, its labels of real videos and its replay filter
+# (the same videos, used two ways), and IGM against its oracle, its labels of real videos, its replay filter and
+# its plan labels
 PAIRS = [*((m, "baseline") for m in METHODS if m != "baseline"), ("foca_dg", "foca_imp"),
          ("foca_cotrain", "foca_imp"), ("foca_dg_oracle", "foca_imp"), ("foca_cotrain_oracle", "foca_imp"),
          ("foca_dg", "foca_dg_oracle"), ("foca_cotrain_oracle", "foca_cotrain"),
          ("foca_cotrain", "foca_dg"), ("igm", "foca_imp"), ("foca_dg", "igm"), ("igm", "igm_oracle"),
-         ("igm", "igm_real"), ("igm_replay", "igm")]
+         ("igm", "igm_real"), ("igm_replay", "igm"), ("igm_plan", "igm"), ("igm_plan", "igm_oracle")]
 NOVEL_TITLE = ("# Novel tasks: instructions demonstrated nowhere (synth.novel_tasks), known to a method only through "
                "the synthetic videos of them")
 # methods whose cell is another stage writing evaluate's metrics.json schema (stages/peer.py)
@@ -71,12 +75,24 @@ RUNTIME = ("ablate.executor", "ablate.cpus_per_cell", "ablate.gpus_per_cell", "r
 
 
 def check_methods(c: DictConfig) -> None:
-    """ablate.methods must name one or more rows of METHODS."""
+    """ablate.methods must name one or more rows of METHODS, and each method's overrides must leave a valid config
+    (the rules relating keys, `checks.cross_errors`), so no cell fails for its config after the grid has started."""
     unknown = [m for m in c.ablate.methods if m not in METHODS]
     if unknown or not c.ablate.methods:
         hint = closest(unknown[0], list(METHODS)) if unknown else ""
         raise ConfigError(f"ablate.methods={list(c.ablate.methods)} has unknown {unknown}{hint}; "
                           f"name one or more of {list(METHODS)}")
+    for m in c.ablate.methods:
+        if errors := cross_errors(overridden(c, METHODS[m][1])):
+            raise ConfigError(f"ablate.methods has {m}, whose cells would run with {errors[0]}")
+
+
+def overridden(c: DictConfig, overrides: dict) -> DictConfig:
+    """A resolved copy of `c` with `overrides` (dotted keys) set."""
+    cfg = OmegaConf.create(OmegaConf.to_container(c, resolve=True))
+    for k, v in overrides.items():
+        OmegaConf.update(cfg, k, v, merge=False)
+    return cfg
 
 
 def grid(c: DictConfig, outputs: Path) -> Iterator[tuple[str, int, int, dict, DictConfig, list[PlannedStage]]]:
@@ -96,9 +112,7 @@ def cell(c: DictConfig, method: str, regime: int, seed: int, outputs: Path,
     # train_seed equal to seed is left null, so a seeds=1 grid reuses the plain stages' results
     overrides = {**METHODS[method][1], **(extra or {}), "regime": regime,
                  "train_seed": None if seed == c.seed else seed}
-    cfg = OmegaConf.create(OmegaConf.to_container(c, resolve=True))
-    for k, v in overrides.items():
-        OmegaConf.update(cfg, k, v, merge=False)
+    cfg = overridden(c, overrides)
     return overrides, cfg, plan(CELL_STAGE.get(method, "evaluate"), cfg, outputs)
 
 
@@ -109,8 +123,7 @@ def novel_grid(cells: list[tuple], outputs: Path) -> Iterator[tuple[str, int, in
     for m, g, seed, overrides, cfg, _ in cells:
         if m in CELL_STAGE or not novel_tasks(cfg.synth.novel_tasks):
             continue
-        novel = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
-        OmegaConf.update(novel, "evaluate.suite", "novel", merge=False)
+        novel = overridden(cfg, {"evaluate.suite": "novel"})
         yield m, g, seed, {**overrides, "evaluate.suite": "novel"}, novel, plan("evaluate", novel, outputs)
 
 

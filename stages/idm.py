@@ -4,8 +4,9 @@
 action error on fresh expert episodes, on real frames and on V-decoder reconstructions (generated frames
 look like the latter), and the replay consistency of its labels of those episodes' videos: the share whose
 labels, replayed open loop, achieve the episode's instruction. `igm` labels each kept synthetic video
-(`igm.labels`: the hand path the IDM reads, or its sliding-window chunks), writes a pseudo-labelled LeRobot
-dataset, and trains the IGM policy on real + pseudo-labelled data with the baseline's policy, loop and budget.
+(`igm.labels`: the hand path the IDM reads, its sliding-window chunks, or the path the video was made from),
+writes a pseudo-labelled LeRobot dataset, and trains the IGM policy on real + pseudo-labelled data with the
+baseline's policy, loop and budget.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.data.lerobot_io import write_dataset
 from dreamfoca.eval.plots import loss_curves
 from dreamfoca.eval.replay import replay_consistency, replay_summary
-from dreamfoca.idm import LABELS
+from dreamfoca.idm import LABELS, PLAN
 from dreamfoca.idm.label import (
     LabelledVideo,
     LabellingError,
@@ -48,6 +49,7 @@ from dreamfoca.policy.recipes import (
 from dreamfoca.sim.env import CAMERAS, CONTROL_HZ
 from dreamfoca.sim.tasks import TARGET_TASKS
 from dreamfoca.vision.encoder import save_checkpoint, to_tensor, to_uint8
+from dreamfoca.worldmodel.data import state_action_columns
 
 
 def _heldout_errors(model: InverseDynamics, vision, c) -> dict:
@@ -110,23 +112,30 @@ def run_idm(ctx: StageContext) -> None:
 
 
 def _label_sources(ctx: StageContext, pre: Pretrain, stride: int):
-    """(rows by video index, videos, count) of `igm.pseudo_source`: the kept synthetic videos, or the regime's
-    own demo videos at the synthetic videos' keyframe stride. Each row names its source task and the simulator
-    seed of its first frame (`demo_seed`)."""
+    """(rows by video index, videos, count, hand paths) of `igm.pseudo_source`: the kept synthetic videos, or the
+    regime's own demo videos at the synthetic videos' keyframe stride. Each row names its source task and the
+    simulator seed of its first frame (`demo_seed`). The hand paths (video index -> (K, 4)) are what labels `plan`
+    read, None for the others: the ones the synthetic videos were made from, the demos' recorded ones."""
     c = ctx.cfg
     demos = Demos(ctx.inputs["demos"])
+    planned = c.igm.labels == PLAN
     if c.igm.pseudo_source == "real":
         rows = {r["episode_index"]: {**r, "source_task": r["task_name"], "demo_seed": int(r["seed"])}
                 for r in demos.rows}
         picked = demos.regime(c.regime)
         videos = dataset_videos(demos.dataset, pre.vision, pre.vision_hash, ctx.feature_cache, picked, stride)
-        return rows, videos, len(picked)
+        paths = None
+        if planned:
+            states = state_action_columns(demos.dataset)[0]
+            paths = {k: states[k][::stride] for k in picked}
+        return rows, videos, len(picked), paths
     syn = Synthetic(ctx.inputs["synthesize"]).require_kept()
     if syn.stats["fps"] * stride != CONTROL_HZ:
         raise LabellingError(f"the synthetic videos run at {syn.stats['fps']} fps, not {CONTROL_HZ} / "
                              f"worldmodel.stride={stride}; rerun synthesize")
+    paths = syn.hand_paths() if planned else None
     videos = dataset_videos(syn.dataset, pre.vision, pre.vision_hash, ctx.feature_cache, None, 1)
-    return syn.replay_rows(demos.seeds), videos, syn.stats["kept"]
+    return syn.replay_rows(demos.seeds), videos, syn.stats["kept"], paths
 
 
 def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
@@ -137,9 +146,9 @@ def pseudo_label(ctx: StageContext, pre: Pretrain) -> tuple[int, dict]:
     c = ctx.cfg
     idm, _ = IDMArtifact(ctx.inputs["idm"]).load(pre.vision_hash)
     stride = c.worldmodel.stride
-    rows, videos, count = _label_sources(ctx, pre, stride)
+    rows, videos, count, hand_paths = _label_sources(ctx, pre, stride)
     log: list[LabelledVideo] = []
-    label = idm_labeller(idm, stride, c.igm.labels, training_seed(c))
+    label = idm_labeller(idm, stride, c.igm.labels, training_seed(c), hand_paths)
     episodes = pseudo_episodes(videos, rows, stride, label, bool(c.igm.replay_filter), log)
     n = write_dataset(episodes, ctx.out_dir / "pseudo_dataset", c.sim.image_size, repo_id="dreamfoca/pseudo",
                       overwrite=True, total=count, desc="pseudo-labelled dataset")

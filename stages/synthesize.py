@@ -7,7 +7,9 @@ further demos outside the regime (their frame and initial state only, never thei
 the demo's initial state, the scripted expert, a fresh style), the ceiling of a perfect world model; both
 sources are scored, boxed and written identically. Every rollout is cached atomically as it is made (an
 interrupted run resumes without duplicates); the LeRobot dataset of the kept videos is built at the end in
-`dataset.partial` and renamed. Synthetic episodes carry `observation.roi.*` from the colour grounder.
+`dataset.partial` and renamed. Synthetic episodes carry `observation.roi.*` from the colour grounder, and each
+kept video's row in `episodes.jsonl` the hand path it was made from where there is one (`hand_path`, the hand's
+state per keyframe): the oracle's recorded path, or the plan of a video model whose track carries the hand.
 """
 
 from __future__ import annotations
@@ -123,18 +125,21 @@ def _oracle_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, todo: list[
     c = ctx.cfg
     seeds = demos.seeds
     for j in tqdm(todo, desc="synthesize (oracle)"):
-        frames, success = oracle_video(j["source_task"], seeds[j["source_episode"]], j["instruction"], j["seed"],
-                                       c.sim.image_size, c.sim.max_steps, c.worldmodel.stride, c.synth.max_keyframes)
+        frames, hand, success = oracle_video(j["source_task"], seeds[j["source_episode"]], j["instruction"],
+                                             j["seed"], c.sim.image_size, c.sim.max_steps, c.worldmodel.stride,
+                                             c.synth.max_keyframes)
         with torch.no_grad():
             lat = torch.stack([pre.vision.encode(to_tensor(frames[cam])) for cam in CAMERAS], dim=1)
-        _save_rollout(cache / f"{j['id']}.npz", frames, lat, j, critic, expert_success=np.array(success))
+        _save_rollout(cache / f"{j['id']}.npz", frames, lat, j, critic, expert_success=np.array(success),
+                      hand_path=hand)
 
 
 def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: dict[int, dict], latents,
                          jobs: list[dict], critic: Critic, cache: Path) -> str:
     """Roll the fine-tuned video model out for every job not cached yet; returns the model's hash. A model whose
     track regressor reads the described motion is told its source demo's (`rows`: the annotations), a variation
-    too: the same expert style on another goal.
+    too: the same expert style on another goal. A model whose track carries the hand caches each video's planned
+    hand path beside it (`RolloutInputs.planned_hands`).
 
     A batch shares one noise generator, so the batches are cut from the whole plan, never from what is left: a
     resumed run regenerates a partly cached batch whole and gives every video an uninterrupted run would."""
@@ -171,11 +176,13 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: d
         how = replace(sampling, guidance=s.variation_guidance) if apart and batch[0]["is_variation"] else sampling
         lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, sampling=how, seed=batch[0]["seed"],
                       grounding=inputs.grounding(batch), gripper=inputs.gripper(batch), motion=inputs.motion(batch))
-        for j, lj in zip(batch, lat, strict=True):
+        hands = inputs.planned_hands(batch, z0, k) if model.cfg.hand else [None] * len(batch)
+        for j, lj, hand in zip(batch, lat, hands, strict=True):
             if j["id"] in missing:
                 frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))
                           for v, cam in enumerate(CAMERAS)}
-                _save_rollout(cache / f"{j['id']}.npz", frames, lj.transpose(0, 1), j, critic)
+                _save_rollout(cache / f"{j['id']}.npz", frames, lj.transpose(0, 1), j, critic,
+                              **({} if hand is None else {"hand_path": hand}))
                 bar.update(1)
     bar.close()
     return model_hash
@@ -210,7 +217,8 @@ def _judge(ctx: StageContext, jobs: list[dict], cache: Path, model_hash: str | N
 
 
 def _write_dataset(ctx: StageContext, kept: list[dict], cache: Path, fps: int) -> None:
-    """`dataset/` (LeRobot, no actions or state, with boxes) and `episodes.jsonl`, one row per kept video."""
+    """`dataset/` (LeRobot, no actions or state, with boxes) and `episodes.jsonl`, one row per kept video (with
+    its `hand_path` where its rollout cached one)."""
     def episodes():
         for r in kept:
             with np.load(cache / f"{r['id']}.npz") as z:
@@ -228,8 +236,15 @@ def _write_dataset(ctx: StageContext, kept: list[dict], cache: Path, fps: int) -
     fields = ("source_episode", "source_task", "instruction", "prompt", "source", "video_model_hash", "seed", "critic",
               "is_variation")
     write_jsonl_atomic(ctx.out_dir / "episodes.jsonl",
-                       [{"episode_index": i, **{k: r[k] for k in (*fields, "novel_task", "template_episode") if k in r}}
-                        for i, r in enumerate(kept)])
+                       [{"episode_index": i, **{k: r[k] for k in (*fields, "novel_task", "template_episode") if k in r},
+                         **_hand_path(cache / f"{r['id']}.npz")} for i, r in enumerate(kept)])
+
+
+def _hand_path(path: Path) -> dict:
+    """{"hand_path": (1 + K) rows of the hand's x, y, z, finger gap in metres} of a cached rollout, or nothing
+    where it holds none."""
+    with np.load(path) as z:
+        return {"hand_path": np.round(z["hand_path"].astype(float), 6).tolist()} if "hand_path" in z.files else {}
 
 
 def _write_previews(out_dir: Path, records: list[dict], cache: Path, fps: int) -> None:
@@ -303,7 +318,7 @@ def _check_plan(cfg) -> None:
 
 register(Rule(
     name="synthesize", run=run, needs=("pretrain", "demos", "annotate", "finetune_video"), dynamic_needs=_needs,
-    dynamic_keys=_sampling_keys, version="2",
+    dynamic_keys=_sampling_keys, version="3",
     doc="action-free synthetic rollouts (the video model's, or the simulator's for synthesize.source=oracle) from "
         "real first frames and prompts, critic-filtered, as a LeRobot dataset",
     keys=("seed", "regime", "sim.image_size", "sim.max_steps", "synthesize.source", "synth.rollouts_per_episode",

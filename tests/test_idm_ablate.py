@@ -103,13 +103,38 @@ def test_planned_labels_move_the_hand_along_the_plan_and_keep_the_videos_gripper
     state, _ = label_video(idm, keyframes, stride=2, labels="state")
     j = np.arange(4, dtype=np.float32)
     plan = np.stack([0.01 * j, -0.03 * j ** 2, 0.1 - 0.02 * j, np.zeros(4, np.float32)], axis=1)
-    actions = planned_labels(idm, keyframes, plan, stride=2)
-    assert actions.shape == state.shape == (7, 4)
+    actions, states = planned_labels(idm, keyframes, plan, stride=2)
+    assert actions.shape == state.shape == states.shape == (7, 4)
+    np.testing.assert_array_equal(states, plan[[0, 0, 1, 1, 2, 2, 3]])  # the plan's states, held over the stride
     np.testing.assert_allclose(actions[:, :2], state[:, :2], atol=1e-6)  # x and y as read
     np.testing.assert_allclose(actions[:6, 2], -0.02 / (2 * MAX_DELTA * 0.8), rtol=1e-5)  # -0.5 per step
     assert np.array_equal(actions[6], actions[5]) and np.array_equal(actions[:, 3], state[:, 3])
     with pytest.raises(LabellingError, match="a plan of 3 keyframes for a video of 4"):
         planned_labels(idm, keyframes, plan[:3], stride=2)
+
+
+def test_plan_labels_of_an_expert_episode_follow_its_recorded_hand_path():
+    """`episode_replay_jobs` with labels `plan`: a held-out episode's video is labelled with the hand path it was
+    recorded along (its states every stride steps, cut with the video), whatever the IDM reads; an unknown path is a
+    clear error."""
+    from dreamfoca.data.recording import record_episode
+    from dreamfoca.idm.label import episode_replay_jobs, idm_labeller, path_actions
+    from dreamfoca.sim.env import TabletopEnv
+
+    idm = HandPathIDM(idm_cfg(horizon=4))
+    idm.follow_gain.fill_(0.9)
+    ep = record_episode(TabletopEnv("object_red_plate", max_steps=60), seed=3)
+    latents = torch.zeros(len(ep.state), 2, 32, 8, 8)
+    for cap in (None, 5):
+        (job,) = episode_replay_jobs(idm, [ep], [latents], stride=2, labels="plan", seed=0, keyframes=cap)
+        path = ep.state[::2][: None if cap is None else cap + 1]
+        assert job.actions.shape == ((len(path) - 1) * 2 + 1, 4) and job.instruction == ep.instruction
+        np.testing.assert_allclose(job.actions[:-1, :3], path_actions(torch.from_numpy(path[:, :3]), 2, 0.9).numpy(),
+                                   rtol=1e-6)
+    (read,) = episode_replay_jobs(idm, [ep], [latents], stride=2, labels="state", seed=0, keyframes=5)
+    assert not np.allclose(read.actions[:, :3], job.actions[:, :3])  # the IDM reads another path
+    with pytest.raises(LabellingError, match="need the hand path each video was made from"):
+        idm_labeller(idm, 2, "plan", 0)
 
 
 def test_a_recorded_hand_path_replays_as_planned_labels_and_a_flattened_one_does_not():
@@ -422,6 +447,16 @@ def test_oracle_videos_cotraining_and_igm_arms_in_the_smoke_grid(smoke_synth):
             for cam in ("agentview", "wrist"):
                 assert np.array_equal(z[f"img_{cam}"][0], first[cam][0])  # the demo's own initial state
             assert len(z["img_agentview"]) > 1 and z["img_agentview"][0].shape == first["agentview"][0].shape
+            # the hand path the expert took: its state at every keyframe, from the demo's own first state
+            assert z["hand_path"].shape == (len(z["img_agentview"]), 4)
+            np.testing.assert_allclose(z["hand_path"][0], load_episode(demos / "episode_cache", src["task_name"],
+                                                                       src["seed"]).state[0], atol=1e-6)
+    kept_rows = [json.loads(ln) for ln in (oracle / "episodes.jsonl").read_text().splitlines()]
+    kept_ids = [r["id"] for r in rollouts if r["kept"]]
+    assert kept_rows and len(kept_rows) == len(kept_ids)
+    for row, rid in zip(kept_rows, kept_ids, strict=True):
+        with np.load(oracle / "rollouts" / f"{rid}.npz") as z:
+            np.testing.assert_allclose(row["hand_path"], z["hand_path"], atol=1e-6)
     # co-training keeps the videos in phase 2's minibatches; igm_real labels the regime's own demo videos
     cells = {c["method"]: c for c in json.loads((ab / "cells.json").read_text())}
     cotrain = json.loads((outputs / cells["foca_cotrain"]["policy_dir"] / "metrics.json").read_text())
@@ -503,6 +538,34 @@ def test_igm_replay_filter_that_keeps_nothing_is_a_one_line_error(smoke_synth, c
                        "so igm.replay_filter=true leaves nothing to train on; set igm.replay_filter=null")
     out = stage_dir(filtered, "igm", smoke_synth)
     assert out != stage_dir(plain, "igm", smoke_synth) and not (out / "done.json").exists()
+
+
+def test_igm_plan_labels_move_the_hand_along_the_path_each_video_was_made_from(smoke_synth):
+    """igm.labels=plan on the oracle's videos: each pseudo-labelled episode commands the hand along the path its
+    expert took (the video's `hand_path`), and its states are that path, each keyframe held over the stride."""
+    from dreamfoca.artifacts import IDMArtifact, Pretrain, Synthetic
+    from dreamfoca.data.lerobot_io import numeric_column, open_dataset
+    from dreamfoca.idm.label import path_actions
+
+    args = ["stage=igm", "profile=smoke", "synthesize.source=oracle", "igm.labels=plan", f"outputs={smoke_synth}"]
+    assert main(args) == 0
+    out = stage_dir(args, "igm", smoke_synth)
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["labels"] == "plan" and metrics["pseudo_episodes"] == metrics["labelled_videos"] > 0
+    paths = Synthetic(stage_dir(args, "synthesize", smoke_synth)).hand_paths()
+    gain = float(IDMArtifact(stage_dir(args, "idm", smoke_synth)).load(
+        Pretrain(stage_dir(args, "pretrain", smoke_synth)).vision_hash)[0].follow_gain)
+    ds = open_dataset(out / "pseudo_dataset", check_videos=False)
+    actions, states = numeric_column(ds, "action"), numeric_column(ds, "observation.state")
+    stride = metrics["stride"]
+    for k, e in enumerate(ds.meta.episodes):
+        lo, hi = int(e["dataset_from_index"]), int(e["dataset_to_index"])
+        path = paths[k]
+        assert hi - lo == (len(path) - 1) * stride + 1
+        expected = path_actions(torch.from_numpy(path[:, :3]), stride, gain).numpy()
+        np.testing.assert_allclose(actions[lo:hi - 1, :3], expected, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(states[lo:hi], path[np.minimum(np.arange(hi - lo) // stride, len(path) - 1)],
+                                   atol=1e-6)
 
 
 def test_phase1_replay_filter_that_keeps_nothing_is_a_one_line_error(smoke_synth, capfd):

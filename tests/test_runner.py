@@ -49,6 +49,11 @@ def test_unknown_key_names_the_closest_keys(capsys):
     ("worldmodel.track_motion_dropout=0.3",
      "worldmodel.track_motion=None must be true when worldmodel.track_motion_dropout"),
     ("worldmodel.track_motion_dropout=1", "worldmodel.track_motion_dropout=1 must be in (0, 1), or null for none"),
+    ("igm.labels=plan", "igm.labels='plan' must be chunk, state or grasp unless worldmodel.track_hand=true or "
+                        "synthesize.source=oracle"),
+    ("igm.labels=poses", "igm.labels='poses' must be one of ['chunk', 'state', 'grasp', 'plan']"),
+    ("ablate.methods=[igm_oracle,igm_plan]", "ablate.methods has igm_plan, whose cells would run with "
+                                             "igm.labels='plan' must be chunk, state or grasp unless"),
 ])
 def test_bad_values_fail_at_load_before_anything_is_written(tmp_path, capsys, arg, message):
     """Each bad value is a one-line error (exit 2) from the config alone: not even the dry run's plan runs."""

@@ -546,8 +546,9 @@ def test_a_hand_track_fine_tunes_synthesizes_and_reports_its_height_error(smoke_
     source demo's first state. With worldmodel.track_motion=true the regressor reads the described motion: the
     demos' from their annotations, the held-out episodes' and the synthesis jobs' from their sections; with
     worldmodel.track_hand_delta=true the video model reads the hand states as changes from each chunk's start, and
-    with worldmodel.track_motion_dropout the variations' rollouts are told their source demo's style alone."""
-    from dreamfoca.artifacts import Demos
+    with worldmodel.track_motion_dropout the variations' rollouts are told their source demo's style alone. Each
+    rollout keeps the hand path it was planned along; a model without a hand track keeps none."""
+    from dreamfoca.artifacts import ArtifactError, Demos, Synthetic
     from dreamfoca.worldmodel.data import episode_tracks, first_states, state_action_columns
 
     outputs = smoke_synth
@@ -566,8 +567,22 @@ def test_a_hand_track_fine_tunes_synthesizes_and_reports_its_height_error(smoke_
     assert tracks[0].shape == (len(states[0]), 6)
     np.testing.assert_allclose(tracks[0][:, 2:].numpy(), states[0] * HAND_SCALE, rtol=1e-6)
     np.testing.assert_array_equal(first_states(dataset, [1])[1], states[1][0])
-    stats = json.loads((stage_dir(args, "synthesize", outputs) / "synth_stats.json").read_text())
+    syn = stage_dir(args, "synthesize", outputs)
+    stats = json.loads((syn / "synth_stats.json").read_text())
     assert stats["rollouts"] > 0 and stats["video_model_hash"] == metrics["model_hash"]
+    # every rollout caches the hand path its track regressor planned, from its source demo's first state
+    starts = first_states(dataset, list(range(len(states))))
+    for r in map(json.loads, (syn / "all_rollouts.jsonl").read_text().splitlines()):
+        with np.load(syn / "rollouts" / f"{r['id']}.npz") as z:
+            assert z["hand_path"].shape == (len(z["img_agentview"]), 4)
+            np.testing.assert_allclose(z["hand_path"][0], starts[r["source_episode"]], atol=1e-6)
+    # a video model without a hand track plans none: its videos carry no hand path
+    plain = Synthetic(stage_dir(["stage=synthesize", "profile=smoke"], "synthesize", outputs))
+    with pytest.raises(ArtifactError, match="carry no hand path"):
+        plain.hand_paths()
+    for path in sorted((plain.root / "rollouts").glob("*.npz"))[:3]:
+        with np.load(path) as z:
+            assert "hand_path" not in z.files
 
 
 def test_dataset_without_images_is_a_clear_error(tmp_path):

@@ -11,6 +11,8 @@ error of the video's path, where summed chunk labels drift by their accumulated 
 comes from the chunks either way; `labels="grasp"` is the state path with the first close after an open
 moved to the lowest hand height read within the IDM's horizon after it (`close_at_bottom`): the chunks
 label the close while the hand is still descending, and a hand that closes there grasps above the cube.
+With `plan` (`planned_labels`) the hand's path is instead the one the video was made from (a world model's planned
+hand path, the oracle expert's recorded one), the gripper `state`'s.
 `labelled_videos` replays each video's labels in the simulator (`dreamfoca.eval.replay`); `pseudo_episodes` turns
 the kept ones into training episodes.
 """
@@ -29,7 +31,7 @@ from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, numeric_column, open_d
 from dreamfoca.data.recording import Episode
 from dreamfoca.errors import UserFacingError
 from dreamfoca.eval.replay import Replay, ReplayJob, replay
-from dreamfoca.idm import LABELS
+from dreamfoca.idm import LABELS, PLAN
 from dreamfoca.idm.model import InverseDynamics
 from dreamfoca.sim.env import CAMERAS, MAX_DELTA
 from dreamfoca.vision.encoder import FrozenVision
@@ -99,13 +101,14 @@ def path_actions(path: torch.Tensor, stride: int, follow_gain: float) -> torch.T
 
 
 def planned_labels(model: InverseDynamics, keyframes: torch.Tensor, planned: np.ndarray, stride: int,
-                   seed: int = 0) -> np.ndarray:
-    """A generated video's labels with its hand path taken from the plan it was told to draw instead of read
-    from its frames: (T, 4) at control rate, T = (K − 1) · stride + 1. keyframes (K, views, C, h, w) the video,
-    planned (K, 4) the hand states its track regressor planned for those keyframes
-    (`worldmodel.conditioning.RolloutInputs.planned_hand`). The gripper is the IDM's `state` labelling of the
-    video, so replayed beside that labelling the two differ only in where the hand goes: what the video's drawing
-    (and the IDM's reading of it) loses of an executable plan."""
+                   seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A video's labels with its hand path taken from the one it was made from instead of read from its frames
+    (`igm.labels=plan`): (actions (T, 4), states (T, 4)) at control rate, T = (K − 1) · stride + 1, as
+    `label_video`. keyframes (K, views, C, h, w) the video, planned (K, 4) the hand's states at those keyframes: the
+    plan a world model's track regressor drew it from (`synthesize`'s `hand_path`), or the path the oracle's expert
+    took. The gripper is the IDM's `state` labelling of the video, so replayed beside that labelling the two differ
+    only in where the hand goes: what the video's drawing (and the IDM's reading of it) loses of an executable
+    plan. The states are the plan's, each held over the control steps until the next keyframe."""
     if len(planned) != len(keyframes):
         raise LabellingError(f"a plan of {len(planned)} keyframes for a video of {len(keyframes)}: plan the video's "
                              f"own length")
@@ -113,7 +116,8 @@ def planned_labels(model: InverseDynamics, keyframes: torch.Tensor, planned: np.
     if len(planned) > 1:
         actions[:-1, :3] = path_actions(torch.from_numpy(planned[:, :3]), stride, float(model.follow_gain)).numpy()
         actions[-1] = actions[-2]
-    return actions
+    held = np.minimum(np.arange(len(actions)) // stride, len(planned) - 1)
+    return actions, np.asarray(planned, dtype=np.float32)[held]
 
 
 def close_at_bottom(actions: np.ndarray, height: np.ndarray, window: int) -> None:
@@ -136,14 +140,14 @@ def close_at_bottom(actions: np.ndarray, height: np.ndarray, window: int) -> Non
 def episode_replay_jobs(model: InverseDynamics, episodes: list[Episode], latents: list[torch.Tensor], stride: int,
                         labels: str, seed: int, keyframes: int | None = None) -> list[ReplayJob]:
     """Expert episodes as action-free videos, relabelled: each episode's V latents (T, views, C, h, w) at
-    control rate kept every `stride` steps (the first `keyframes` + 1 keyframes, or all), labelled by
-    `label_video` with the episode's own noise seed, as a replay of the episode's initial state and instruction."""
-    jobs = []
-    for k, (ep, lat) in enumerate(zip(episodes, latents, strict=True)):
-        kf = lat[::stride] if keyframes is None else lat[::stride][:keyframes + 1]
-        actions, _ = label_video(model, kf, stride, labels, seed=video_seed(seed, k))
-        jobs.append(ReplayJob(ep.task_name, ep.seed, ep.instruction, actions))
-    return jobs
+    control rate kept every `stride` steps (the first `keyframes` + 1 keyframes, or all), labelled as `igm` labels a
+    video (`idm_labeller`; for labels `plan` the hand path is the episode's recorded one), as a replay of the
+    episode's initial state and instruction."""
+    cut = slice(None, None if keyframes is None else keyframes + 1)
+    paths = {k: ep.state[::stride][cut] for k, ep in enumerate(episodes)} if labels == PLAN else None
+    label = idm_labeller(model, stride, labels, seed, paths)
+    return [ReplayJob(ep.task_name, ep.seed, ep.instruction, label(k, lat[::stride][cut])[0])
+            for k, (ep, lat) in enumerate(zip(episodes, latents, strict=True))]
 
 
 def label_error(model: InverseDynamics, episodes: list[tuple[torch.Tensor, np.ndarray]], stride: int, labels: str,
@@ -237,11 +241,18 @@ def pseudo_episodes(videos: Iterable[Video], rows: dict[int, dict], stride: int,
                       roi={cam: roi[cam][hold] for cam in CAMERAS}, meta={"source_episode": k})
 
 
-def idm_labeller(model: InverseDynamics, stride: int, labels: str, train_seed: int
+def idm_labeller(model: InverseDynamics, stride: int, labels: str, train_seed: int,
+                 hand_paths: dict[int, np.ndarray] | None = None
                  ) -> Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]]:
-    """`label(index, keyframes) -> (actions, states)` for `pseudo_episodes`: `label_video` with each video's own
-    noise seed (`video_seed`), as `igm` labels its videos."""
+    """`label(index, keyframes) -> (actions, states)` for `pseudo_episodes`, as `igm` labels its videos: with each
+    video's own noise seed (`video_seed`), `label_video`, or for labels `plan` `planned_labels` with the video's
+    entry of `hand_paths` (index -> (K, 4), the hand path each video was made from)."""
+    if labels == PLAN and hand_paths is None:
+        raise LabellingError("labels 'plan' need the hand path each video was made from")
+
     def label(k: int, keyframes: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        if labels == PLAN:
+            return planned_labels(model, keyframes, hand_paths[k], stride, seed=video_seed(train_seed, k))
         return label_video(model, keyframes, stride, labels, seed=video_seed(train_seed, k))
     return label
 

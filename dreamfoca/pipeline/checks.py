@@ -12,10 +12,10 @@ import re
 from collections.abc import Callable
 from typing import Any
 
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from dreamfoca.configuration import check_all
-from dreamfoca.idm import LABELS
+from dreamfoca.idm import IGM_LABELS, PLAN
 from dreamfoca.tracking import BACKENDS
 from dreamfoca.training import PRECISIONS
 
@@ -191,8 +191,8 @@ VALUE_CHECKS: dict[str, Check] = {
     "evaluate.envs": POS,
     "idm.horizon": POS, "idm.objective": one_of("regression", "flow"), "idm.steps": POS, "idm.batch": POS,
     "idm.lr": positive, "idm.heldout_per_task": POS, "idm.blur": positive_or_null,
-    "igm.synthetic_fraction": fraction, "igm.pseudo_source": one_of("synthetic", "real"), "igm.labels": one_of(*LABELS),
-    "igm.replay_filter": flag_or_null, "phase1.replay_filter": flag_or_null,
+    "igm.synthetic_fraction": fraction, "igm.pseudo_source": one_of("synthetic", "real"),
+    "igm.labels": one_of(*IGM_LABELS), "igm.replay_filter": flag_or_null, "phase1.replay_filter": flag_or_null,
     "seeds": POS,
     "ablate.regimes": lambda v: None if v == [] else _regimes(v),
     "ablate.executor": one_of("local", "ray"), "ablate.cpus_per_cell": POS, "ablate.gpus_per_cell": NONNEG,
@@ -242,6 +242,9 @@ def _cross(cfg: DictConfig) -> list[tuple[str, str]]:
     if cfg.worldmodel.track_motion_dropout is not None and not cfg.worldmodel.track_motion:
         bad.append(("worldmodel.track_motion", "true when worldmodel.track_motion_dropout is set (it drops part of "
                                                "the described motion)"))
+    if cfg.igm.labels == PLAN and not cfg.worldmodel.track_hand and cfg.synthesize.source != "oracle":
+        bad.append(("igm.labels", "chunk, state or grasp unless worldmodel.track_hand=true or synthesize.source=oracle "
+                                  "(only those videos carry the hand path they were made from)"))
     return bad
 
 
@@ -251,12 +254,15 @@ def _play_scenes_overlap(cfg: DictConfig) -> bool:
     return any(t.scene in demo_scenes for t in pretraining_tasks(_task_spec(cfg.play.tasks)))
 
 
+def cross_errors(cfg: DictConfig) -> list[str]:
+    """One message per broken rule relating keys (`_cross`) or fields of a typed config (`check_all`)."""
+    return [f"{key}={OmegaConf.select(cfg, key)!r} must be {why}" for key, why in _cross(cfg)] + check_all(cfg)
+
+
 def value_errors(flat: dict[str, Any], cfg: DictConfig) -> list[str]:
     """One message per bad value: its key, the value, what it must be."""
     errors = []
     for key, check in VALUE_CHECKS.items():
         if key in flat and (why := check(flat[key])) is not None:
             errors.append(f"{key}={flat[key]!r} {why}")
-    if not errors:  # cross rules assume every single value is sane
-        errors = [f"{key}={flat[key]!r} must be {why}" for key, why in _cross(cfg)] + check_all(cfg)
-    return errors
+    return errors or cross_errors(cfg)  # cross rules assume every single value is sane

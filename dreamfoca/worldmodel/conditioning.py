@@ -68,15 +68,19 @@ class RolloutInputs:
                             for j in jobs])
 
     @torch.no_grad()
-    def planned_hand(self, job: dict, z0: torch.Tensor, keyframes: int) -> np.ndarray:
-        """(1 + keyframes, 4) the hand's state (x, y, z, finger gap in metres) at each keyframe of the job's
-        rollout as its track regressor plans it (`train.planned_track`), the first frame's recorded state first:
-        the path the video was told to draw. z0 (2, C, h, w) the job's first latents; a hand track only."""
+    def planned_hands(self, jobs: list[dict], z0: torch.Tensor, keyframes: int) -> np.ndarray:
+        """(B, 1 + keyframes, 4) the hand's state (x, y, z, finger gap in metres) at each keyframe of the jobs'
+        rollouts as their track regressor plans them (`train.planned_track`, the same call `rollout` makes), each
+        first frame's recorded state first: the paths the videos are told to draw. z0 (B, 2, C, h, w) the jobs'
+        first latents; a hand track only."""
         if not self.model.cfg.hand:
             raise ValueError("this video model's track carries no hand state (worldmodel.track_hand): it plans no "
                              "hand path")
-        start = self.gripper([job])
-        text = self.model.text_embedding([job["prompt"]], 1)
-        plan = planned_track(self.model, z0[None], text, self.grounding([job]), start, keyframes, self.motion([job]))
-        hand = torch.cat([start[:, 2:], plan[0, :keyframes, 2:]]) / HAND_SCALE
-        return hand.numpy().astype(np.float32)
+        device = next(self.model.parameters()).device
+        start = self.gripper(jobs).to(device)
+        grounding, motion = self.grounding(jobs), self.motion(jobs)
+        text = self.model.text_embedding([j["prompt"] for j in jobs], len(jobs))
+        plan = planned_track(self.model, z0.to(device), text, None if grounding is None else grounding.to(device),
+                             start, keyframes, None if motion is None else motion.to(device))
+        hand = torch.cat([start[:, None, 2:], plan[:, :keyframes, 2:]], dim=1) / HAND_SCALE
+        return hand.cpu().numpy().astype(np.float32)
