@@ -58,11 +58,11 @@ class Optimisation:
     seconds of training have passed since the last (single process only: under DDP every rank must agree when;
     None: by steps alone). log_every: steps between log lines. autocast: None (float32) or `bf16`: the objective
     runs under bfloat16 autocast (convolutions and matrix products in bfloat16, faster for the video model on CPUs
-    with AVX-512 BF16; `bench/video_train_speed.py`), while the parameters, their gradients and
-    the optimiser state stay float32. pull: None, or a decoupled pull of `fit`'s anchored parameters toward
-    their values when training began (L2-SP with AdamW's decoupling): after every update each moves
-    lr_t · pull of the way back, so a parameter the loss pushes at a steady Adam step of lr_t settles about
-    1 / pull from where it started."""
+    with AVX-512 BF16, far slower on CPUs without: `native_bf16`, `bench/video_train_speed.py`), while the
+    parameters, their gradients and the optimiser state stay float32. pull: None, or a decoupled pull of `fit`'s
+    anchored parameters toward their values when training began (L2-SP with AdamW's decoupling): after every
+    update each moves lr_t · pull of the way back, so a parameter the loss pushes at a steady Adam step of lr_t
+    settles about 1 / pull from where it started."""
 
     steps: int
     lr: float
@@ -96,6 +96,17 @@ def warmup_cosine(steps: int, warmup: float) -> Callable[[int], float]:
         progress = (step - warm) / max(1, steps - warm)
         return 0.5 * (1 + np.cos(np.pi * min(1.0, progress)))
     return f
+
+
+def native_bf16(device: torch.device) -> bool:
+    """Whether `device` computes in bfloat16 natively: a GPU that supports it, a CPU with AVX-512 BF16 or AMX. On
+    other CPUs torch emulates bfloat16 convolutions and products, far slower than float32
+    (`bench/video_train_speed.py`)."""
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type == "cpu":
+        return torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
+    return True
 
 
 def autocast(name: str | None, device_type: str) -> torch.autocast:
@@ -178,6 +189,10 @@ def fit(model: nn.Module, objective: Objective, sample: Callable[[np.random.Gene
     net: Callable = objective
     if distributed and size > 1:  # DDP must see the forward that computes the losses, so its gradient hooks fire
         net = nn.parallel.DistributedDataParallel(objective, find_unused_parameters=True)
+    if opt.autocast == "bf16" and not native_bf16(device):
+        _log(log, rank, f"{desc}: warning: bfloat16 autocast on a {device.type} without native bfloat16 (AVX-512 BF16 "
+                        f"or AMX): torch emulates it, much slower than float32; train in float32 here "
+                        f"(worldmodel.precision=null) unless this run must reproduce a bf16 one")
     model.train()
     started = saved = time.time()
     by_time = opt.checkpoint_seconds is not None and size == 1

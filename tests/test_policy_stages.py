@@ -284,6 +284,29 @@ def test_a_time_based_resume_state_bounds_what_a_kill_loses(tmp_path):
     assert not torch.equal(straight.weight, torch.nn.Linear(3, 1).weight)  # and training did move them
 
 
+def test_bf16_training_warns_where_the_cpu_has_no_native_bfloat16():
+    """bfloat16 autocast on a CPU that only emulates it logs one warning naming the fix; float32 never does, and on
+    a CPU with AVX-512 BF16 or AMX neither does bf16."""
+    from dreamfoca.training import native_bf16
+
+    x, y = torch.randn(16, 3, generator=torch.Generator().manual_seed(0)), torch.randn(16, 1)
+    for precision in (None, "bf16"):
+        net, lines = torch.nn.Linear(3, 1), []
+
+        def objective(idx: np.ndarray, net=net):
+            loss = torch.nn.functional.mse_loss(net(x[idx]), y[idx])
+            return loss, {"loss": loss}
+        opt = Optimisation(steps=2, lr=1e-2, schedule="warmup_cosine", warmup=0.1, clip=None, fused=False,
+                           autocast=precision)
+        fit(net, objective, lambda r: r.integers(0, 16, 4), opt, np.random.default_rng(0), log=lines.append,
+            desc="toy")
+        warned = [ln for ln in lines if "without native bfloat16" in ln]
+        expected = precision == "bf16" and not native_bf16(torch.device("cpu"))
+        assert len(warned) == expected, lines
+        if expected:
+            assert warned[0].startswith("toy: warning:") and "worldmodel.precision=null" in warned[0]
+
+
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(tmp_path):
     data = _toy_data(n_episodes=40, nan_episode=39)
     spec = policy_optimisation(200, 1e-3, checkpoint_every=1, log_every=1000)
