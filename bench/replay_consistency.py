@@ -40,8 +40,8 @@ from dreamfoca.artifacts import Demos, IDMArtifact, Pretrain, Synthetic
 from dreamfoca.atomic import write_json_atomic
 from dreamfoca.data.heldout import heldout_episodes
 from dreamfoca.eval.replay import Replay, ReplayJob, replay, replay_consistency, replay_summary
-from dreamfoca.idm import IGM_LABELS, PLAN
-from dreamfoca.idm.label import dataset_videos, episode_replay_jobs, idm_labeller
+from dreamfoca.idm import IGM_LABELS
+from dreamfoca.idm.label import dataset_videos, episode_replay_jobs, synthetic_labeller
 from dreamfoca.pipeline.cli import stage_dir
 from dreamfoca.pipeline.config import training_seed
 from dreamfoca.sim.env import CAMERAS
@@ -54,7 +54,7 @@ def synthetic_jobs(syn: Synthetic, demos: Demos, idm, pre: Pretrain, cache: Path
     if not syn.rows:
         return []
     rows = syn.replay_rows(demos.seeds)
-    label = idm_labeller(idm, stride, labels, seed, syn.hand_paths() if labels == PLAN else None)
+    label = synthetic_labeller(idm, stride, labels, seed, syn)
     jobs = []
     for k, lat, _, _ in dataset_videos(syn.dataset, pre.vision, pre.vision_hash, cache, None, 1):
         r = rows[k]

@@ -11,8 +11,7 @@ import torch
 
 from dreamfoca.artifacts import Demos, IDMArtifact, PolicyArtifact, Pretrain, Suite, Synthetic
 from dreamfoca.eval.replay import replay_summary
-from dreamfoca.idm import PLAN
-from dreamfoca.idm.label import LabellingError, dataset_videos, idm_labeller, replay_log
+from dreamfoca.idm.label import LabellingError, dataset_videos, replay_log, synthetic_labeller
 from dreamfoca.pipeline.config import ConfigError, training_seed
 from dreamfoca.pipeline.dag import Rule, StageContext, register
 from dreamfoca.policy.configuration import FM, FocaConfig, LossSpecError, PolicyConfig, Terms
@@ -107,9 +106,8 @@ def _replayed(ctx: StageContext, pre: Pretrain, syn: Synthetic) -> tuple[list[in
     idm, _ = IDMArtifact(ctx.inputs["idm"]).load(pre.vision_hash)
     stride = c.worldmodel.stride
     videos = dataset_videos(syn.dataset, pre.vision, pre.vision_hash, ctx.feature_cache, None, 1)
-    paths = syn.hand_paths() if c.igm.labels == PLAN else None
     log = replay_log(videos, syn.replay_rows(Demos(ctx.inputs["demos"]).seeds),
-                     idm_labeller(idm, stride, c.igm.labels, training_seed(c), paths))
+                     synthetic_labeller(idm, stride, c.igm.labels, training_seed(c), syn))
     picked = [v.index for v in log if v.achieved]
     if not picked:
         raise LabellingError(f"none of the {len(log)} kept videos replays to its instruction, so "

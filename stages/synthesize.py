@@ -139,7 +139,7 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: d
     """Roll the fine-tuned video model out for every job not cached yet; returns the model's hash. A model whose
     track regressor reads the described motion is told its source demo's (`rows`: the annotations), a variation
     too: the same expert style on another goal. A model whose track carries the hand caches each video's planned
-    hand path beside it (`RolloutInputs.planned_hands`).
+    hand path beside it: the plan it was drawn along (`RolloutInputs.plan`).
 
     A batch shares one noise generator, so the batches are cut from the whole plan, never from what is left: a
     resumed run regenerates a partly cached batch whole and gives every video an uninterrupted run would."""
@@ -174,9 +174,11 @@ def _worldmodel_rollouts(ctx: StageContext, pre: Pretrain, demos: Demos, rows: d
     for k, batch in batches:
         z0 = torch.stack([latents[j["source_episode"]][0] for j in batch])
         how = replace(sampling, guidance=s.variation_guidance) if apart and batch[0]["is_variation"] else sampling
+        plan = inputs.plan(batch, z0, k)  # drawn along, and for a hand track cached beside each video
         lat = rollout(model, z0, [j["prompt"] for j in batch], keyframes=k, sampling=how, seed=batch[0]["seed"],
-                      grounding=inputs.grounding(batch), gripper=inputs.gripper(batch), motion=inputs.motion(batch))
-        hands = inputs.planned_hands(batch, z0, k) if model.cfg.hand else [None] * len(batch)
+                      grounding=inputs.grounding(batch), gripper=inputs.gripper(batch), given_track=plan,
+                      motion=inputs.motion(batch))
+        hands = inputs.planned_hands(batch, z0, k, plan) if model.cfg.hand else [None] * len(batch)
         for j, lj, hand in zip(batch, lat, hands, strict=True):
             if j["id"] in missing:
                 frames = {cam: to_uint8(decode_rollout(vision, lj[v], first(j, cam), w.composite))

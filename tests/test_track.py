@@ -371,8 +371,9 @@ def test_a_regressor_trained_with_motion_dropout_can_be_told_the_style_alone():
 
 def test_a_rollout_draws_the_regressors_plan_and_its_hand_path_starts_at_the_first_state():
     """`planned_track` chains the regressor chunk by chunk (each from where the last one ended, at its time), a
-    rollout told that plan draws exactly what it draws untold, and a job's planned hand path (metres) starts at its
-    first recorded state, batched or alone; a model without a hand track plans no hand path."""
+    rollout told that plan (`RolloutInputs.plan`, as synthesize tells it) draws exactly what it draws untold, and a
+    job's planned hand path (metres) starts at its first recorded state, batched or alone; a model without a hand
+    track plans no hand path, one without a track no plan."""
     from dreamfoca.worldmodel.conditioning import RolloutInputs
     from dreamfoca.worldmodel.train import planned_track
 
@@ -395,7 +396,9 @@ def test_a_rollout_draws_the_regressors_plan_and_its_hand_path_starts_at_the_fir
                    given_track=plan)
     untold = rollout(model, z0, ["move it"], keyframes=3, sampling=Sampling.euler(4), seed=1, gripper=start)
     torch.testing.assert_close(told, untold)
+    torch.testing.assert_close(inputs.plan([job], z0, keyframes=3), plan)  # the plan synthesize draws along
     hand = inputs.planned_hands([job], z0, keyframes=3)
+    np.testing.assert_array_equal(inputs.planned_hands([job], z0, keyframes=3, plan=plan), hand)
     assert hand.shape == (1, 4, 4)
     np.testing.assert_allclose(hand[0, 0], state, rtol=1e-6)
     np.testing.assert_allclose(hand[0, 1:], plan[0, :3, 2:].numpy() / HAND_SCALE, rtol=1e-5, atol=1e-7)
@@ -409,6 +412,7 @@ def test_a_rollout_draws_the_regressors_plan_and_its_hand_path_starts_at_the_fir
     plain = RolloutInputs(with_track(VideoModel(TINY)), inputs.firsts, {}, {})
     with pytest.raises(ValueError, match="plans no hand path"):
         plain.planned_hands([job], z0, keyframes=3)
+    assert RolloutInputs(VideoModel(TINY), inputs.firsts, {}, {}).plan([job], z0, keyframes=3) is None  # no track
 
 
 def test_the_wrist_prior_shows_the_wrist_view_from_where_the_hand_goes():

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dreamfoca.artifacts import Synthetic
 from dreamfoca.data.frames import load_video_frames
 from dreamfoca.data.lerobot_io import IMAGE_KEY, ROI_KEY, numeric_column, open_dataset
 from dreamfoca.data.recording import Episode
@@ -255,6 +256,13 @@ def idm_labeller(model: InverseDynamics, stride: int, labels: str, train_seed: i
             return planned_labels(model, keyframes, hand_paths[k], stride, seed=video_seed(train_seed, k))
         return label_video(model, keyframes, stride, labels, seed=video_seed(train_seed, k))
     return label
+
+
+def synthetic_labeller(model: InverseDynamics, stride: int, labels: str, train_seed: int, syn: Synthetic
+                       ) -> Callable[[int, torch.Tensor], tuple[np.ndarray, np.ndarray]]:
+    """`idm_labeller` for the kept videos of a synthesize stage: with labels `plan`, the hand path each was made
+    from (`Synthetic.hand_paths`, a clear error where the videos carry none)."""
+    return idm_labeller(model, stride, labels, train_seed, syn.hand_paths() if labels == PLAN else None)
 
 
 def replay_log(videos: Iterable[Video], rows: dict[int, dict],

@@ -68,19 +68,28 @@ class RolloutInputs:
                             for j in jobs])
 
     @torch.no_grad()
-    def planned_hands(self, jobs: list[dict], z0: torch.Tensor, keyframes: int) -> np.ndarray:
+    def plan(self, jobs: list[dict], z0: torch.Tensor, keyframes: int) -> torch.Tensor | None:
+        """(B, ceil(keyframes / K) · K, dims) on the model's device: the track the jobs' rollouts follow, as their
+        track regressor plans it (`train.planned_track`, the call `rollout` makes when given none). Passed to
+        `rollout(..., given_track=)` and `planned_hands`, the path a video is cached with is the one it was drawn
+        along. None for a model without a track. z0 (B, 2, C, h, w) the jobs' first latents."""
+        if not self.model.cfg.track:
+            return None
+        device = next(self.model.parameters()).device
+        grounding, motion = self.grounding(jobs), self.motion(jobs)
+        text = self.model.text_embedding([j["prompt"] for j in jobs], len(jobs))
+        return planned_track(self.model, z0.to(device), text, None if grounding is None else grounding.to(device),
+                             self.gripper(jobs).to(device), keyframes, None if motion is None else motion.to(device))
+
+    def planned_hands(self, jobs: list[dict], z0: torch.Tensor, keyframes: int,
+                      plan: torch.Tensor | None = None) -> np.ndarray:
         """(B, 1 + keyframes, 4) the hand's state (x, y, z, finger gap in metres) at each keyframe of the jobs'
-        rollouts as their track regressor plans them (`train.planned_track`, the same call `rollout` makes), each
-        first frame's recorded state first: the paths the videos are told to draw. z0 (B, 2, C, h, w) the jobs'
-        first latents; a hand track only."""
+        rollouts along their `plan` (computed here when not given), each first frame's recorded state first: the
+        paths the videos are told to draw. A hand track only."""
         if not self.model.cfg.hand:
             raise ValueError("this video model's track carries no hand state (worldmodel.track_hand): it plans no "
                              "hand path")
-        device = next(self.model.parameters()).device
-        start = self.gripper(jobs).to(device)
-        grounding, motion = self.grounding(jobs), self.motion(jobs)
-        text = self.model.text_embedding([j["prompt"] for j in jobs], len(jobs))
-        plan = planned_track(self.model, z0.to(device), text, None if grounding is None else grounding.to(device),
-                             start, keyframes, None if motion is None else motion.to(device))
+        plan = self.plan(jobs, z0, keyframes) if plan is None else plan
+        start = self.gripper(jobs).to(plan.device)
         hand = torch.cat([start[:, None, 2:], plan[:, :keyframes, 2:]], dim=1) / HAND_SCALE
         return hand.cpu().numpy().astype(np.float32)
