@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import shutil
 
 import pytest
 from omegaconf import OmegaConf
 
+from dreamfoca.configuration import CONFIG_DIR
 from dreamfoca.pipeline import dag
 from dreamfoca.pipeline.cli import main
-from dreamfoca.pipeline.config import ConfigError, load_config, parse_cli, select
+from dreamfoca.pipeline.config import ConfigError, flatten, load_config, parse_cli, select
 
 
 def test_unknown_key_names_the_closest_keys(capsys):
@@ -81,7 +83,7 @@ def test_duplicate_key_help_and_print_config(tmp_path, capsys):
         assert main([flag]) == 0
         out = capsys.readouterr().out
         assert out.startswith("usage: python runner.py stage=NAME") and "print_config=true" in out
-        assert "\n  finetune_video " in out and "profiles: paper, quick, smoke" in out
+        assert "\n  finetune_video " in out and "profiles: paper, quick, smoke" in out and "recipes: hand_delta" in out
     assert main(["stage=demos", "profile=smoke", "demos.episodes_per_task=4", "print_config=true",
                  f"outputs={tmp_path}"]) == 0
     out = capsys.readouterr().out
@@ -127,6 +129,9 @@ def test_unknown_stage_and_profile(capsys):
     assert "unknown stage 'dmeos'" in err and "valid stages:" in err and "demos" in err and "play" in err
     assert main(["stage=demos", "profile=huge"]) == 2
     assert "valid profiles: paper, quick, smoke" in capsys.readouterr().err
+    assert main(["stage=demos", "recipe=hand_dleta"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown recipe 'hand_dleta'" in err and "did you mean hand_delta" in err and "valid recipes:" in err
     assert main(["stage"]) == 2
 
 
@@ -141,6 +146,32 @@ def test_profile_and_override_precedence():
     assert cfg.demos.episodes_per_task == 7 and list(cfg.demos.tasks) == ["object_red_plate"]
     assert cfg.play.episodes_per_task == 20  # from quick.yaml
     assert control["profile"] == "quick"
+
+
+def test_a_recipe_sets_its_keys_between_the_profile_and_the_command_line():
+    """recipe=hand_delta is its keys written out: the same config, so the same stage hashes as the results built
+    with the keys; the command line still overrides a recipe key; a recipe with an unknown key names its file."""
+    keys = {"worldmodel.base_motion_weight": "3", "worldmodel.finetune_steps": "4500", "worldmodel.track": "true",
+            "worldmodel.track_play": "true", "worldmodel.track_hand": "true", "worldmodel.track_hand_delta": "true",
+            "worldmodel.track_motion": "true", "worldmodel.guidance": "2", "worldmodel.track_guidance": "1.25",
+            "worldmodel.sample_noise": "1", "synth.max_keyframes": "56"}
+    written, _ = load_config({"profile": "quick", **keys})
+    named, control = load_config({"profile": "quick", "recipe": "hand_delta"})
+    assert control["recipe"] == "hand_delta"
+    typed = [{k: (v, type(v)) for k, v in flatten(c).items()} for c in (named, written)]
+    assert typed[0] == typed[1]  # types too: an int and a float of one value hash apart
+    assert named.play.episodes_per_task == 20 and named.worldmodel.precision is None  # the profile's; left alone
+    over, _ = load_config({"profile": "quick", "recipe": "hand_delta", "worldmodel.guidance": "3"})
+    assert over.worldmodel.guidance == 3.0 and over.worldmodel.track
+    plain, _ = load_config({"profile": "quick"})
+    assert plain.worldmodel.guidance != named.worldmodel.guidance  # a recipe applies only when named
+
+
+def test_a_recipe_with_an_unknown_key_names_its_file(tmp_path):
+    shutil.copytree(CONFIG_DIR, tmp_path / "configs")
+    (tmp_path / "configs" / "recipes" / "typo.yaml").write_text("worldmodel:\n  gudiance: 2\n")
+    with pytest.raises(ConfigError, match=r"unknown config key 'worldmodel.gudiance' \(from recipe typo.yaml\)"):
+        load_config({"recipe": "typo"}, config_dir=tmp_path / "configs")
 
 
 def test_stage_config_view_refuses_undeclared_keys():

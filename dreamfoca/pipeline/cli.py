@@ -10,7 +10,7 @@ from pathlib import Path
 from omegaconf import OmegaConf
 
 from dreamfoca.errors import UserFacingError
-from dreamfoca.pipeline.config import ConfigError, closest, load_config, parse_cli, profiles, select
+from dreamfoca.pipeline.config import ConfigError, closest, load_config, parse_cli, profiles, recipes, select
 from dreamfoca.pipeline.dag import RULES, check_rules, describe_rules, execute, plan
 
 
@@ -43,10 +43,11 @@ def stage_dir(args: list[str], stage: str, outputs: Path) -> Path:
     raise KeyError(f"stage {stage!r} is not in the plan of {args}")
 
 
-USAGE = """usage: python runner.py stage=NAME [profile=PROFILE] [key=value ...]
+USAGE = """usage: python runner.py stage=NAME [profile=PROFILE] [recipe=RECIPE] [key=value ...]
 
 Runs stage NAME and every upstream stage that is missing or stale; skips what is done.
-Config: configs/default.yaml, then configs/profiles/PROFILE.yaml, then key=value (dot paths, e.g. policy.steps=800).
+Config: configs/default.yaml, then configs/profiles/PROFILE.yaml, then configs/recipes/RECIPE.yaml, then key=value
+(dot paths, e.g. policy.steps=800).
 
 runner flags (not hashed):
   list=true           every stage with its needs, keys and outputs
@@ -63,7 +64,8 @@ runner flags (not hashed):
 def help_text() -> str:
     width = max(len(n) for n in RULES)
     stages_ = "\n".join(f"  {n:{width}s}  {RULES[n].doc}" for n in sorted(RULES))
-    return f"{USAGE}\nstages:\n{stages_}\n\nprofiles: {', '.join(profiles())} (none: default.yaml as written)"
+    return (f"{USAGE}\nstages:\n{stages_}\n\nprofiles: {', '.join(profiles())} (none: default.yaml as written)\n"
+            f"recipes: {', '.join(recipes())} (sets of keys that belong together, at any profile)")
 
 
 def print_config(rule_name: str, cfg, planned) -> str:

@@ -1,4 +1,6 @@
-"""Configuration: `configs/default.yaml` + `configs/profiles/<profile>.yaml` + `key=value` overrides.
+"""Configuration: `configs/default.yaml` + `configs/profiles/<profile>.yaml` + `configs/recipes/<recipe>.yaml` +
+`key=value` overrides. A profile sets the scale (smoke, quick, paper); a recipe names a set of keys that belong
+together (a video model's design) and applies at any scale; the command line overrides either.
 
 Every override is checked against the default: an unknown key (answered with the closest valid keys), a key
 given twice, a value of the wrong type or outside its range (`checks.VALUE_CHECKS`) is an error that names the
@@ -19,7 +21,7 @@ from dreamfoca.pipeline.checks import value_errors
 
 # Keys that steer the runner itself; they are not part of any stage's hash.
 CONTROL_KEYS: dict[str, Any] = {
-    "stage": None, "profile": "", "force": False, "dry_run": False, "list": False, "print_config": False,
+    "stage": None, "profile": "", "recipe": "", "force": False, "dry_run": False, "list": False, "print_config": False,
     "outputs": "outputs", "workers": 2, "threads": 0,
 }
 
@@ -111,20 +113,34 @@ def load_config(pairs: dict[str, str], config_dir: Path = CONFIG_DIR) -> tuple[D
             control[key] = raw if CONTROL_KEYS[key] is None else coerce(key, raw, CONTROL_KEYS[key])
     cfg = OmegaConf.load(config_dir / "default.yaml")
     defaults = flatten(cfg)
-    if control["profile"]:  # no profile: default.yaml as written
-        profile_path = config_dir / "profiles" / f"{control['profile']}.yaml"
-        if not profile_path.exists():
-            names = profiles(config_dir)
-            raise ConfigError(f"unknown profile {control['profile']!r}{closest(control['profile'], names)}; "
-                              f"valid profiles: {', '.join(names)}")
-        _apply(cfg, defaults, flatten(OmegaConf.load(profile_path)), f"profile {profile_path.name}")
+    for kind in ("profile", "recipe"):  # no profile: default.yaml as written; no recipe: nothing more
+        if control[kind]:
+            _apply(cfg, defaults, flatten(OmegaConf.load(_layer(config_dir, kind, control[kind]))),
+                   f"{kind} {control[kind]}.yaml")
     _apply(cfg, defaults, pairs, "the command line")
     validate(cfg)
     return cfg, control
 
 
+def _layer(config_dir: Path, kind: str, name: str) -> Path:
+    """The file of profile or recipe `name`, or an error naming the closest valid ones."""
+    path = config_dir / f"{kind}s" / f"{name}.yaml"
+    if not path.exists():
+        names = _names(config_dir, kind)
+        raise ConfigError(f"unknown {kind} {name!r}{closest(name, names)}; valid {kind}s: {', '.join(names) or 'none'}")
+    return path
+
+
+def _names(config_dir: Path, kind: str) -> list[str]:
+    return sorted(p.stem for p in (config_dir / f"{kind}s").glob("*.yaml"))
+
+
 def profiles(config_dir: Path = CONFIG_DIR) -> list[str]:
-    return sorted(p.stem for p in (config_dir / "profiles").glob("*.yaml"))
+    return _names(config_dir, "profile")
+
+
+def recipes(config_dir: Path = CONFIG_DIR) -> list[str]:
+    return _names(config_dir, "recipe")
 
 
 def training_seed(cfg: DictConfig) -> int:
